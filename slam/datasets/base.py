@@ -1,0 +1,108 @@
+"""Frames, calibration and the lazy `Sequence` every loader returns.
+
+A `Sequence` is the one thing the pipeline, the detector CLI and the tests iterate over:
+frames are read from disk on access, so a 50k-frame sequence costs no memory up front.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Rectified-camera calibration shared by all frames of a sequence.
+
+    K: 3x3 intrinsics of the (rectified) left camera.
+    baseline_m: stereo baseline in metres (None for monocular).
+    T_cam_lidar: 4x4 transform taking LiDAR points into the left camera frame (None if no LiDAR).
+    image_size: (width, height) of the left image in pixels.
+    """
+
+    K: np.ndarray
+    baseline_m: float | None = None
+    T_cam_lidar: np.ndarray | None = None
+    image_size: tuple[int, int] | None = None
+
+    @property
+    def fx(self) -> float:
+        return float(self.K[0, 0])
+
+    @property
+    def fy(self) -> float:
+        return float(self.K[1, 1])
+
+    @property
+    def cx(self) -> float:
+        return float(self.K[0, 2])
+
+    @property
+    def cy(self) -> float:
+        return float(self.K[1, 2])
+
+
+@dataclass
+class Frame:
+    """One time step of a sequence.
+
+    left/right: grey uint8 images (H x W), right is None for monocular data.
+    lidar: N x 4 float32 (x, y, z, intensity) in the LiDAR frame, or None.
+    gt_pose: 4x4 camera-to-world pose of the left camera, or None.
+    """
+
+    index: int
+    timestamp: float
+    left: np.ndarray
+    right: np.ndarray | None = None
+    lidar: np.ndarray | None = None
+    gt_pose: np.ndarray | None = None
+    source: dict[str, str] = field(default_factory=dict)
+
+
+class DatasetError(ValueError):
+    """Malformed or missing input; the message names the file and the problem."""
+
+    def __init__(self, path: str | Path, problem: str):
+        self.path = Path(path)
+        self.problem = problem
+        super().__init__(f"{path}: {problem}")
+
+
+class Sequence(ABC):
+    """Random-access, lazily loaded sequence of frames with one calibration."""
+
+    name: str
+    calibration: Calibration
+    fps: float
+
+    @abstractmethod
+    def __len__(self) -> int: ...
+
+    @abstractmethod
+    def __getitem__(self, index: int) -> Frame: ...
+
+    def __iter__(self) -> Iterator[Frame]:
+        for i in range(len(self)):
+            yield self[i]
+
+    @property
+    def gt_poses(self) -> np.ndarray | None:
+        """All ground-truth poses as an (N, 4, 4) array, or None when the sequence has none."""
+        return None
+
+    @property
+    def timestamps(self) -> np.ndarray:
+        return np.arange(len(self), dtype=np.float64) / self.fps
+
+    def _check_index(self, index: int) -> int:
+        n = len(self)
+        if index < 0:
+            index += n
+        if not 0 <= index < n:
+            raise IndexError(f"{self.name}: frame {index} out of range 0..{n - 1}")
+        return index
