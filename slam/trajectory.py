@@ -178,3 +178,39 @@ def read_poses(path: str | Path, fmt: str = "auto") -> tuple[np.ndarray | None, 
     if fmt == "kitti":
         return None, read_kitti_poses(path)
     return read_tum_poses(path)
+
+
+def read_timestamps(path: str | Path) -> np.ndarray:
+    """Read a timestamp file (one number per line, e.g. KITTI `times.txt`) into (N,) seconds."""
+    path = Path(path)
+    rows = _numeric_rows(path)
+    _check_columns(path, rows, 1, "timestamp")
+    return np.array([values[0] for _, values in rows])
+
+
+def associate_by_time(
+    stamps_a: np.ndarray, stamps_b: np.ndarray, max_diff: float = 0.01
+) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (ia, ib) of nearest timestamps within max_diff seconds (like evo's sync).
+
+    Every stamp of the shorter list is matched to its nearest stamp in the longer one (ties
+    go to the earlier stamp); unmatched stamps are dropped. Both lists must be increasing.
+    """
+    a = np.asarray(stamps_a, dtype=np.float64).ravel()
+    b = np.asarray(stamps_b, dtype=np.float64).ravel()
+    for name, s in (("first", a), ("second", b)):
+        if s.size == 0 or not np.all(np.isfinite(s)):
+            raise ValueError(f"{name} timestamp list is empty or has NaN/inf values")
+        if np.any(np.diff(s) < 0):
+            raise ValueError(f"{name} timestamp list is not sorted in increasing order")
+    swap = b.size < a.size
+    short, long_ = (b, a) if swap else (a, b)
+    hi = np.clip(np.searchsorted(long_, short, side="right"), 0, long_.size - 1)
+    lo = np.clip(hi - 1, 0, long_.size - 1)
+    d_hi = np.abs(long_[hi] - short)
+    d_lo = np.abs(short - long_[lo])
+    nearest = np.where(d_lo <= d_hi, lo, hi)
+    ok = np.abs(long_[nearest] - short) <= max_diff
+    i_short = np.flatnonzero(ok)
+    i_long = nearest[ok]
+    return (i_long, i_short) if swap else (i_short, i_long)

@@ -1,0 +1,128 @@
+"""DetectorConfig: every FILD++ parameter, paper values as defaults (An et al., JFR 2022).
+
+Paper parameter table (Table "Parameters list") and text:
+- psi = 40 s non-search window, n = 5 neighbours, epsilon = 0.7 ratio test, beta = 2
+  temporal consistency, M = 48.
+- ef: the table lists ef = 40; the HNSW section's text says "ef = 20 was selected" and that
+  a larger ef raises the *adding* time, i.e. the paper's ef is used at construction too. We
+  follow the final parameter table: ef_construction = 40 and ef_search = 40 (ef_search must
+  also be >= n; hnswlib raises it internally otherwise).
+- tau (inlier threshold of Algorithm 1) is not given in the paper (its PR curves sweep it);
+  the default here was chosen on real data (see docs in `min_inliers`).
+- RANSAC: the paper uses a RANSAC fundamental matrix (OpenCV FM_RANSAC); the threshold,
+  confidence and iteration count are not given, so OpenCV-style values are used.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field
+
+from loopclosure.features import FeatureConfig
+
+RansacMethod = Literal["FM_RANSAC", "FM_LMEDS", "USAC_DEFAULT", "USAC_MAGSAC", "USAC_ACCURATE"]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class HnswConfig(_Strict):
+    """hnswlib graph parameters (paper: M = 48, ef = 40, cosine similarity)."""
+
+    M: int = Field(48, ge=2)
+    ef_construction: int = Field(40, ge=1)
+    ef_search: int = Field(40, ge=1)
+    space: Literal["cosine"] = "cosine"
+    initial_capacity: int = Field(1024, ge=1, description="grown by doubling (resize_index)")
+    num_threads: int = Field(1, ge=1, description="1 keeps insertion deterministic")
+
+
+class MatchingConfig(_Strict):
+    """Brute-force kNN (k = 2) matching of 40-d local descriptors with Lowe's ratio test."""
+
+    ratio: float = Field(0.7, gt=0.0, le=1.0, description="paper epsilon: d1 < ratio * d2")
+    mutual: bool = Field(False, description="also require the match to be mutual best")
+
+
+class RansacConfig(_Strict):
+    """Fundamental-matrix RANSAC (OpenCV findFundamentalMat)."""
+
+    method: RansacMethod = "USAC_MAGSAC"
+    threshold_px: float = Field(3.0, gt=0.0, description="epipolar distance threshold, pixels")
+    confidence: float = Field(0.999, gt=0.0, lt=1.0)
+    max_iters: int = Field(2000, ge=1)
+
+
+class StoreConfig(_Strict):
+    """Compact storage of past frames' local features (see database.LocalStore)."""
+
+    dtype: Literal["float16", "int8"] = Field(
+        "float16", description="descriptor storage: float16 (exact to 1e-3) or int8 (x127)"
+    )
+    max_bytes_per_frame: int = Field(
+        65536, ge=256, description="cap; the lowest-scored features are dropped to fit"
+    )
+    folder: Path | None = Field(None, description="keep the local store on disk in this folder")
+
+
+class TemporalConfig(_Strict):
+    """Temporal consistency: beta consecutive queries verified to adjacent places."""
+
+    beta: int = Field(2, ge=1, description="queries in the chain, this one included")
+    tolerance_frames: int = Field(
+        5, ge=0, description="|match_k - match_(k-1)| allowed between consecutive queries"
+    )
+
+
+class DetectorConfig(_Strict):
+    """All FILD++ detector parameters; YAML round trip via from_yaml / to_yaml."""
+
+    features: FeatureConfig = Field(default_factory=FeatureConfig)
+    psi_s: float = Field(40.0, ge=0.0, description="non-search window, seconds (x fps frames)")
+    n_neighbours: int = Field(5, ge=1, description="paper n: candidates verified per query")
+    min_inliers: int = Field(
+        30,
+        ge=8,
+        description="paper tau: RANSAC inliers needed for a verified match (not given in "
+        "the paper; chosen on the real EuRoC / KITTI data in tests)",
+    )
+    hnsw: HnswConfig = Field(default_factory=HnswConfig)
+    matching: MatchingConfig = Field(default_factory=MatchingConfig)
+    ransac: RansacConfig = Field(default_factory=RansacConfig)
+    store: StoreConfig = Field(default_factory=StoreConfig)
+    temporal: TemporalConfig = Field(default_factory=TemporalConfig)
+    seed: int = 0
+
+    def window_frames(self, fps: float) -> int:
+        """N_non = psi x phi: frames that stay in the FIFO before becoming searchable."""
+        if not fps > 0:
+            raise ValueError(f"frame rate must be positive, got {fps}")
+        return int(round(self.psi_s * fps))
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> DetectorConfig:
+        """Load a YAML file; unknown keys are an error naming the file."""
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"{path}: detector config file not found")
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ValueError(f"{path}: not valid YAML ({exc})") from exc
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a mapping at the top level")
+        try:
+            return cls.model_validate(data)
+        except Exception as exc:
+            raise ValueError(f"{path}: invalid detector config: {exc}") from exc
+
+    def to_yaml(self, path: str | Path | None = None) -> str:
+        """YAML text of this config (written to `path` when given)."""
+        text = yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+        if path is not None:
+            Path(path).write_text(text)
+        return text

@@ -1,0 +1,135 @@
+"""Image-to-image matching and geometric verification (FILD++ "Image-to-Image Matching" and
+"Geometrical Verification"): brute-force k = 2 nearest neighbours on the 40-d local
+descriptors with Lowe's ratio test, then a RANSAC fundamental matrix.
+
+Convention: F maps match points to epipolar lines in the query, x_query^T F x_match = 0
+(OpenCV's findFundamentalMat(p1, p2) satisfies p2^T F p1 = 0, so p1 = match, p2 = query).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from loopclosure.config import MatchingConfig, RansacConfig
+from loopclosure.types import LocalFeatures
+
+MIN_POINTS_F = 8
+
+_METHODS = {
+    "FM_RANSAC": cv2.FM_RANSAC,
+    "FM_LMEDS": cv2.FM_LMEDS,
+    "USAC_DEFAULT": cv2.USAC_DEFAULT,
+    "USAC_MAGSAC": cv2.USAC_MAGSAC,
+    "USAC_ACCURATE": cv2.USAC_ACCURATE,
+}
+
+
+@dataclass
+class Verification:
+    """Matches between a query and one candidate and what RANSAC made of them.
+
+    matches: (M, 2) int64 (query feature, match feature) indices after the ratio test.
+    inliers: (M,) bool RANSAC inlier mask over `matches`; F: 3x3 (match -> query) or None.
+    """
+
+    matches: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
+    inliers: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    F: np.ndarray | None = None
+    match_ms: float = 0.0
+    ransac_ms: float = 0.0
+
+    @property
+    def n_matches(self) -> int:
+        return int(self.matches.shape[0])
+
+    @property
+    def n_inliers(self) -> int:
+        return int(self.inliers.sum())
+
+
+def ratio_match(
+    desc_q: np.ndarray, desc_m: np.ndarray, ratio: float = 0.7, mutual: bool = False
+) -> np.ndarray:
+    """(M, 2) index pairs whose nearest neighbour passes d1 < ratio * d2 (L2 distances).
+
+    Descriptors are L2-normalised, so d^2 = 2 - 2 s with s the dot product.
+    """
+    desc_q = np.asarray(desc_q, np.float32)
+    desc_m = np.asarray(desc_m, np.float32)
+    if desc_q.ndim != 2 or desc_m.ndim != 2 or desc_q.shape[1] != desc_m.shape[1]:
+        raise ValueError(f"descriptor shapes do not match: {desc_q.shape} vs {desc_m.shape}")
+    if desc_q.shape[0] == 0 or desc_m.shape[0] < 2:
+        return np.zeros((0, 2), np.int64)
+    sim = desc_q @ desc_m.T
+    rows = np.arange(sim.shape[0])
+    best = np.argmax(sim, axis=1)
+    s1 = sim[rows, best].copy()
+    sim[rows, best] = -np.inf
+    s2 = sim.max(axis=1)
+    d1 = np.sqrt(np.maximum(2.0 - 2.0 * s1, 0.0))
+    d2 = np.sqrt(np.maximum(2.0 - 2.0 * s2, 0.0))
+    keep = d1 < ratio * d2
+    if mutual:
+        sim[rows, best] = s1
+        back = np.argmax(sim, axis=0)
+        keep &= back[best] == rows
+    q = np.nonzero(keep)[0]
+    return np.stack([q, best[q]], axis=1).astype(np.int64)
+
+
+def estimate_fundamental(
+    pts_query: np.ndarray, pts_match: np.ndarray, config: RansacConfig, seed: int = 0
+) -> tuple[np.ndarray | None, np.ndarray]:
+    """RANSAC F with x_query^T F x_match = 0; returns (F or None, inlier mask)."""
+    pts_query = np.asarray(pts_query, np.float64).reshape(-1, 2)
+    pts_match = np.asarray(pts_match, np.float64).reshape(-1, 2)
+    n = pts_query.shape[0]
+    if pts_match.shape[0] != n:
+        raise ValueError(f"point counts differ: {n} vs {pts_match.shape[0]}")
+    if n < MIN_POINTS_F:
+        return None, np.zeros(n, bool)
+    cv2.setRNGSeed(int(seed))
+    F, mask = cv2.findFundamentalMat(
+        pts_match,
+        pts_query,
+        method=_METHODS[config.method],
+        ransacReprojThreshold=config.threshold_px,
+        confidence=config.confidence,
+        maxIters=config.max_iters,
+    )
+    if F is None or F.shape != (3, 3) or mask is None:
+        return None, np.zeros(n, bool)
+    return F, mask.reshape(-1).astype(bool)
+
+
+def verify(
+    query: LocalFeatures,
+    match: LocalFeatures,
+    matching: MatchingConfig,
+    ransac: RansacConfig,
+    seed: int = 0,
+) -> Verification:
+    """Ratio-test matching then RANSAC F between a query and one candidate."""
+    t0 = time.perf_counter()
+    pairs = ratio_match(query.descriptors, match.descriptors, matching.ratio, matching.mutual)
+    t1 = time.perf_counter()
+    F, mask = estimate_fundamental(
+        query.keypoints[pairs[:, 0]], match.keypoints[pairs[:, 1]], ransac, seed
+    )
+    t2 = time.perf_counter()
+    return Verification(pairs, mask, F, (t1 - t0) * 1e3, (t2 - t1) * 1e3)
+
+
+def sampson_errors(F: np.ndarray, pts_query: np.ndarray, pts_match: np.ndarray) -> np.ndarray:
+    """First-order epipolar (Sampson) distance in pixels of x_query^T F x_match = 0."""
+    xq = np.hstack([pts_query, np.ones((len(pts_query), 1))])
+    xm = np.hstack([pts_match, np.ones((len(pts_match), 1))])
+    Fx = xm @ F.T
+    Ftx = xq @ F
+    num = np.sum(xq * Fx, axis=1)
+    den = Fx[:, 0] ** 2 + Fx[:, 1] ** 2 + Ftx[:, 0] ** 2 + Ftx[:, 1] ** 2
+    return np.abs(num) / np.sqrt(np.maximum(den, 1e-300))

@@ -1,0 +1,327 @@
+"""Shared geometry for odometry and loop poses: SE(3) algebra, stereo triangulation, PnP.
+
+Stable API (also used by `odometry.loop_pose`):
+
+- `se3_inverse(T)`, `se3_exp(xi)`, `se3_log(T)`, `so3_exp(w)`, `so3_log(R)`, `skew(v)`.
+  Tangent vectors are `xi = (rx, ry, rz, tx, ty, tz)` (GTSAM Pose3 order) and a perturbed pose
+  is `T @ se3_exp(xi)`, i.e. the perturbation lives in the body frame of `T`.
+- `triangulate_stereo(kps_left, right_or_disparity, K, baseline_m) -> (N, 3)` points in the left
+  camera frame of a rectified pair.
+- `pnp_ransac_refine(points3d, points2d, K, ...) -> PnPResult(T, inlier_mask, covariance, rmse)`
+  where `T = T_ref_cam` is the pose of the observing camera in the frame of `points3d`
+  (so `points3d = T_ref_cam @ X_cam`) and `covariance` is the 6x6 covariance of `xi` with
+  `T_true = T @ se3_exp(xi)`: GTSAM tangent order, in the observing camera's frame. This is
+  exactly what a `BetweenFactorPose3(ref, cam, T, noise(covariance))` expects.
+  Raises `PnPError` (a `ValueError`) when no trustworthy pose can be found.
+
+Covariance: `sigma^2 (J^T W J)^-1` at the refined pose, with J the Jacobian of the (left and,
+when given, right-image) reprojections w.r.t. `xi`, W the final robust (Huber) weights and
+`sigma^2 = sum(w r^2) / (m - 6)` over the m inlier residual components, floored at
+`sigma_floor_px`. It therefore grows with pixel noise and shrinks with the inlier count.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+
+class PnPError(ValueError):
+    """PnP could not produce a trustworthy pose (too few points, RANSAC failure, ...)."""
+
+
+class PnPResult(NamedTuple):
+    """Refined PnP pose; see the module docstring for the frame and covariance conventions."""
+
+    T: np.ndarray
+    inlier_mask: np.ndarray
+    covariance: np.ndarray
+    rmse: float
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """3x3 cross-product matrix: skew(a) @ b == cross(a, b)."""
+    x, y, z = (float(c) for c in v)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a rotation vector (Rodrigues)."""
+    w = np.asarray(w, dtype=np.float64).reshape(3)
+    theta = float(np.linalg.norm(w))
+    W = skew(w)
+    if theta < 1e-10:
+        return np.eye(3) + W
+    return np.eye(3) + np.sin(theta) / theta * W + (1.0 - np.cos(theta)) / theta**2 * (W @ W)
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Rotation vector of a rotation matrix."""
+    rvec, _ = cv2.Rodrigues(np.asarray(R, dtype=np.float64))
+    return rvec.reshape(3)
+
+
+def _left_jacobian(w: np.ndarray) -> np.ndarray:
+    theta = float(np.linalg.norm(w))
+    W = skew(w)
+    if theta < 1e-10:
+        return np.eye(3) + 0.5 * W
+    return (
+        np.eye(3)
+        + (1.0 - np.cos(theta)) / theta**2 * W
+        + (theta - np.sin(theta)) / theta**3 * (W @ W)
+    )
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """4x4 pose of a tangent vector (rx, ry, rz, tx, ty, tz), as GTSAM's Pose3.Expmap."""
+    xi = np.asarray(xi, dtype=np.float64).reshape(6)
+    T = np.eye(4)
+    T[:3, :3] = so3_exp(xi[:3])
+    T[:3, 3] = _left_jacobian(xi[:3]) @ xi[3:]
+    return T
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """Tangent vector (rx, ry, rz, tx, ty, tz) of a 4x4 pose, inverse of `se3_exp`."""
+    w = so3_log(T[:3, :3])
+    return np.concatenate([w, np.linalg.solve(_left_jacobian(w), T[:3, 3])])
+
+
+def se3_inverse(T: np.ndarray) -> np.ndarray:
+    """Inverse of a 4x4 rigid transform."""
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ t
+    return out
+
+
+def transform_points(T: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 transform to (N, 3) points."""
+    return X @ T[:3, :3].T + T[:3, 3]
+
+
+def triangulate_stereo(
+    kps_left: np.ndarray, right_or_disparity: np.ndarray, K: np.ndarray, baseline_m: float
+) -> np.ndarray:
+    """3-D points (N, 3) in the left camera frame of a rectified stereo pair.
+
+    `right_or_disparity` is either the (N, 2) right-image keypoints or the (N,) disparities
+    `x_left - x_right` in pixels. Non-positive disparities give NaN points.
+    """
+    kps_left = np.asarray(kps_left, dtype=np.float64).reshape(-1, 2)
+    other = np.asarray(right_or_disparity, dtype=np.float64)
+    disp = kps_left[:, 0] - other.reshape(-1, 2)[:, 0] if other.ndim == 2 else other.reshape(-1)
+    if disp.shape[0] != kps_left.shape[0]:
+        raise ValueError(
+            f"triangulate_stereo: {kps_left.shape[0]} left keypoints but {disp.shape[0]} "
+            "right keypoints/disparities"
+        )
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        Z = np.where(disp > 0, fx * baseline_m / disp, np.nan)
+    X = (kps_left[:, 0] - cx) * Z / fx
+    Y = (kps_left[:, 1] - cy) * Z / fy
+    return np.stack([X, Y, Z], axis=1)
+
+
+def _residuals_and_jacobian(
+    T_cam_ref: np.ndarray,
+    X_ref: np.ndarray,
+    uv: np.ndarray,
+    K: np.ndarray,
+    u_right: np.ndarray | None,
+    baseline_m: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Stacked residuals (obs - pred), Jacobian d pred / d xi and per-row point index.
+
+    The pose is T_ref_cam = inv(T_cam_ref) perturbed on the right by xi, so a point in the
+    camera frame is Exp(-xi) Y with Y = T_cam_ref X: dXc/dw = [Y]x, dXc/dv = -I.
+    """
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    Y = transform_points(T_cam_ref, X_ref)
+    x, y, z = Y[:, 0], Y[:, 1], Y[:, 2]
+    iz = 1.0 / z
+    n = len(Y)
+    dXc = np.zeros((n, 3, 6))
+    # [Y]x columns for the rotation part
+    dXc[:, 0, 1], dXc[:, 0, 2] = -z, y
+    dXc[:, 1, 0], dXc[:, 1, 2] = z, -x
+    dXc[:, 2, 0], dXc[:, 2, 1] = -y, x
+    dXc[:, 0, 3] = dXc[:, 1, 4] = dXc[:, 2, 5] = -1.0
+    du = fx * (dXc[:, 0] * iz[:, None] - (x * iz * iz)[:, None] * dXc[:, 2])
+    dv = fy * (dXc[:, 1] * iz[:, None] - (y * iz * iz)[:, None] * dXc[:, 2])
+    pred = np.stack([fx * x * iz + cx, fy * y * iz + cy], axis=1)
+    res = [uv[:, 0] - pred[:, 0], uv[:, 1] - pred[:, 1]]
+    jac = [du, dv]
+    rows = [np.arange(n), np.arange(n)]
+    if u_right is not None:
+        has = np.isfinite(u_right)
+        xr = x[has] - baseline_m
+        dur = fx * (dXc[has, 0] * iz[has, None] - (xr * iz[has] ** 2)[:, None] * dXc[has, 2])
+        res.append(u_right[has] - (fx * xr * iz[has] + cx))
+        jac.append(dur)
+        rows.append(np.flatnonzero(has))
+    return np.concatenate(res), np.concatenate(jac), np.concatenate(rows)
+
+
+def refine_pose(
+    T_ref_cam: np.ndarray,
+    points3d: np.ndarray,
+    points2d: np.ndarray,
+    K: np.ndarray,
+    *,
+    u_right: np.ndarray | None = None,
+    baseline_m: float = 0.0,
+    iterations: int = 10,
+    huber_px: float = 1.0,
+    sigma_floor_px: float = 0.05,
+) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """Gauss-Newton (Huber-IRLS) refinement of T_ref_cam on reprojection error.
+
+    Returns (T_ref_cam, covariance 6x6 of the right perturbation, rmse_px, per-point max
+    absolute residual in px).
+    """
+    T = np.array(T_ref_cam, dtype=np.float64)
+    X = np.asarray(points3d, dtype=np.float64)
+    uv = np.asarray(points2d, dtype=np.float64)
+    for _ in range(iterations):
+        r, J, _ = _residuals_and_jacobian(se3_inverse(T), X, uv, K, u_right, baseline_m)
+        a = np.abs(r)
+        w = np.where(a <= huber_px, 1.0, huber_px / np.maximum(a, 1e-12))
+        H = J.T @ (J * w[:, None])
+        g = J.T @ (w * r)
+        try:
+            dxi = np.linalg.solve(H, g)
+        except np.linalg.LinAlgError as exc:
+            raise PnPError(f"singular normal equations in PnP refinement: {exc}") from exc
+        T = T @ se3_exp(dxi)
+        if np.linalg.norm(dxi) < 1e-7:
+            break
+    r, J, rows = _residuals_and_jacobian(se3_inverse(T), X, uv, K, u_right, baseline_m)
+    a = np.abs(r)
+    w = np.where(a <= huber_px, 1.0, huber_px / np.maximum(a, 1e-12))
+    H = J.T @ (J * w[:, None])
+    dof = max(len(r) - 6, 1)
+    sigma2 = max(float(np.sum(w * r * r)) / dof, sigma_floor_px**2)
+    try:
+        cov = sigma2 * np.linalg.inv(H)
+    except np.linalg.LinAlgError as exc:
+        raise PnPError(f"singular information matrix in PnP refinement: {exc}") from exc
+    cov = 0.5 * (cov + cov.T)
+    rmse = float(np.sqrt(np.mean(r * r)))
+    per_point = np.zeros(len(X))
+    np.maximum.at(per_point, rows, a)
+    return T, cov, rmse, per_point
+
+
+def pnp_ransac_refine(
+    points3d: np.ndarray,
+    points2d: np.ndarray,
+    K: np.ndarray,
+    *,
+    u_right: np.ndarray | None = None,
+    baseline_m: float = 0.0,
+    T_guess: np.ndarray | None = None,
+    reproj_threshold_px: float = 2.0,
+    ransac_iterations: int = 200,
+    confidence: float = 0.999,
+    min_inliers: int = 20,
+    refine_iterations: int = 10,
+    huber_px: float = 1.0,
+    sigma_floor_px: float = 0.05,
+    seed: int = 0,
+) -> PnPResult:
+    """Robust pose of a camera from 3-D points (reference frame) and their 2-D observations.
+
+    points3d: (N, 3) in the reference frame; points2d: (N, 2) pixels in the observing (left)
+    camera; u_right: optional (N,) right-image x of the same points (NaN where unknown) for
+    a rectified stereo camera with `baseline_m`, adding one residual per point.
+    T_guess: optional prior T_ref_cam; its inliers are kept when it explains more points
+    than the RANSAC hypothesis. Returns `PnPResult(T_ref_cam, inlier_mask, covariance, rmse)`.
+    Raises PnPError when fewer than `min_inliers` points agree.
+    """
+    X = np.ascontiguousarray(points3d, dtype=np.float64).reshape(-1, 3)
+    uv = np.ascontiguousarray(points2d, dtype=np.float64).reshape(-1, 2)
+    if X.shape[0] != uv.shape[0]:
+        raise ValueError(f"pnp_ransac_refine: {X.shape[0]} 3-D points but {uv.shape[0]} 2-D")
+    good = np.isfinite(X).all(axis=1) & np.isfinite(uv).all(axis=1) & (X[:, 2] > 0)
+    if u_right is not None:
+        u_right = np.asarray(u_right, dtype=np.float64).reshape(-1)
+    idx = np.flatnonzero(good)
+    if len(idx) < max(min_inliers, 6):
+        raise PnPError(f"too few valid correspondences for PnP: {len(idx)} < {min_inliers}")
+    cv2.setRNGSeed(int(seed))
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(
+        X[idx], uv[idx], np.asarray(K, dtype=np.float64), None,
+        iterationsCount=int(ransac_iterations), reprojectionError=float(reproj_threshold_px),
+        confidence=float(confidence), flags=cv2.SOLVEPNP_AP3P,
+    )
+    candidates = []
+    if ok and inl is not None and len(inl) >= 6:
+        T_cam_ref = np.eye(4)
+        T_cam_ref[:3, :3] = cv2.Rodrigues(rvec)[0]
+        T_cam_ref[:3, 3] = tvec.reshape(3)
+        candidates.append(se3_inverse(T_cam_ref))
+    if T_guess is not None:
+        candidates.append(np.asarray(T_guess, dtype=np.float64))
+    if not candidates:
+        raise PnPError("RANSAC PnP found no pose hypothesis")
+    best_T, best_mask = None, None
+    for T in candidates:
+        err = _reprojection_error(se3_inverse(T), X[idx], uv[idx], K)
+        mask = err < reproj_threshold_px
+        if best_mask is None or mask.sum() > best_mask.sum():
+            best_T, best_mask = T, mask
+    sub = idx[best_mask]
+    if len(sub) < min_inliers:
+        raise PnPError(f"too few PnP inliers: {len(sub)} < {min_inliers}")
+    ur = u_right[sub] if u_right is not None else None
+    T, _, _, _ = refine_pose(best_T, X[sub], uv[sub], K, u_right=ur, baseline_m=baseline_m,
+                             iterations=refine_iterations, huber_px=huber_px,
+                             sigma_floor_px=sigma_floor_px)
+    # Re-select inliers at the refined pose (left and right image), refine once more.
+    err = _reprojection_error(se3_inverse(T), X[idx], uv[idx], K, _subset(u_right, idx),
+                              baseline_m)
+    sub = idx[err < reproj_threshold_px]
+    if len(sub) < min_inliers:
+        raise PnPError(f"too few PnP inliers after refinement: {len(sub)} < {min_inliers}")
+    ur = u_right[sub] if u_right is not None else None
+    T, cov, rmse, _ = refine_pose(T, X[sub], uv[sub], K, u_right=ur, baseline_m=baseline_m,
+                                  iterations=refine_iterations, huber_px=huber_px,
+                                  sigma_floor_px=sigma_floor_px)
+    if not (np.isfinite(T).all() and np.isfinite(cov).all()):
+        raise PnPError("non-finite pose or covariance after PnP refinement")
+    mask = np.zeros(len(X), dtype=bool)
+    mask[sub] = True
+    return PnPResult(T=T, inlier_mask=mask, covariance=cov, rmse=rmse)
+
+
+def _subset(u_right: np.ndarray | None, idx: np.ndarray) -> np.ndarray | None:
+    """Subset of optional right-image x coordinates."""
+    return None if u_right is None else u_right[idx]
+
+
+def _reprojection_error(
+    T_cam_ref: np.ndarray,
+    X: np.ndarray,
+    uv: np.ndarray,
+    K: np.ndarray,
+    u_right: np.ndarray | None = None,
+    baseline_m: float = 0.0,
+) -> np.ndarray:
+    """Per-point reprojection error in px (max over left and right image); inf behind camera."""
+    Y = transform_points(T_cam_ref, X)
+    z = Y[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * Y[:, 0] / z + K[0, 2]
+        v = K[1, 1] * Y[:, 1] / z + K[1, 2]
+        err = np.hypot(uv[:, 0] - u, uv[:, 1] - v)
+        if u_right is not None:
+            ur = K[0, 0] * (Y[:, 0] - baseline_m) / z + K[0, 2]
+            er = np.abs(u_right - ur)
+            err = np.where(np.isfinite(er), np.maximum(err, er), err)
+    return np.where(z > 1e-6, err, np.inf)

@@ -1,0 +1,249 @@
+"""LiDAR odometry: a thin adapter over kiss-icp (Vizzo et al., RA-L 2023).
+
+kiss-icp registers each scan to its local voxel map and keeps the LiDAR-frame trajectory.
+This adapter adds what the pose graph needs and kiss-icp does not give:
+- input checks (shape, non-finite points, empty / too sparse scans) with logged, flagged
+  steps and a constant-velocity fallback instead of a crash;
+- the step expressed in the *camera* frame through the LiDAR-to-camera extrinsic
+  (T_prev_curr_cam = T_cam_lidar @ T_prev_curr_lidar @ inv(T_cam_lidar));
+- a covariance from the point-to-point Gauss-Newton Hessian of the registered scan against
+  the previous scan (see `icp_covariance`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+from kiss_icp.config import KISSConfig
+from kiss_icp.kiss_icp import KissICP
+from pydantic import BaseModel, Field
+from scipy.spatial import cKDTree
+
+from odometry.types import OdometryStep
+
+log = logging.getLogger(__name__)
+
+
+class LidarOdometryConfig(BaseModel):
+    """kiss-icp settings (its own defaults) plus the adapter's checks and covariance model.
+
+    voxel_size None means max_range / 100, as kiss-icp's own pipeline does.
+    initial_threshold is kiss-icp's first correspondence gate (m); the default 2 m also
+    covers keyframe scans about 1 m apart (MulRan KAIST03 sample).
+    """
+
+    max_range: float = Field(100.0, gt=0)
+    min_range: float = Field(0.0, ge=0)
+    deskew: bool = True
+    voxel_size: float | None = Field(None, gt=0)
+    max_points_per_voxel: int = Field(20, ge=1)
+    initial_threshold: float = Field(2.0, gt=0)
+    min_motion_th: float = Field(0.1, ge=0)
+    max_num_iterations: int = Field(500, ge=1)
+    convergence_criterion: float = Field(1e-4, gt=0)
+    max_num_threads: int = Field(0, ge=0)  # 0: kiss-icp picks
+    min_points: int = Field(100, ge=1)  # fewer valid points: no registration, fallback
+    min_correspondences: int = Field(50, ge=6)  # fewer: the step is flagged not ok
+    # Neighbouring LiDAR residuals are strongly correlated, so the independent-residual
+    # Hessian is over-confident; its covariance is multiplied by this factor (variance).
+    covariance_inflation: float = Field(4.0, gt=0)
+    # Lower bound for the residual variance used in the covariance (m), and the per-axis
+    # standard deviations of a failed (fallback) step (rad, m).
+    min_residual_sigma: float = Field(0.02, gt=0)
+    fallback_sigma_rot: float = Field(0.1, gt=0)
+    fallback_sigma_trans: float = Field(1.0, gt=0)
+
+    def to_kiss(self) -> KISSConfig:
+        """The equivalent kiss-icp config with voxel_size resolved."""
+        cfg = KISSConfig()
+        cfg.data.max_range = self.max_range
+        cfg.data.min_range = self.min_range
+        cfg.data.deskew = self.deskew
+        cfg.mapping.voxel_size = self.voxel_size or self.max_range / 100.0
+        cfg.mapping.max_points_per_voxel = self.max_points_per_voxel
+        cfg.registration.max_num_iterations = self.max_num_iterations
+        cfg.registration.convergence_criterion = self.convergence_criterion
+        cfg.registration.max_num_threads = self.max_num_threads
+        cfg.adaptive_threshold.initial_threshold = self.initial_threshold
+        cfg.adaptive_threshold.min_motion_th = self.min_motion_th
+        return cfg
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrices of (N, 3) vectors -> (N, 3, 3)."""
+    s = np.zeros((*v.shape[:-1], 3, 3))
+    s[..., 0, 1], s[..., 0, 2] = -v[..., 2], v[..., 1]
+    s[..., 1, 0], s[..., 1, 2] = v[..., 2], -v[..., 0]
+    s[..., 2, 0], s[..., 2, 1] = -v[..., 1], v[..., 0]
+    return s
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """6x6 adjoint of T in (rotation, translation) tangent order: xi_a = Ad(T_a_b) xi_b."""
+    R, t = T[:3, :3], T[:3, 3]
+    ad = np.zeros((6, 6))
+    ad[:3, :3] = R
+    ad[3:, 3:] = R
+    ad[3:, :3] = skew(t) @ R
+    return ad
+
+
+def point_to_point_hessian(points_curr: np.ndarray) -> np.ndarray:
+    """Gauss-Newton Hessian sum(J^T J) of point-to-point residuals r = T Exp(xi) p - q.
+
+    With a right perturbation xi = (rho_rot, rho_trans) in the current frame, the Jacobian
+    of one residual is R [-[p]x, I]; R cancels in J^T J.
+    """
+    J = np.concatenate([-skew(points_curr), np.broadcast_to(np.eye(3), (len(points_curr), 3, 3))],
+                       axis=2)
+    return np.einsum("nki,nkj->ij", J, J)
+
+
+def icp_covariance(
+    source_curr: np.ndarray,
+    target_prev: np.ndarray,
+    T_prev_curr: np.ndarray,
+    max_distance: float,
+    min_sigma: float,
+    inflation: float,
+) -> tuple[np.ndarray, int, float]:
+    """Covariance of a registered step from its point-to-point correspondences.
+
+    Correspondences: nearest previous-scan point of each current source point within
+    max_distance after applying T_prev_curr. Covariance = inflation * s^2 * inv(H) with
+    s^2 the mean squared residual (at least min_sigma^2) and H the Gauss-Newton Hessian,
+    so it grows with misalignment, with few correspondences and along degenerate directions
+    (long corridors). Returns (6x6 covariance in the current frame, n_corr, rmse_m).
+    """
+    moved = source_curr @ T_prev_curr[:3, :3].T + T_prev_curr[:3, 3]
+    dist, _ = cKDTree(target_prev).query(moved, distance_upper_bound=max_distance)
+    inl = np.isfinite(dist)
+    n = int(inl.sum())
+    if n < 6:
+        return np.full((6, 6), np.nan), n, float("nan")
+    rmse = float(np.sqrt(np.mean(dist[inl] ** 2)))
+    H = point_to_point_hessian(source_curr[inl])
+    cov = inflation * max(rmse, min_sigma) ** 2 * np.linalg.pinv(H)
+    return 0.5 * (cov + cov.T), n, rmse
+
+
+def check_scan(points: np.ndarray, index: int) -> np.ndarray:
+    """Validate a scan's shape and return its xyz columns as float64 (N, 3)."""
+    arr = np.asarray(points)
+    if arr.ndim != 2 or arr.shape[1] not in (3, 4):
+        raise ValueError(f"LiDAR scan {index}: expected an (N, 3) or (N, 4) array, "
+                         f"got shape {arr.shape}")
+    if not np.issubdtype(arr.dtype, np.number):
+        raise ValueError(f"LiDAR scan {index}: expected a numeric array, got dtype {arr.dtype}")
+    return arr[:, :3].astype(np.float64)
+
+
+class LidarOdometry:
+    """Scan-to-map odometry, steps reported in the camera frame (identity extrinsic if None)."""
+
+    def __init__(self, config: LidarOdometryConfig | None = None,
+                 T_cam_lidar: np.ndarray | None = None):
+        self.config = config or LidarOdometryConfig()
+        X = np.eye(4) if T_cam_lidar is None else np.asarray(T_cam_lidar, dtype=np.float64)
+        if X.shape != (4, 4) or not np.all(np.isfinite(X)):
+            raise ValueError(f"T_cam_lidar: expected a finite 4x4 matrix, got {X.shape}")
+        self.T_cam_lidar = X
+        self._X_inv = np.linalg.inv(X)
+        self._ad = adjoint(X)
+        self._kiss = KissICP(self.config.to_kiss())
+        self._lidar_poses: list[np.ndarray] = []
+        self._prev_scan: np.ndarray | None = None
+
+    @property
+    def poses(self) -> np.ndarray:
+        """(N, 4, 4) camera-frame trajectory T_w_c, world = first camera frame."""
+        if not self._lidar_poses:
+            return np.zeros((0, 4, 4))
+        P = np.stack(self._lidar_poses)
+        return self.T_cam_lidar @ P @ self._X_inv
+
+    @property
+    def lidar_poses(self) -> np.ndarray:
+        """(N, 4, 4) kiss-icp's LiDAR-frame trajectory, world = first LiDAR frame."""
+        return np.stack(self._lidar_poses) if self._lidar_poses else np.zeros((0, 4, 4))
+
+    def to_camera(self, T_lidar: np.ndarray) -> np.ndarray:
+        """A LiDAR-frame relative transform expressed in the camera frame."""
+        return self.T_cam_lidar @ T_lidar @ self._X_inv
+
+    def step(self, points: np.ndarray, index: int,
+             timestamps: np.ndarray | None = None) -> OdometryStep:
+        """Register one scan; returns T_prev_curr in the camera frame (identity first).
+
+        timestamps: optional per-point times in [0, 1] for kiss-icp's deskewing.
+        """
+        t0 = time.perf_counter()
+        xyz = check_scan(points, index)
+        stamps = np.zeros(0) if timestamps is None else np.asarray(timestamps, np.float64).ravel()
+        if stamps.size and stamps.size != len(xyz):
+            raise ValueError(f"LiDAR scan {index}: {stamps.size} timestamps for {len(xyz)} points")
+        reasons: list[str] = []
+        finite = np.all(np.isfinite(xyz), axis=1)
+        if stamps.size:
+            finite &= np.isfinite(stamps)
+        if not finite.all():
+            n_bad = int((~finite).sum())
+            log.warning("LiDAR scan %d: dropped %d non-finite points of %d", index, n_bad,
+                        len(xyz))
+            reasons.append(f"dropped {n_bad} non-finite points")
+            xyz = xyz[finite]
+            stamps = stamps[finite] if stamps.size else stamps
+        if len(xyz) < self.config.min_points:
+            what = "empty scan" if len(xyz) == 0 else f"only {len(xyz)} valid points"
+            log.warning("LiDAR scan %d: %s (< %d), constant-velocity fallback", index, what,
+                        self.config.min_points)
+            return self._fallback(index, "; ".join([*reasons, what]), t0)
+
+        first = not self._lidar_poses
+        prev_pose = self._kiss.last_pose.copy()
+        frame, source = self._kiss.register_frame(xyz, stamps)
+        t_reg = time.perf_counter()
+        pose = self._kiss.last_pose.copy()
+        self._lidar_poses.append(pose)
+        # Covariance target: the scan at map resolution (kiss-icp's voxel_size / 2 grid).
+        prev_scan, self._prev_scan = self._prev_scan, np.asarray(self._kiss.voxelize(frame)[1])
+        timings = {"register": 1e3 * (t_reg - t0)}
+        if first or prev_scan is None:
+            reasons.append("first frame")
+            return OdometryStep(index, np.eye(4), np.eye(6) * 1e-12, True, "; ".join(reasons),
+                                n_features=len(source), timings_ms=timings)
+        T_l = np.linalg.inv(prev_pose) @ pose
+        gate = 3.0 * self._kiss.adaptive_threshold.get_threshold()
+        cov_l, n_corr, _ = icp_covariance(np.asarray(source), prev_scan, T_l, gate,
+                                          self.config.min_residual_sigma,
+                                          self.config.covariance_inflation)
+        ok = n_corr >= self.config.min_correspondences and bool(np.all(np.isfinite(cov_l)))
+        if ok:
+            cov = self._ad @ cov_l @ self._ad.T
+        else:
+            reasons.append(f"only {n_corr} ICP correspondences")
+            log.warning("LiDAR scan %d: only %d correspondences, step flagged", index, n_corr)
+            cov = self._fallback_covariance()
+        t1 = time.perf_counter()
+        timings.update(covariance=1e3 * (t1 - t_reg), total=1e3 * (t1 - t0))
+        return OdometryStep(index, self.to_camera(T_l), cov, ok, "; ".join(reasons),
+                            n_features=len(source), n_inliers=n_corr, timings_ms=timings)
+
+    def _fallback(self, index: int, reason: str, t0: float) -> OdometryStep:
+        """No registration: predict with the last motion and keep kiss-icp's state in step."""
+        if not self._lidar_poses:
+            # Nothing to extrapolate from: this frame becomes the origin.
+            self._lidar_poses.append(np.eye(4))
+            return OdometryStep(index, np.eye(4), self._fallback_covariance(), False, reason,
+                                timings_ms={"total": 1e3 * (time.perf_counter() - t0)})
+        delta = self._kiss.last_delta.copy()
+        self._kiss.last_pose = self._kiss.last_pose @ delta
+        self._lidar_poses.append(self._kiss.last_pose.copy())
+        return OdometryStep(index, self.to_camera(delta), self._fallback_covariance(), False,
+                            reason, timings_ms={"total": 1e3 * (time.perf_counter() - t0)})
+
+    def _fallback_covariance(self) -> np.ndarray:
+        c = self.config
+        return np.diag([c.fallback_sigma_rot**2] * 3 + [c.fallback_sigma_trans**2] * 3)

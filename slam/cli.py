@@ -1,0 +1,144 @@
+"""The `fildslam` command line (typer). Heavy imports happen inside each command."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="FILD++ loop closure, odometry and a GTSAM back end: "
+                       "a camera (and LiDAR) stream in, a drift-corrected trajectory out.")
+
+KindArg = Annotated[str, typer.Argument(help="dataset kind: kitti, folder, euroc, scans")]
+PathArg = Annotated[Path, typer.Argument(help="dataset root")]
+OutOpt = Annotated[Path, typer.Option("--out", "-o", help="output folder")]
+ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="YAML config")]
+
+
+def _setup_logging(verbose: bool) -> None:
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+
+
+def _fail(exc: Exception) -> None:
+    typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code=2)
+
+
+@app.command()
+def demo(out: OutOpt = Path("runs/demo"),
+         frames: Annotated[int, typer.Option(help="frames of the synthetic world")] = 600,
+         seed: Annotated[int, typer.Option(help="world and noise seed")] = 0,
+         verbose: bool = False) -> None:
+    """The embedded default: render the synthetic town, run everything, report the drift fix."""
+    _setup_logging(verbose)
+    from slam.demo import run_demo
+
+    run_demo(out, frames=frames, seed=seed)
+
+
+@app.command()
+def run(kind: KindArg, path: PathArg, out: OutOpt,
+        sequence: Annotated[str, typer.Option(help="KITTI sequence id")] = "00",
+        odometry: Annotated[Optional[str], typer.Option(
+            help="stereo | mono | lidar | gt-noisy (default: from the config)")] = None,
+        config: ConfigOpt = None,
+        gt_loops: Annotated[Optional[Path], typer.Option(
+            "--gt-loops", help="loop ground truth (.mat/.npy/.txt) for recall figures")] = None,
+        max_frames: Annotated[Optional[int], typer.Option(help="stop after N frames")] = None,
+        verbose: bool = False) -> None:
+    """Run the online pipeline over a sequence and write poses, loops, graph, summary, plots."""
+    _setup_logging(verbose)
+    from slam.datasets.base import DatasetError
+    from slam.run import run_sequence
+
+    try:
+        summary = run_sequence(kind, path, out, config_path=config, sequence=sequence,
+                               odometry=odometry, gt_loops_path=gt_loops, max_frames=max_frames)
+    except (DatasetError, ValueError, FileNotFoundError) as exc:
+        _fail(exc)
+    from slam.run import format_summary
+
+    typer.echo(format_summary(summary))
+    typer.echo(f"outputs written to {out}")
+
+
+@app.command("loops")
+def loops_command(kind: KindArg, path: PathArg, out: OutOpt,
+                  sequence: Annotated[str, typer.Option(help="KITTI sequence id")] = "00",
+                  gt: Annotated[Optional[Path], typer.Option(
+                      help="loop ground truth (.mat/.npy/.txt)")] = None,
+                  config: ConfigOpt = None,
+                  max_frames: Annotated[Optional[int], typer.Option()] = None,
+                  verbose: bool = False) -> None:
+    """Run the FILD++ detector alone; write loops.csv, summary.json and a PR curve."""
+    _setup_logging(verbose)
+    from slam.datasets.base import DatasetError
+    from slam.loops import run_loops
+
+    try:
+        summary = run_loops(kind, path, sequence=sequence, gt=gt, config=config, out=out,
+                            max_frames=max_frames)
+    except (DatasetError, ValueError, FileNotFoundError) as exc:
+        _fail(exc)
+    keys = ("n_queries", "n_detections", "precision", "recall", "recall_at_100_precision")
+    typer.echo(json.dumps({k: summary.get(k) for k in keys}, indent=2))
+    typer.echo(f"outputs written to {out}")
+
+
+@app.command()
+def synth(out: Annotated[Path, typer.Argument(help="output root (KITTI layout)")],
+          frames: Annotated[int, typer.Option(help="number of frames (10 Hz)")] = 600,
+          seed: Annotated[int, typer.Option(help="world seed")] = 0,
+          width: int = 640, height: int = 192,
+          lidar: Annotated[bool, typer.Option(help="render 64-beam LiDAR scans")] = True,
+          photo_dir: Annotated[Optional[Path], typer.Option(
+              help="folder of real photos pasted on facades")] = None) -> None:
+    """Render the synthetic revisit town in the KITTI odometry layout (+ loops/00.npy)."""
+    from slam.datasets.synthetic import synth_command
+
+    synth_command(out, frames=frames, seed=seed, width=width, height=height, lidar=lidar,
+                  photo_dir=photo_dir)
+
+
+@app.command("eval")
+def eval_command(est: Annotated[Path, typer.Argument(help="estimated poses (KITTI or TUM)")],
+                 gt: Annotated[Path, typer.Argument(help="ground-truth poses (KITTI or TUM)")],
+                 align: Annotated[str, typer.Option(help="se3 | sim3 | none")] = "se3",
+                 json_out: Annotated[Optional[Path], typer.Option("--json")] = None) -> None:
+    """ATE (SE3/Sim3), RPE and KITTI segment errors of a trajectory against ground truth."""
+    from slam.datasets.base import DatasetError
+    from slam.evaluate import evaluate_trajectory, format_table
+
+    try:
+        result = evaluate_trajectory(est, gt, align=align)
+    except (DatasetError, ValueError) as exc:
+        _fail(exc)
+    typer.echo(format_table(result))
+    if json_out is not None:
+        json_out.write_text(json.dumps(result, indent=2))
+
+
+@app.command("dump-config")
+def dump_config(preset: Annotated[Optional[str], typer.Option(
+        help="detector preset name (see loopclosure.presets)")] = None) -> None:
+    """Print the full default configuration as YAML (edit it and pass it with --config)."""
+    from slam.config import SlamConfig
+
+    cfg = SlamConfig()
+    if preset is not None:
+        from loopclosure.presets import get_preset
+
+        try:
+            cfg = cfg.model_copy(update={"detector": get_preset(preset)})
+        except KeyError as exc:
+            _fail(exc)
+    typer.echo(cfg.to_yaml(), nl=False)
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,74 @@
+"""One YAML config for a whole run, composing each stage's own config model.
+
+Each stage keeps its parameters in its own package (`loopclosure.config.DetectorConfig`,
+`odometry.config.StereoVOConfig`, ...); this model only gathers them so a run is described
+by one file (`fildslam dump-config > run.yaml`, edit, `fildslam run ... --config run.yaml`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from loopclosure.config import DetectorConfig
+from odometry.config import MonoVOConfig, StereoVOConfig
+from odometry.lidar import LidarOdometryConfig
+from odometry.loop_pose import LoopPoseConfig
+from slam.backend_sim import SimConfig
+from slam.datasets.base import DatasetError
+from slam.graph import GraphConfig
+
+OdometryKind = Literal["stereo", "mono", "lidar", "gt-noisy"]
+
+
+class RunConfig(BaseModel):
+    """What the pipeline runs: the odometry source, loop detection on/off, frame limit."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    odometry: OdometryKind = "stereo"
+    detect_loops: bool = True
+    max_frames: int | None = Field(None, ge=1)
+    progress: bool = True
+
+
+class SlamConfig(BaseModel):
+    """The whole run: pipeline choices plus every stage's config (paper defaults)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    run: RunConfig = Field(default_factory=RunConfig)
+    detector: DetectorConfig = Field(default_factory=DetectorConfig)
+    stereo_vo: StereoVOConfig = Field(default_factory=StereoVOConfig)
+    mono_vo: MonoVOConfig = Field(default_factory=MonoVOConfig)
+    lidar: LidarOdometryConfig = Field(default_factory=LidarOdometryConfig)
+    gt_noise: SimConfig = Field(default_factory=SimConfig)
+    loop_pose: LoopPoseConfig = Field(default_factory=LoopPoseConfig)
+    graph: GraphConfig = Field(default_factory=GraphConfig)
+
+    def odometry_config(self):
+        """The config model of the selected odometry source."""
+        return {"stereo": self.stereo_vo, "mono": self.mono_vo, "lidar": self.lidar,
+                "gt-noisy": self.gt_noise}[self.run.odometry]
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> SlamConfig:
+        path = Path(path)
+        if not path.is_file():
+            raise DatasetError(path, "config file not found")
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise DatasetError(path, f"not valid YAML: {exc}") from exc
+        if not isinstance(data, dict):
+            raise DatasetError(path, "a config must be a YAML mapping of sections")
+        try:
+            return cls.model_validate(data)
+        except ValidationError as exc:
+            raise DatasetError(path, f"invalid config:\n{exc}") from exc
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)

@@ -1,0 +1,57 @@
+"""Reading grey images and listing image folders, with errors that name the file.
+
+`cv2.imread` returns None for a missing, unreadable or corrupt file; every loader goes through
+`read_grey` so that case becomes a `DatasetError` instead of a crash far downstream.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from slam.datasets.base import DatasetError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp", ".tif", ".tiff")
+
+
+def read_grey(path: str | Path) -> np.ndarray:
+    """Read an image file as a grey uint8 H x W array (colour is converted, 16-bit scaled)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "image file not found")
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None or image.size == 0:
+        raise DatasetError(path, "unreadable or corrupt image (OpenCV could not decode it)")
+    if image.ndim == 3:
+        code = cv2.COLOR_BGRA2GRAY if image.shape[2] == 4 else cv2.COLOR_BGR2GRAY
+        image = cv2.cvtColor(image, code)
+    if image.dtype == np.uint16:
+        image = (image >> 8).astype(np.uint8)
+    elif image.dtype != np.uint8:
+        raise DatasetError(path, f"unsupported image pixel type {image.dtype}")
+    return np.ascontiguousarray(image)
+
+
+def image_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) of one image file, read once to fill a sequence's calibration."""
+    image = read_grey(path)
+    return int(image.shape[1]), int(image.shape[0])
+
+
+def natural_key(path: Path) -> list[int | str]:
+    """Sort key that orders `img_2` before `img_10` (digit runs compare as numbers)."""
+    return [int(tok) if tok.isdigit() else tok for tok in re.split(r"(\d+)", path.name)]
+
+
+def list_images(folder: str | Path, suffixes: tuple[str, ...] = IMAGE_SUFFIXES) -> list[Path]:
+    """Image files of a folder in natural order; DatasetError if the folder is missing/empty."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise DatasetError(folder, "image folder not found")
+    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in suffixes]
+    if not files:
+        raise DatasetError(folder, f"no image files ({', '.join(suffixes)}) in folder")
+    return sorted(files, key=natural_key)

@@ -1,0 +1,43 @@
+"""`make demo` / `fildslam demo`: the embedded default, end to end, with nothing downloaded.
+
+Renders the synthetic revisit town (stereo + LiDAR, exact ground truth and loop labels) in
+the KITTI layout, runs stereo VO + FILD++ + loop poses + iSAM2 over it, and reports the
+drift correction and the detector's recall at 100 % precision.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from slam.config import SlamConfig
+from slam.run import format_summary, run_sequence
+
+
+def ensure_world(root: Path, frames: int, seed: int) -> Path:
+    """Render the synthetic world into `root` unless the same one is already there."""
+    from slam.datasets.synthetic import synth_command
+
+    stamp = root / "synth_params.json"
+    params = {"frames": frames, "seed": seed}
+    if stamp.is_file() and json.loads(stamp.read_text()) == params:
+        print(f"using the synthetic world already rendered in {root}")
+        return root
+    synth_command(root, frames=frames, seed=seed)
+    stamp.write_text(json.dumps(params))
+    return root
+
+
+def run_demo(out: str | Path = "runs/demo", frames: int = 600, seed: int = 0) -> dict:
+    out = Path(out)
+    t0 = time.perf_counter()
+    world = ensure_world(out / "world", frames, seed)
+    config = SlamConfig()
+    summary = run_sequence("kitti", world, out, config=config, sequence="00")
+    print()
+    print("fildslam demo: synthetic revisit town, stereo VO + FILD++ + iSAM2")
+    print(format_summary(summary))
+    print(f"wall time: {time.perf_counter() - t0:.0f} s; outputs in {out} "
+          "(trajectory.png, ate_along_path.png, pr_curve.png, timing.png, summary.json)")
+    return summary

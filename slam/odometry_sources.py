@@ -1,0 +1,101 @@
+"""Odometry sources for the pipeline: one `step(frame)` over a `Frame`, whatever the sensor.
+
+The libraries in `odometry/` take arrays; these adapters pick the arrays a sensor needs out
+of a `Frame`, so the pipeline never branches on the odometry kind.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Protocol
+
+import numpy as np
+
+from odometry.types import OdometryStep
+from slam.backend_sim import SimConfig, simulate_odometry
+from slam.datasets.base import Frame, Sequence
+
+OdometryKind = Literal["stereo", "mono", "lidar", "gt-noisy"]
+
+
+class OdometrySource(Protocol):
+    kind: str
+
+    def step(self, frame: Frame) -> OdometryStep: ...
+
+
+class StereoSource:
+    kind = "stereo"
+
+    def __init__(self, sequence: Sequence, config=None):
+        from odometry.stereo import StereoOdometry
+
+        calib = sequence.calibration
+        if calib.baseline_m is None:
+            raise ValueError(f"{sequence.name}: stereo odometry needs a stereo baseline in the calibration")
+        self._vo = StereoOdometry(calib.K, calib.baseline_m, config)
+
+    def step(self, frame: Frame) -> OdometryStep:
+        if frame.right is None:
+            raise ValueError(f"frame {frame.index}: stereo odometry needs a right image")
+        return self._vo.step(frame.left, frame.right, frame.index)
+
+
+class MonoSource:
+    """Monocular VO; the metric scale comes from the ground-truth speed when poses exist."""
+
+    kind = "mono"
+
+    def __init__(self, sequence: Sequence, config=None):
+        from odometry.mono import MonoOdometry
+
+        self._vo = MonoOdometry(sequence.calibration.K, config)
+        self._gt = sequence.gt_poses
+
+    def step(self, frame: Frame) -> OdometryStep:
+        scale = None
+        if self._gt is not None and frame.index > 0:
+            scale = float(np.linalg.norm(self._gt[frame.index, :3, 3] - self._gt[frame.index - 1, :3, 3]))
+        return self._vo.step(frame.left, frame.index, scale=scale)
+
+
+class LidarSource:
+    kind = "lidar"
+
+    def __init__(self, sequence: Sequence, config=None):
+        from odometry.lidar import LidarOdometry
+
+        self._lo = LidarOdometry(config, T_cam_lidar=sequence.calibration.T_cam_lidar)
+
+    def step(self, frame: Frame) -> OdometryStep:
+        if frame.lidar is None:
+            raise ValueError(f"frame {frame.index}: LiDAR odometry needs a scan")
+        return self._lo.step(frame.lidar, frame.index)
+
+
+class GtNoisySource:
+    """Ground-truth motion with seeded drift (slam.backend_sim's noise model, known covariance)."""
+
+    kind = "gt-noisy"
+
+    def __init__(self, sequence: Sequence, config: SimConfig | None = None):
+        if sequence.gt_poses is None:
+            raise ValueError(f"{sequence.name}: the gt-noisy odometry source needs ground-truth poses")
+        self.config = config or SimConfig()
+        rng = np.random.default_rng(self.config.seed)
+        self._steps, self._covariance = simulate_odometry(sequence.gt_poses, self.config, rng)
+
+    def step(self, frame: Frame) -> OdometryStep:
+        i = frame.index
+        if i == 0:
+            return OdometryStep(index=0, T_prev_curr=np.eye(4), covariance=self._covariance)
+        return OdometryStep(index=i, T_prev_curr=self._steps[i - 1], covariance=self._covariance,
+                            reason="gt-noisy")
+
+
+def make_odometry_source(kind: OdometryKind, sequence: Sequence, config=None) -> OdometrySource:
+    """The odometry source named `kind`, configured by its stage config."""
+    sources = {"stereo": StereoSource, "mono": MonoSource, "lidar": LidarSource,
+               "gt-noisy": GtNoisySource}
+    if kind not in sources:
+        raise ValueError(f"unknown odometry source {kind!r}; choose one of {sorted(sources)}")
+    return sources[kind](sequence, config)

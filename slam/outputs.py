@@ -1,0 +1,127 @@
+"""Everything a run leaves in its output folder: poses, loops, graph, summary, plots.
+
+Writing is kept apart from the pipeline so a result can be saved, re-plotted or compared
+without re-running it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from slam import plots
+from slam.metrics import ate, kitti_segment_errors, path_distances
+from slam.pipeline import STAGES, PipelineResult
+from slam.trajectory import write_kitti_poses, write_tum_poses
+
+log = logging.getLogger(__name__)
+
+
+def timing_summary(timings_ms: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
+    """Mean and 95th percentile per stage, in milliseconds."""
+    return {stage: {"mean": float(np.mean(v)), "p95": float(np.percentile(v, 95))}
+            for stage, v in timings_ms.items() if len(v)}
+
+
+def drift_summary(result: PipelineResult) -> dict:
+    """ATE (SE(3) aligned) and KITTI segment errors of both trajectories, when GT exists."""
+    gt = result.gt_poses
+    if gt is None:
+        return {}
+    out: dict = {}
+    for name, poses in (("odometry", result.odometry_poses), ("corrected", result.corrected_poses)):
+        out[f"ate_{name}_m"] = ate(poses, gt, align="se3").rmse
+        if path_distances(gt)[-1] >= 100.0:
+            seg = kitti_segment_errors(poses, gt)
+            out[f"t_rel_{name}_percent"] = seg.t_rel_percent
+            out[f"r_rel_{name}_deg_per_100m"] = seg.r_rel_deg_per_100m
+    return out
+
+
+def loop_truth(gt_loops: np.ndarray | None, q: int, m: int, tolerance: int) -> bool | None:
+    if gt_loops is None:
+        return None
+    lo, hi = max(0, m - tolerance), min(gt_loops.shape[1], m + tolerance + 1)
+    return bool(gt_loops[q, lo:hi].any())
+
+
+def write_loops_csv(path: Path, result: PipelineResult, gt_loops: np.ndarray | None,
+                    tolerance: int) -> Path:
+    fields = ["query", "match", "inliers", "similarity", "pose_ok", "accepted", "method",
+              "reason", "gt_loop"]
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(fields)
+        for lp in result.loops:
+            truth = loop_truth(gt_loops, lp.query_index, lp.match_index, tolerance)
+            w.writerow([lp.query_index, lp.match_index, lp.n_inliers, f"{lp.similarity:.4f}",
+                        int(lp.pose_ok), int(lp.accepted), lp.method, lp.reason,
+                        "" if truth is None else int(truth)])
+    return path
+
+
+def write_run_outputs(result: PipelineResult, out: str | Path, graph, config_dump: dict,
+                      gt_loops: np.ndarray | None = None, tolerance_frames: int = 0,
+                      extra: dict | None = None) -> dict:
+    """Write poses (KITTI + TUM), loops.csv, graph.g2o, summary.json and PNG plots.
+
+    Returns the summary dict (also written to summary.json).
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_kitti_poses(out / "poses_odometry.txt", result.odometry_poses)
+    write_kitti_poses(out / "poses_corrected.txt", result.corrected_poses)
+    write_tum_poses(out / "poses_odometry_tum.txt", result.timestamps, result.odometry_poses)
+    write_tum_poses(out / "poses_corrected_tum.txt", result.timestamps, result.corrected_poses)
+    write_loops_csv(out / "loops.csv", result, gt_loops, tolerance_frames)
+    graph.write_g2o(out / "graph.g2o")
+
+    accepted = result.accepted_loops
+    truths = [loop_truth(gt_loops, lp.query_index, lp.match_index, tolerance_frames)
+              for lp in accepted]
+    summary: dict = {
+        "sequence": result.sequence_name,
+        "n_frames": int(len(result.odometry_poses)),
+        "n_loops_detected": len(result.loops),
+        "n_loops_accepted": len(accepted),
+        "n_loops_rejected": len(result.rejected_loops),
+        "failed_odometry_frames": result.failed_odometry_frames,
+        **drift_summary(result),
+        "timing_ms": timing_summary(result.timings_ms),
+    }
+    if gt_loops is not None:
+        summary["n_loops_accepted_false"] = int(sum(t is False for t in truths))
+    summary.update(extra or {})
+    summary["config"] = config_dump
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
+    _write_plots(out, result)
+    return summary
+
+
+def _write_plots(out: Path, result: PipelineResult) -> None:
+    edges = [(lp.query_index, lp.match_index) for lp in result.accepted_loops]
+    plots.plot_trajectories(out / "trajectory.png", gt=result.gt_poses,
+                            odometry=result.odometry_poses, corrected=result.corrected_poses,
+                            loops=edges, title=f"{result.sequence_name}: top view")
+    if result.gt_poses is not None:
+        errors = {name: ate(p, result.gt_poses, align="se3").errors
+                  for name, p in (("odometry", result.odometry_poses),
+                                  ("corrected", result.corrected_poses))}
+        plots.plot_ate_along_path(out / "ate_along_path.png", errors,
+                                  path_distances(result.gt_poses))
+    plots.plot_timing(out / "timing.png", {k: v for k, v in result.timings_ms.items()
+                                           if k in STAGES and k != "total"})
+
+
+def _json_default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj)}")

@@ -1,0 +1,209 @@
+"""The online pipeline: frame -> odometry -> loop detector -> loop pose -> pose graph.
+
+One `Pipeline.run()` processes a sequence frame by frame, exactly as a robot would: every
+stage sees only the past, iSAM2 is updated once per frame with that frame's new factors,
+and each stage's output is a plain dataclass recorded in the result.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from loopclosure.types import LoopResult
+from odometry.loop_pose import LoopPoseConfig, estimate_loop_pose
+from odometry.types import LoopPose, OdometryStep
+from slam.datasets.base import Frame, Sequence
+from slam.graph import LoopDecision, PoseGraph
+from slam.odometry_sources import OdometrySource
+
+log = logging.getLogger(__name__)
+
+STAGES = ("odometry", "detector", "loop_pose", "graph", "total")
+
+
+@dataclass
+class FrameRecord:
+    """What happened at one frame, for callbacks, timing and the loop list."""
+
+    index: int
+    odometry: OdometryStep
+    loop: LoopResult | None = None
+    loop_pose: LoopPose | None = None
+    decision: LoopDecision | None = None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class LoopEvent:
+    """One detector loop and what the later stages made of it."""
+
+    query_index: int
+    match_index: int
+    n_inliers: int
+    similarity: float
+    pose_ok: bool
+    accepted: bool
+    reason: str
+    method: str = ""
+    T_match_query: np.ndarray | None = None
+
+
+@dataclass
+class PipelineResult:
+    """Odometry-only and corrected trajectories (N, 4, 4), the loops and per-frame timings."""
+
+    sequence_name: str
+    odometry_poses: np.ndarray
+    corrected_poses: np.ndarray
+    gt_poses: np.ndarray | None
+    timestamps: np.ndarray
+    loops: list[LoopEvent]
+    detector_results: list[LoopResult]
+    timings_ms: dict[str, np.ndarray]
+    failed_odometry_frames: list[int]
+
+    @property
+    def accepted_loops(self) -> list[LoopEvent]:
+        return [lp for lp in self.loops if lp.accepted]
+
+    @property
+    def rejected_loops(self) -> list[LoopEvent]:
+        return [lp for lp in self.loops if not lp.accepted]
+
+
+FrameCallback = Callable[[FrameRecord], None]
+
+
+class Pipeline:
+    """Runs odometry, the FILD++ detector, the loop pose and the iSAM2 graph over a sequence.
+
+    detector may be None (odometry-only run). Loops whose metric pose cannot be computed are
+    recorded with the loop-pose stage's reason and never reach the graph.
+    """
+
+    def __init__(self, sequence: Sequence, odometry: OdometrySource, detector, graph: PoseGraph,
+                 loop_pose_config: LoopPoseConfig | None = None, max_frames: int | None = None,
+                 progress: bool = False, callbacks: list[FrameCallback] | None = None):
+        self.sequence = sequence
+        self.odometry = odometry
+        self.detector = detector
+        self.graph = graph
+        self.loop_pose_config = loop_pose_config or LoopPoseConfig()
+        n = len(sequence)
+        self.n_frames = n if max_frames is None else min(n, max_frames)
+        self.progress = progress
+        self.callbacks = list(callbacks or [])
+
+    def run(self) -> PipelineResult:
+        n = self.n_frames
+        odo_poses = np.empty((n, 4, 4))
+        timings = {s: np.zeros(n) for s in STAGES}
+        loops: list[LoopEvent] = []
+        detections: list[LoopResult] = []
+        failed: list[int] = []
+        timestamps = np.empty(n)
+        bar = _progress_bar(n, self.sequence.name) if self.progress else None
+        for i in range(n):
+            frame = self.sequence[i]
+            timestamps[i] = frame.timestamp
+            record = self._process(frame)
+            odo_poses[i] = odo_poses[i - 1] @ record.odometry.T_prev_curr if i else np.eye(4)
+            if not record.odometry.ok:
+                failed.append(i)
+            if record.loop is not None:
+                detections.append(record.loop)
+                if record.loop.accepted:
+                    loops.append(_loop_event(record))
+            for stage, ms in record.timings_ms.items():
+                timings[stage][i] = ms
+            for callback in self.callbacks:
+                callback(record)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loops=sum(lp.accepted for lp in loops), refresh=False)
+        if bar is not None:
+            bar.close()
+        self._reconcile(loops)
+        return PipelineResult(
+            sequence_name=self.sequence.name,
+            odometry_poses=odo_poses,
+            corrected_poses=self.graph.poses(),
+            gt_poses=None if self.sequence.gt_poses is None else self.sequence.gt_poses[:n],
+            timestamps=timestamps,
+            loops=loops,
+            detector_results=detections,
+            timings_ms=timings,
+            failed_odometry_frames=failed,
+        )
+
+    def _process(self, frame: Frame) -> FrameRecord:
+        t0 = time.perf_counter()
+        step = self.odometry.step(frame)
+        if not step.ok:
+            log.warning("frame %d: odometry failed (%s); using its fallback", frame.index, step.reason)
+        self.graph.add_odometry(frame.index, step.T_prev_curr, step.covariance)
+        t1 = time.perf_counter()
+        record = FrameRecord(index=frame.index, odometry=step)
+        if self.detector is not None:
+            record.loop = self.detector.process(frame.left, frame.index)
+        t2 = time.perf_counter()
+        if record.loop is not None and record.loop.accepted:
+            record.loop_pose = self._loop_pose(frame, record.loop)
+            if record.loop_pose.ok:
+                lp = record.loop_pose
+                record.decision = self.graph.add_loop(
+                    lp.query_index, lp.match_index, lp.T_match_query, lp.covariance,
+                    source=lp.method)
+        t3 = time.perf_counter()
+        self.graph.update()
+        t4 = time.perf_counter()
+        record.timings_ms = {
+            "odometry": 1e3 * (t1 - t0), "detector": 1e3 * (t2 - t1),
+            "loop_pose": 1e3 * (t3 - t2), "graph": 1e3 * (t4 - t3), "total": 1e3 * (t4 - t0)}
+        return record
+
+    def _loop_pose(self, query: Frame, loop: LoopResult) -> LoopPose:
+        match = self.sequence[loop.match_index]
+        calib = self.sequence.calibration
+        use_scans = query.lidar is not None and match.lidar is not None
+        return estimate_loop_pose(
+            loop.query_index, loop.match_index, loop.query_keypoints, loop.match_keypoints,
+            calib.K, baseline_m=calib.baseline_m, match_left=match.left, match_right=match.right,
+            query_left=query.left,
+            query_scan=query.lidar if use_scans else None,
+            match_scan=match.lidar if use_scans else None,
+            T_cam_lidar=calib.T_cam_lidar, F=loop.F, config=self.loop_pose_config)
+
+    def _reconcile(self, loops: list[LoopEvent]) -> None:
+        """Loops the graph later removed (outlier defence) are marked rejected with its reason."""
+        final = {(r.query_index, r.match_index): r for r in self.graph.loops()}
+        for event in loops:
+            rec = final.get((event.query_index, event.match_index))
+            if rec is not None and event.pose_ok:
+                event.accepted = rec.status == "accepted"
+                event.reason = rec.reason
+
+
+def _loop_event(record: FrameRecord) -> LoopEvent:
+    loop, pose, decision = record.loop, record.loop_pose, record.decision
+    assert loop is not None and pose is not None
+    accepted = bool(decision is not None and decision.accepted)
+    if not pose.ok:
+        reason = f"loop pose rejected: {pose.reason}"
+    else:
+        reason = decision.reason if decision is not None else ""
+    return LoopEvent(query_index=loop.query_index, match_index=int(loop.match_index),
+                     n_inliers=loop.n_inliers, similarity=loop.similarity, pose_ok=pose.ok,
+                     accepted=accepted, reason=reason, method=pose.method,
+                     T_match_query=pose.T_match_query if pose.ok else None)
+
+
+def _progress_bar(total: int, name: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=name, unit="frame", dynamic_ncols=True)

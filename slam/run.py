@@ -1,0 +1,117 @@
+"""Build the pipeline from one `SlamConfig` and run it over a dataset (the `run` command).
+
+`examples/kitti_correction.py` and the demo go through `run_sequence` too, so every entry
+point composes the stages the same way.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from slam.config import SlamConfig
+from slam.datasets.base import Sequence
+from slam.graph import PoseGraph
+from slam.odometry_sources import make_odometry_source
+from slam.outputs import write_run_outputs
+from slam.pipeline import Pipeline, PipelineResult
+
+log = logging.getLogger(__name__)
+
+
+def build_pipeline(sequence: Sequence, config: SlamConfig) -> Pipeline:
+    """Odometry source, detector and graph as the config says."""
+    odometry = make_odometry_source(config.run.odometry, sequence, config.odometry_config())
+    detector = None
+    if config.run.detect_loops:
+        from loopclosure.detector import LoopDetector
+
+        detector = LoopDetector(config.detector, fps=sequence.fps)
+    return Pipeline(sequence, odometry, detector, PoseGraph(config.graph),
+                    loop_pose_config=config.loop_pose, max_frames=config.run.max_frames,
+                    progress=config.run.progress)
+
+
+def detection_metrics(result: PipelineResult, gt_loops: np.ndarray,
+                      tolerance_frames: int) -> dict:
+    """recall at 100 % precision of the detector's decisions (inlier-threshold sweep)."""
+    from loopclosure.evaluation import precision_recall_curve
+    from slam.loops import detection_arrays
+
+    q, m, s = detection_arrays(result.detector_results)
+    n = len(result.odometry_poses)
+    curve = precision_recall_curve(q, m, s, gt_loops[:n, :n], tolerance_frames=tolerance_frames)
+    return {"recall_at_100_precision": curve.recall_at_100_precision(),
+            "loop_query_frames": curve.n_positives, "pr_curve": curve.to_dict()}
+
+
+def run_sequence(kind: str, path: str | Path, out: str | Path, *,
+                 config: SlamConfig | None = None, config_path: str | Path | None = None,
+                 sequence: str = "00", odometry: str | None = None,
+                 gt_loops_path: str | Path | None = None, max_frames: int | None = None,
+                 **loader_options) -> dict:
+    """Load a sequence, run the pipeline, write every output into `out`; returns the summary."""
+    from slam.datasets.factory import load_sequence
+    from slam.datasets.loop_truth import load_loop_matrix
+
+    if config is None:
+        config = SlamConfig.from_yaml(config_path) if config_path else SlamConfig()
+    updates = {}
+    if odometry is not None:
+        updates["odometry"] = odometry
+    if max_frames is not None:
+        updates["max_frames"] = max_frames
+    if updates:
+        config = config.model_copy(update={"run": config.run.model_copy(update=updates)})
+        SlamConfig.model_validate(config.model_dump())  # re-check the changed fields
+    if kind == "kitti":
+        loader_options.setdefault("sequence", sequence)
+    seq = load_sequence(kind, path, **loader_options)
+    gt_loops = _find_loop_truth(Path(path), sequence, gt_loops_path, len(seq), load_loop_matrix)
+    pipeline = build_pipeline(seq, config)
+    result = pipeline.run()
+    extra = {}
+    tolerance = config.detector.evaluation_tolerance_frames if hasattr(
+        config.detector, "evaluation_tolerance_frames") else 0
+    if gt_loops is not None and pipeline.detector is not None:
+        extra = detection_metrics(result, gt_loops, tolerance)
+    summary = write_run_outputs(result, out, pipeline.graph, config.model_dump(mode="json"),
+                                gt_loops=gt_loops, tolerance_frames=tolerance, extra=extra)
+    if "pr_curve" in extra:
+        from slam.plots import plot_pr_curve
+
+        pr = extra["pr_curve"]
+        plot_pr_curve(Path(out) / "pr_curve.png", np.array(pr["precision"]),
+                      np.array(pr["recall"]), label="FILD++")
+    return summary
+
+
+def _find_loop_truth(root: Path, sequence: str, explicit, n_frames: int, load):
+    """Explicit GT file, else the synthetic world's loops/XX.npy beside a KITTI layout."""
+    if explicit is not None:
+        return load(explicit, n_frames=n_frames)
+    candidate = root / "loops" / f"{sequence}.npy"
+    return load(candidate, n_frames=n_frames) if candidate.is_file() else None
+
+
+def format_summary(summary: dict) -> str:
+    """A few human-readable lines of a run summary."""
+    lines = [f"frames: {summary['n_frames']}"]
+    if "ate_odometry_m" in summary:
+        lines.append(f"ATE odometry:  {summary['ate_odometry_m']:.3f} m")
+        lines.append(f"ATE corrected: {summary['ate_corrected_m']:.3f} m "
+                     f"({100 * summary['ate_corrected_m'] / max(summary['ate_odometry_m'], 1e-12):.1f} %"
+                     " of odometry)")
+    lines.append(f"loops: {summary['n_loops_accepted']} accepted, "
+                 f"{summary['n_loops_rejected']} rejected")
+    if "n_loops_accepted_false" in summary:
+        lines.append(f"accepted loops that are false (GT): {summary['n_loops_accepted_false']}")
+    if "recall_at_100_precision" in summary:
+        lines.append(f"detector recall at 100 % precision: "
+                     f"{summary['recall_at_100_precision']:.3f}")
+    t = summary["timing_ms"].get("total")
+    if t:
+        lines.append(f"per frame: {t['mean']:.1f} ms mean, {t['p95']:.1f} ms p95")
+    return "\n".join(lines)

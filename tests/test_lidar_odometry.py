@@ -1,0 +1,131 @@
+"""kiss-icp LiDAR odometry adapter against ground truth, frames, covariance and bad input."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+from conftest import shared_path
+
+from odometry.geometry import se3_inverse, so3_log
+from odometry.lidar import LidarOdometry, LidarOdometryConfig
+
+# KITTI 00 velodyne-to-camera extrinsic (calib.txt Tr), a realistic non-trivial T_cam_lidar.
+TR_KITTI = np.array([
+    [4.276802385584e-04, -9.999672484946e-01, -8.084491683471e-03, -1.198459927713e-02],
+    [-7.210626507497e-03, 8.081198471645e-03, -9.999413164504e-01, -5.403984729748e-02],
+    [9.999738645903e-01, 4.859485810390e-04, -7.206933692422e-03, -2.921968648686e-01],
+    [0.0, 0.0, 0.0, 1.0]])
+CFG = LidarOdometryConfig(max_num_threads=2)
+
+
+@pytest.fixture(scope="module")
+def kaist03():
+    """The 21 MulRan KAIST03 keyframe scans and their LiDAR-frame SLAM poses."""
+    from slam.datasets.scans import read_pcd
+    from slam.trajectory import read_kitti_poses
+
+    root = shared_path("lidar_kaist03")
+    files = sorted((root / "Scans").glob("*.pcd"))
+    assert len(files) == 21
+    poses = read_kitti_poses(root / "optimized_poses.txt")[:21]
+    return [read_pcd(f) for f in files], poses
+
+
+def rel(poses: np.ndarray, i: int) -> np.ndarray:
+    return se3_inverse(poses[i - 1]) @ poses[i]
+
+
+def rot_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.linalg.norm(so3_log(R))))
+
+
+@pytest.fixture(scope="module")
+def kaist_run(kaist03):
+    scans, gt = kaist03
+    odo = LidarOdometry(CFG, T_cam_lidar=TR_KITTI)
+    steps = [odo.step(s, i) for i, s in enumerate(scans)]
+    return odo, steps
+
+
+def test_kaist03_relative_steps_match_slam_poses(kaist03, kaist_run):
+    _, gt = kaist03
+    odo, steps = kaist_run
+    assert all(s.ok for s in steps), [s.reason for s in steps if not s.ok]
+    np.testing.assert_allclose(steps[0].T_prev_curr, np.eye(4))
+    X, Xi = TR_KITTI, se3_inverse(TR_KITTI)
+    # optimized_poses.txt are LiDAR-frame poses: compare in the LiDAR frame.
+    lidar_steps = [Xi @ s.T_prev_curr @ X for s in steps[1:]]
+    t_err = [np.linalg.norm(T[:3, 3] - rel(gt, i)[:3, 3]) for i, T in enumerate(lidar_steps, 1)]
+    r_err = [rot_deg(T[:3, :3].T @ rel(gt, i)[:3, :3]) for i, T in enumerate(lidar_steps, 1)]
+    assert np.mean(t_err) <= 0.10, t_err
+    assert np.mean(r_err) <= 0.5, r_err
+    # the camera-frame trajectory is the extrinsic-conjugated LiDAR trajectory
+    P = odo.poses
+    assert P.shape == (21, 4, 4)
+    for i in range(1, 21):
+        np.testing.assert_allclose(se3_inverse(P[i - 1]) @ P[i], steps[i].T_prev_curr, atol=1e-9)
+    np.testing.assert_allclose(P, X @ odo.lidar_poses @ Xi, atol=1e-9)
+
+
+def test_covariance_is_valid_and_grows_with_fewer_points(kaist03, kaist_run):
+    scans, gt = kaist03
+    _, steps = kaist_run
+    for s in steps[1:]:
+        assert s.covariance.shape == (6, 6)
+        np.testing.assert_allclose(s.covariance, s.covariance.T, atol=1e-15)
+        assert np.all(np.linalg.eigvalsh(s.covariance) > 0)
+        assert s.n_inliers > 1000
+    # Predicted per-axis translation std covers the observed error (conservative, not absurd).
+    X, Xi = TR_KITTI, se3_inverse(TR_KITTI)
+    errs = np.array([(Xi @ s.T_prev_curr @ X)[:3, 3] - rel(gt, i)[:3, 3]
+                     for i, s in enumerate(steps[2:], 2)])
+    sd = np.array([np.sqrt(np.diag(s.covariance)[3:]).mean() for s in steps[2:]])
+    assert np.sqrt(np.mean(errs**2)) < np.median(sd) < 20 * np.sqrt(np.mean(errs**2))
+    # A scan thinned to 5 % of its points gives a less certain step.
+    rng = np.random.default_rng(0)
+    odo = LidarOdometry(CFG)
+    odo.step(scans[0], 0)
+    full = odo.step(scans[1], 1)
+    odo2 = LidarOdometry(CFG)
+    odo2.step(scans[0], 0)
+    thin = odo2.step(scans[1][rng.random(len(scans[1])) < 0.05], 1)
+    assert thin.ok and thin.n_inliers < full.n_inliers
+    assert np.trace(thin.covariance[3:, 3:]) > 2 * np.trace(full.covariance[3:, 3:])
+
+
+def test_bad_scans_are_flagged_not_fatal(kaist03, caplog):
+    scans, gt = kaist03
+    odo = LidarOdometry(CFG)
+    s0 = odo.step(scans[0], 0)
+    s1 = odo.step(scans[1][:, :3], 1)  # (N, 3) input works too
+    assert s0.ok and s1.ok
+    nan_scan = scans[2].copy()
+    nan_scan[::50, 1] = np.nan
+    nan_scan[7, :] = np.inf
+    with caplog.at_level(logging.WARNING, logger="odometry.lidar"):
+        s2 = odo.step(nan_scan, 2)
+    assert "non-finite" in s2.reason and "non-finite" in caplog.text
+    assert s2.ok  # enough points remain: still registered, and still right
+    assert np.linalg.norm(s2.T_prev_curr[:3, 3] - rel(gt, 2)[:3, 3]) < 0.1
+    # all points invalid: flagged, constant-velocity fallback
+    s3 = odo.step(np.full((1000, 4), np.nan, np.float32), 3)
+    assert not s3.ok and "non-finite" in s3.reason and "valid points" in s3.reason
+    np.testing.assert_allclose(s3.T_prev_curr, s2.T_prev_curr, atol=1e-9)
+    assert np.all(np.diag(s3.covariance) >= np.diag(s2.covariance))
+    s4 = odo.step(np.zeros((0, 4), np.float32), 4)
+    assert not s4.ok and "empty scan" in s4.reason
+    # tracking resumes on the next good scan (two skipped keyframes, ~3.5 m gap)
+    s5 = odo.step(scans[5], 5)
+    assert s5.ok
+    assert len(odo.poses) == 6
+    gap = se3_inverse(gt[2]) @ gt[5]
+    est = se3_inverse(odo.poses[2]) @ odo.poses[5]
+    assert np.linalg.norm(est[:3, 3] - gap[:3, 3]) < 0.15
+    with pytest.raises(ValueError, match="scan 6"):
+        odo.step(np.zeros((10, 5), np.float32), 6)
+    with pytest.raises(ValueError, match="scan 6"):
+        odo.step(np.zeros(40, np.float32), 6)
+    with pytest.raises(ValueError, match="T_cam_lidar"):
+        LidarOdometry(CFG, T_cam_lidar=np.eye(3))

@@ -1,0 +1,118 @@
+"""Ratio-test matching and RANSAC F against known geometry and real images."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from conftest import shared_path
+
+from loopclosure.config import MatchingConfig, RansacConfig
+from loopclosure.types import LocalFeatures
+from loopclosure.verification import (
+    estimate_fundamental,
+    ratio_match,
+    sampson_errors,
+    verify,
+)
+
+K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+
+
+def _skew(t):
+    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+
+
+def _two_views(n=200, seed=1):
+    """Points seen by a match camera and a query camera with X_q = R X_m + t."""
+    rng = np.random.default_rng(seed)
+    X_m = np.c_[rng.uniform(-4, 4, n), rng.uniform(-3, 3, n), rng.uniform(5, 15, n)]
+    R, _ = cv2.Rodrigues(np.array([0.05, -0.2, 0.03]))
+    t = np.array([0.8, 0.1, 0.3])
+    X_q = X_m @ R.T + t
+
+    def project(X):
+        x = X @ K.T
+        return x[:, :2] / x[:, 2:]
+
+    F_true = np.linalg.inv(K).T @ _skew(t) @ R @ np.linalg.inv(K)
+    return project(X_q), project(X_m), F_true
+
+
+def _normalise(F):
+    F = F / np.linalg.norm(F)
+    return F * np.sign(F.flat[np.argmax(np.abs(F))])
+
+
+@pytest.mark.parametrize("method", ["FM_RANSAC", "USAC_MAGSAC"])
+def test_fundamental_matches_known_geometry_and_convention(method):
+    x_q, x_m, F_true = _two_views()
+    rng = np.random.default_rng(2)
+    x_q_noisy = x_q + rng.normal(0, 0.3, x_q.shape)
+    outliers = rng.choice(len(x_q), 40, replace=False)
+    x_q_noisy[outliers] = rng.uniform([0, 0], [640, 480], (40, 2))
+    F, mask = estimate_fundamental(x_q_noisy, x_m, RansacConfig(method=method), seed=0)
+    assert F is not None
+    # Convention: x_query^T F x_match = 0 for the true correspondences.
+    inl = np.setdiff1d(np.arange(len(x_q)), outliers)
+    assert np.median(sampson_errors(F, x_q[inl], x_m[inl])) < 0.5
+    assert np.allclose(_normalise(F), _normalise(F_true), atol=0.02)
+    # The transposed convention does not hold.
+    assert np.median(sampson_errors(F.T, x_q[inl], x_m[inl])) > 5.0
+    assert mask[outliers].sum() <= 4
+    assert mask[inl].mean() > 0.95
+
+
+def test_fundamental_is_deterministic_for_a_seed():
+    x_q, x_m, _ = _two_views(seed=3)
+    x_q = x_q + np.random.default_rng(0).normal(0, 1.0, x_q.shape)
+    a = estimate_fundamental(x_q, x_m, RansacConfig(method="FM_RANSAC"), seed=7)
+    b = estimate_fundamental(x_q, x_m, RansacConfig(method="FM_RANSAC"), seed=7)
+    assert np.array_equal(a[1], b[1]) and np.allclose(a[0], b[0])
+
+
+def test_too_few_points_gives_no_model():
+    x_q, x_m, _ = _two_views(n=7)
+    F, mask = estimate_fundamental(x_q, x_m, RansacConfig())
+    assert F is None and mask.shape == (7,) and not mask.any()
+
+
+def test_ratio_match_agrees_with_opencv_bfmatcher():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(300, 40)).astype(np.float32)
+    b = np.vstack([a[:150] + rng.normal(0, 0.3, (150, 40)), rng.normal(size=(250, 40))])
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b = (b / np.linalg.norm(b, axis=1, keepdims=True)).astype(np.float32)
+    ours = ratio_match(a, b, 0.7)
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(a, b, k=2)
+    ref = np.array([[m.queryIdx, m.trainIdx] for m, n in knn if m.distance < 0.7 * n.distance])
+    assert np.array_equal(ours, ref)
+    assert len(ours) > 100 and np.all(ours[:, 0] == ours[:, 1])
+    mutual = ratio_match(a, b, 0.7, mutual=True)
+    assert set(map(tuple, mutual)) <= set(map(tuple, ours))
+
+
+def test_ratio_match_rejects_bad_shapes():
+    with pytest.raises(ValueError, match="shapes"):
+        ratio_match(np.zeros((5, 40)), np.zeros((5, 32)))
+
+
+def _sift(path, n=1000):
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    kps, desc = cv2.SIFT_create(nfeatures=n).detectAndCompute(img, None)
+    desc = desc / np.linalg.norm(desc, axis=1, keepdims=True)
+    return LocalFeatures(
+        np.array([k.pt for k in kps], np.float32),
+        desc.astype(np.float32),
+        np.array([k.response for k in kps], np.float32),
+    )
+
+
+def test_real_euroc_loop_pair_verifies_and_non_loop_does_not():
+    root = shared_path("euroc_loop_pairs")
+    f = {k: _sift(root / f"left_img_{k}.png") for k in range(4)}
+    m, r = MatchingConfig(), RansacConfig()
+    loop01, loop23, non02 = verify(f[0], f[1], m, r), verify(f[2], f[3], m, r), verify(f[0], f[2], m, r)
+    assert loop01.n_inliers >= 30 and loop23.n_inliers >= 30
+    assert non02.n_inliers < 20
+    assert non02.n_inliers < min(loop01.n_inliers, loop23.n_inliers) / 3
