@@ -185,6 +185,7 @@ class LidarOdometry:
         if stamps.size and stamps.size != len(xyz):
             raise ValueError(f"LiDAR scan {index}: {stamps.size} timestamps for {len(xyz)} points")
         reasons: list[str] = []
+        n_input = len(xyz)
         finite = np.all(np.isfinite(xyz), axis=1)
         if stamps.size:
             finite &= np.isfinite(stamps)
@@ -196,7 +197,7 @@ class LidarOdometry:
             xyz = xyz[finite]
             stamps = stamps[finite] if stamps.size else stamps
         if len(xyz) < self.config.min_points:
-            what = "empty scan" if len(xyz) == 0 else f"only {len(xyz)} valid points"
+            what = "empty scan" if n_input == 0 else f"only {len(xyz)} valid points"
             log.warning("LiDAR scan %d: %s (< %d), constant-velocity fallback", index, what,
                         self.config.min_points)
             return self._fallback(index, "; ".join([*reasons, what]), t0)

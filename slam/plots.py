@@ -184,7 +184,10 @@ def plot_timing(
     for name, v in series.items():
         if not np.all(np.isfinite(v)) or np.any(v < 0):
             raise ValueError(f"plot_timing: {name!r} has negative or non-finite times")
-    frames = np.arange(lengths.pop())
+    n_frames = lengths.pop()
+    if n_frames == 0:
+        raise ValueError("plot_timing: the timing series are empty")
+    frames = np.arange(n_frames)
     fig, ax = _new_figure()
     labels = [f"{k} (mean {v.mean():.1f} ms)" for k, v in series.items()]
     ax.stackplot(frames, *series.values(), labels=labels, alpha=0.8)

@@ -89,8 +89,9 @@ def test_revisit_detected_and_first_visit_silent(corridor_run):
 def test_window_and_reasons(corridor_run):
     det, results = corridor_run
     assert det.database.window == 20
-    for r in results[:21]:
+    for r in results[:20]:
         assert not r.candidates and "database empty" in r.reason
+    assert [c.index for c in results[20].candidates] == [0]
     for r in results:
         assert all(r.query_index - c.index >= 20 for c in r.candidates)
         assert r.reason

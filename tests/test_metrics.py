@@ -101,10 +101,8 @@ def test_ate_statistics_of_constant_offset():
     est = gt.copy()
     est[:, 0, 3] += 0.5
     res = ate(est, gt, align="none")
-    assert res.rmse == pytest.approx(0.5) and res.std == pytest.approx(0.0, abs=1e-12)
-    assert res.summary() == {k: pytest.approx(0.5, abs=1e-12) for k in res.summary()} | {
-        "std": pytest.approx(0.0, abs=1e-12)
-    }
+    expected = {"rmse": 0.5, "mean": 0.5, "median": 0.5, "std": 0.0, "min": 0.5, "max": 0.5}
+    assert res.summary() == pytest.approx(expected, abs=1e-12)
 
 
 # --- RPE on known drift ----------------------------------------------------------------------

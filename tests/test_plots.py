@@ -116,5 +116,7 @@ def test_plot_timing(tmp_path):
     read_png(plot_timing(tmp_path / "timing.png", t))
     with pytest.raises(ValueError, match="different lengths"):
         plot_timing(tmp_path / "x.png", {"a": np.ones(3), "b": np.ones(4)})
+    with pytest.raises(ValueError, match="empty"):
+        plot_timing(tmp_path / "x.png", {"a": np.zeros(0)})
     with pytest.raises(ValueError, match="negative"):
         plot_timing(tmp_path / "x.png", {"a": -np.ones(3)})

@@ -28,10 +28,13 @@ def normalise_loop_matrix(path: str | Path, matrix: np.ndarray) -> np.ndarray:
         raise DatasetError(path, f"loop matrix has non-numeric dtype {m.dtype}")
     if m.dtype.kind == "f" and not np.isfinite(m).all():
         raise DatasetError(path, "loop matrix has NaN or infinite entries")
-    if not np.isin(m, (0, 1)).all():
+    if not ((m == 0) | (m == 1)).all():
         raise DatasetError(path, "loop matrix entries must be 0 or 1")
-    m = m.astype(bool)
-    return np.tril(m | m.T, -1).astype(np.uint8)
+    i, j = np.nonzero(m)  # sparse: far faster than np.tril on a dense 4541^2 matrix
+    out = np.zeros(m.shape, dtype=np.uint8)
+    off = i != j
+    out[np.maximum(i, j)[off], np.minimum(i, j)[off]] = 1
+    return out
 
 
 def _load_mat(path: Path) -> np.ndarray:
@@ -138,10 +141,11 @@ def loops_from_poses(
 
 def loop_pairs(matrix: np.ndarray) -> np.ndarray:
     """(M, 2) int64 array of (query, match) pairs with query > match, sorted by query."""
-    query, match = np.nonzero(np.tril(np.asarray(matrix), -1))
-    return np.stack([query, match], axis=1).astype(np.int64)
+    query, match = np.nonzero(np.asarray(matrix))  # sorted by row, then column
+    keep = query > match
+    return np.stack([query[keep], match[keep]], axis=1).astype(np.int64)
 
 
 def query_frames(matrix: np.ndarray) -> np.ndarray:
     """Indices of the frames that close at least one loop (rows with a positive entry)."""
-    return np.flatnonzero(np.tril(np.asarray(matrix), -1).any(axis=1))
+    return np.unique(loop_pairs(matrix)[:, 0])

@@ -8,7 +8,8 @@ Route policy, a function of (seed, n_frames, revisit_after_s):
    the frames left after the circuit: every frame here closes a loop with a frame one lap
    (> revisit_after_s) earlier.
 3. U-turn and opposite direction: it turns round (180 deg, radius = lane offset) and drives the
-   revisited streets back in the opposite lane for the rest of the frames: same places, opposite
+   revisited streets back in the opposite lane for the rest of the frames (`same_fraction` is
+   taken of the frames left after the circuit less ~4 s for the U-turn; 1.0: no U-turn): same places, opposite
    viewing direction, no ground-truth loop (a false-positive test).
 A sequence shorter than one lap has no revisit. The lane path is the street centre line offset
 to the right lane, corners rounded with circular arcs (curvature-limited), speed limited by a
@@ -24,6 +25,7 @@ import numpy as np
 
 PHASE_CIRCUIT, PHASE_SAME, PHASE_UTURN, PHASE_OPPOSITE = 0, 1, 2, 3
 _DS = 0.1  # dense sampling step along the path (m)
+_UTURN_S = 4.0  # about the time a U-turn takes (braking, half circle, speeding up)
 
 
 @dataclass(frozen=True)
@@ -187,7 +189,7 @@ def _sample(xy, head, kappa, p: DriveParams, n_frames: int):
 
 
 def circuit_rectangle(rng: np.random.Generator, revisit_after_s: float, p: DriveParams,
-                      min_side_m: float = 20.0) -> Rectangle:
+                      min_side_m: float = 32.0) -> Rectangle:
     """The smallest rectangle (random aspect) whose lap takes >= revisit_after_s seconds."""
     aspect = rng.uniform(1.2, 1.8)
     perim = p.speed_mps * revisit_after_s
@@ -220,8 +222,8 @@ def plan_drive(rng: np.random.Generator, n_frames: int, revisit_after_s: float,
     _, _, _, sf, s, t = _sample(xy, hd, ka, p, n_frames)
     circuit = int(np.searchsorted(sf, lap_len))
     phase = np.where(np.arange(n_frames) < circuit, PHASE_CIRCUIT, PHASE_SAME)
-    n_same = int(round(same_fraction * max(n_frames - circuit, 0)))
-    if circuit < n_frames and circuit + n_same < n_frames:
+    n_same = int(round(same_fraction * max(n_frames - circuit - _UTURN_S * p.fps, 0)))
+    if circuit < n_frames and circuit + n_same < n_frames and same_fraction < 1.0:
         s_turn = float(np.interp((circuit + n_same) / p.fps, t, s))
         fwd = _cut_polyline(centre, s_turn + p.lane_offset_m)  # lane ~ centre arc length
         path = np.vstack([fwd, fwd[::-1][1:]])
