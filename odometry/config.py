@@ -51,6 +51,9 @@ class StereoVOConfig(BaseModel):
     ransac_confidence: float = Field(0.999, gt=0, lt=1)
     min_inliers: int = Field(30, ge=6, description="fewer PnP inliers = tracking failure")
     refine_iterations: int = Field(10, gt=0)
+    two_view_ba: bool = Field(
+        True, description="refine pose and points over both stereo frames (else PnP only)"
+    )
     huber_px: float = Field(1.0, gt=0)
     sigma_floor_px: float = Field(0.05, gt=0, description="lower bound on the fitted sigma")
     covariance_scale: float = Field(

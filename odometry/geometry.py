@@ -300,6 +300,106 @@ def pnp_ransac_refine(
     return PnPResult(T=T, inlier_mask=mask, covariance=cov, rmse=rmse)
 
 
+def refine_stereo_two_view(
+    T_prev_curr: np.ndarray,
+    X_prev: np.ndarray,
+    obs_prev: np.ndarray,
+    obs_curr: np.ndarray,
+    K: np.ndarray,
+    baseline_m: float,
+    *,
+    iterations: int = 5,
+    huber_px: float = 1.0,
+    sigma_floor_px: float = 0.05,
+) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray]:
+    """Two-view stereo bundle adjustment: pose and points, points marginalised (Schur).
+
+    X_prev: (N, 3) initial points in the previous left camera. obs_prev / obs_curr: (N, 3)
+    rows (u_left, v_left, u_right) of the rectified stereo observations in the previous and
+    current frame (u_right NaN where unmatched). Refining the points too removes the bias of
+    fixed, noisy stereo depths, and the pose covariance `sigma^2 S^-1` (S the Schur complement
+    of the point blocks) includes the depth uncertainty. Returns (T_prev_curr, covariance of
+    the right perturbation in GTSAM order, rmse_px, refined X_prev, per-point max |r| px).
+    """
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    T = np.array(T_prev_curr, dtype=np.float64)
+    X = np.array(X_prev, dtype=np.float64)
+    obs = np.concatenate([obs_prev, obs_curr], axis=1).astype(np.float64)  # (N, 6)
+    present = np.isfinite(obs)
+    obs = np.where(present, obs, 0.0)
+    n = len(X)
+    dof = max(int(present.sum()) - 3 * n - 6, 1)
+
+    def linearise(T: np.ndarray, X: np.ndarray):
+        R, t = T[:3, :3], T[:3, 3]
+        Y = (X - t) @ R  # points in the current camera: R^T (X - t)
+        pred = np.empty((n, 6))
+        Jp = np.zeros((n, 6, 3))
+        Jc = np.zeros((n, 6, 6))
+        for k, (P, off) in enumerate(((X, 0), (Y, 3))):
+            x, y, z = P[:, 0], P[:, 1], P[:, 2]
+            iz = 1.0 / z
+            pred[:, off] = fx * x * iz + cx
+            pred[:, off + 1] = fy * y * iz + cy
+            pred[:, off + 2] = fx * (x - baseline_m) * iz + cx
+            dproj = np.zeros((n, 3, 3))  # d(u, v, u_r) / dP
+            dproj[:, 0, 0] = dproj[:, 2, 0] = fx * iz
+            dproj[:, 1, 1] = fy * iz
+            dproj[:, 0, 2] = -fx * x * iz * iz
+            dproj[:, 1, 2] = -fy * y * iz * iz
+            dproj[:, 2, 2] = -fx * (x - baseline_m) * iz * iz
+            if k == 0:
+                Jp[:, 0:3] = dproj
+            else:
+                Jp[:, 3:6] = dproj @ R.T[None]
+                dY = np.zeros((n, 3, 6))
+                dY[:, 0, 1], dY[:, 0, 2] = -z, y
+                dY[:, 1, 0], dY[:, 1, 2] = z, -x
+                dY[:, 2, 0], dY[:, 2, 1] = -y, x
+                dY[:, 0, 3] = dY[:, 1, 4] = dY[:, 2, 5] = -1.0
+                Jc[:, 3:6] = dproj @ dY
+        r = np.where(present, obs - pred, 0.0)
+        a = np.abs(r)
+        w = np.where(present, np.where(a <= huber_px, 1.0, huber_px / np.maximum(a, 1e-12)), 0.0)
+        return r, w, Jp, Jc
+
+    def schur(r, w, Jp, Jc):
+        Jpw = Jp * w[:, :, None]
+        Hpp = np.einsum("nki,nkj->nij", Jpw, Jp) + 1e-9 * np.eye(3)
+        Hpc = np.einsum("nki,nkj->nij", Jpw, Jc)
+        bp = np.einsum("nki,nk->ni", Jpw, r)
+        Hcc = np.einsum("nki,nkj->ij", Jc * w[:, :, None], Jc)
+        bc = np.einsum("nki,nk->i", Jc * w[:, :, None], r)
+        Hpp_inv = np.linalg.inv(Hpp)
+        A = np.einsum("nji,njk->nik", Hpc, Hpp_inv)  # Hpc^T Hpp^-1, (n, 6, 3)
+        S = Hcc - np.einsum("nik,nkj->ij", A, Hpc)
+        g = bc - np.einsum("nik,nk->i", A, bp)
+        return S, g, Hpp_inv, Hpc, bp
+
+    for _ in range(iterations):
+        r, w, Jp, Jc = linearise(T, X)
+        S, g, Hpp_inv, Hpc, bp = schur(r, w, Jp, Jc)
+        try:
+            dxi = np.linalg.solve(S, g)
+        except np.linalg.LinAlgError as exc:
+            raise PnPError(f"singular reduced system in two-view refinement: {exc}") from exc
+        dX = np.einsum("nij,nj->ni", Hpp_inv, bp - np.einsum("nij,j->ni", Hpc, dxi))
+        T = T @ se3_exp(dxi)
+        X = X + dX
+        if np.linalg.norm(dxi) < 1e-7:
+            break
+    r, w, Jp, Jc = linearise(T, X)
+    S, _, _, _, _ = schur(r, w, Jp, Jc)
+    sigma2 = max(float(np.sum(w * r * r)) / dof, sigma_floor_px**2)
+    try:
+        cov = sigma2 * np.linalg.inv(S)
+    except np.linalg.LinAlgError as exc:
+        raise PnPError(f"singular information matrix in two-view refinement: {exc}") from exc
+    cov = 0.5 * (cov + cov.T)
+    rmse = float(np.sqrt(np.sum(r * r) / max(int(present.sum()), 1)))
+    return T, cov, rmse, X, np.abs(r).max(axis=1)
+
+
 def _subset(u_right: np.ndarray | None, idx: np.ndarray) -> np.ndarray | None:
     """Subset of optional right-image x coordinates."""
     return None if u_right is None else u_right[idx]

@@ -71,6 +71,7 @@ class LoopPoseConfig(BaseModel):
     icp_covariance_inflation: float = Field(4.0, gt=0)
     # monocular
     mono_scale_variance: float = Field(1e6, gt=0)
+    mono_refine_iterations: int = Field(10, ge=0)
     seed: int = 0
 
 
@@ -362,24 +363,27 @@ def pose_fundamental(T_match_query: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 def _disagreement(T_match_query: np.ndarray, kq: np.ndarray, km: np.ndarray, K: np.ndarray,
                   F: np.ndarray | None, cfg: LoopPoseConfig) -> str:
-    """'' when the PnP pose agrees with the epipolar geometry of the pairs, else why not.
+    """'' when the PnP pose agrees with the epipolar geometry F, else why not.
 
-    The pairs are F's inliers (within reproj_threshold_px of F when F is given); at least
-    min_epipolar_agreement of them must lie within epipolar_agreement_px of the epipolar
-    lines implied by the PnP pose. Comparing the rotation / translation direction decomposed
-    from E instead is ill-conditioned at loop-closure baselines (bas-relief ambiguity: on
-    the EuRoC pairs E's rotation is 8-13 deg off while both poses fit the pairs to < 1 px).
+    Both geometries select the pairs within epipolar_agreement_px of their epipolar lines
+    (F: the given one, or one fitted by RANSAC when None); they agree when the two selections
+    overlap by at least min_epipolar_agreement (intersection over union). Comparing the
+    rotation / translation direction decomposed from E instead is ill-conditioned at
+    loop-closure baselines (bas-relief ambiguity: on the EuRoC pairs E's rotation is 8-13
+    deg off while both poses fit the pairs to < 1 px).
     """
-    if F is not None:
-        inl = epipolar_distance(F, kq, km) < cfg.reproj_threshold_px
-        kq, km = kq[inl], km[inl]
-    if len(kq) < 8:
-        return f"PnP disagrees with F: only {len(kq)} keypoint pairs are F inliers"
-    d = epipolar_distance(pose_fundamental(T_match_query, K), kq, km)
-    frac = float(np.mean(d < cfg.epipolar_agreement_px))
-    if frac < cfg.min_epipolar_agreement:
-        return (f"PnP disagrees with F: only {frac:.0%} of the F inliers lie within "
-                f"{cfg.epipolar_agreement_px} px of the PnP pose's epipolar lines")
+    if F is None:
+        cv2.setRNGSeed(cfg.seed)
+        F, _ = cv2.findFundamentalMat(km, kq, cv2.FM_RANSAC, cfg.epipolar_px, 0.999)
+        if F is None or F.shape != (3, 3):
+            return "PnP disagrees with F: no fundamental matrix fits the keypoints"
+    thr = cfg.epipolar_agreement_px
+    by_f = epipolar_distance(F, kq, km) < thr
+    by_pnp = epipolar_distance(pose_fundamental(T_match_query, K), kq, km) < thr
+    iou = float((by_f & by_pnp).sum() / max((by_f | by_pnp).sum(), 1))
+    if iou < cfg.min_epipolar_agreement:
+        return (f"PnP disagrees with F: their epipolar inlier sets ({by_f.sum()} and "
+                f"{by_pnp.sum()} of {len(kq)} pairs within {thr} px) overlap by {iou:.0%}")
     return ""
 
 
@@ -446,18 +450,31 @@ def _sampson(T_query_match: np.ndarray, xq: np.ndarray, xm: np.ndarray) -> np.nd
     return num / np.sqrt(np.maximum(den, 1e-18))
 
 
+def _sampson_jacobian(T_match_query: np.ndarray, xq: np.ndarray,
+                      xm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sampson errors and their numerical Jacobian w.r.t. a right perturbation of the pose."""
+
+    def res(xi: np.ndarray) -> np.ndarray:
+        return _sampson(se3_inverse(T_match_query @ se3_exp(xi)), xq, xm)
+
+    r0 = res(np.zeros(6))
+    h = 1e-6
+    return r0, np.stack([(res(h * e) - r0) / h for e in np.eye(6)], axis=1)
+
+
 def mono_essential_pose(qi: int, mi: int, kq: np.ndarray, km: np.ndarray, K: np.ndarray,
                         F: np.ndarray | None, cfg: LoopPoseConfig) -> LoopPose:
     """Rotation + unit translation direction from E; scale left unconstrained.
 
+    E (RANSAC, or K^T F K) is refined by Gauss-Newton on the inliers' Sampson errors.
     Covariance: s^2 inv(J^T J) of the Sampson errors w.r.t. a right perturbation of
     T_match_query (numerical Jacobian; the scale direction is in its null space), plus
     `mono_scale_variance` along the unit translation direction (query frame).
     """
     t0 = time.perf_counter()
-    ess = essential_pose(kq, km, K, None, cfg)  # fit E to the (possibly extra) keypoints
-    if ess is None and F is not None:
-        ess = essential_pose(kq, km, K, F, cfg)
+    ess = essential_pose(kq, km, K, F, cfg) if F is not None else None
+    if ess is None:  # no F, or F gave no pose: fit E to the keypoints
+        ess = essential_pose(kq, km, K, None, cfg)
     if ess is None:
         return _reject(qi, mi, "mono-essential", "no essential matrix could be recovered",
                        n_points=len(kq))
@@ -470,13 +487,16 @@ def mono_essential_pose(qi: int, mi: int, kq: np.ndarray, km: np.ndarray, K: np.
     xq = np.c_[kq[inl], np.ones(n_inl)] @ Ki.T
     xm = np.c_[km[inl], np.ones(n_inl)] @ Ki.T
     T0 = se3_inverse(T_qm)  # T_match_query, unit translation
-
-    def res(xi: np.ndarray) -> np.ndarray:
-        return _sampson(se3_inverse(T0 @ se3_exp(xi)), xq, xm)
-
-    r0 = res(np.zeros(6))
-    h = 1e-6
-    J = np.stack([(res(h * e) - r0) / h for e in np.eye(6)], axis=1)
+    huber = 1.0 / K[0, 0]
+    for _ in range(cfg.mono_refine_iterations):  # Gauss-Newton (Huber) on Sampson errors
+        r0, J = _sampson_jacobian(T0, xq, xm)
+        w = np.minimum(1.0, huber / np.maximum(np.abs(r0), 1e-15))
+        step = -np.linalg.pinv(J.T @ (J * w[:, None]), rcond=1e-10) @ (J.T @ (w * r0))
+        T0 = T0 @ se3_exp(step)
+        T0[:3, 3] /= np.linalg.norm(T0[:3, 3])
+        if np.linalg.norm(step) < 1e-10:
+            break
+    r0, J = _sampson_jacobian(T0, xq, xm)
     rmse_px = float(np.sqrt(np.mean(r0**2)) * K[0, 0])
     s2 = max(float(np.sum(r0**2)) / max(n_inl - 5, 1), (0.1 / K[0, 0]) ** 2)
     u = np.zeros(6)

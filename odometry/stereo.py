@@ -24,8 +24,14 @@ import cv2
 import numpy as np
 
 from odometry.config import StereoVOConfig, TrackingConfig
-from odometry.geometry import PnPError, pnp_ransac_refine, se3_inverse, transform_points
-from odometry.geometry import triangulate_stereo
+from odometry.geometry import (
+    PnPError,
+    pnp_ransac_refine,
+    refine_stereo_two_view,
+    se3_inverse,
+    transform_points,
+    triangulate_stereo,
+)
 from odometry.types import OdometryStep
 
 log = logging.getLogger(__name__)
@@ -168,6 +174,7 @@ class StereoOdometry:
         self._pyr: np.ndarray | None = None
         self._pts = np.zeros((0, 2), np.float32)
         self._X = np.zeros((0, 3))
+        self._disp = np.zeros(0)
         self._velocity = np.eye(4)
         self._T_ref_last = np.eye(4)  # last returned frame in the reference (last good) frame
         self._gap = 0
@@ -220,6 +227,19 @@ class StereoOdometry:
             )
         except PnPError as exc:
             return self._fail(index, f"PnP failed: {exc} ({len(pts)} tracked)", t0)
+        inl = res.inlier_mask
+        T_ref_curr, cov = res.T, res.covariance
+        if cfg.two_view_ba:
+            obs_prev = np.c_[self._pts[ok][inl], self._pts[ok][inl, 0] - self._disp[ok][inl]]
+            obs_curr = np.c_[pts[inl], pts[inl, 0] - disp[inl]]
+            try:
+                T_ref_curr, cov, rmse, _, _ = refine_stereo_two_view(
+                    res.T, X_ref[inl], obs_prev, obs_curr, self.K, self.baseline_m,
+                    iterations=cfg.refine_iterations, huber_px=cfg.huber_px,
+                    sigma_floor_px=cfg.sigma_floor_px)
+                res = res._replace(T=T_ref_curr, covariance=cov, rmse=rmse)
+            except PnPError as exc:
+                log.debug("frame %d: two-view refinement failed (%s); keeping PnP", index, exc)
         timings["pnp"] = _ms(t1)
         T_prev_curr = se3_inverse(self._T_ref_last) @ res.T
         step_m = float(np.linalg.norm(T_prev_curr[:3, 3]))
@@ -268,7 +288,8 @@ class StereoOdometry:
                 disp = np.concatenate([disp, d_new[ok]])
             timings["detect"] = _ms(t1)
         self._pts = np.ascontiguousarray(pts, dtype=np.float32)
-        self._X = triangulate_stereo(self._pts, disp, self.K, self.baseline_m)
+        self._disp = np.asarray(disp, dtype=np.float64)
+        self._X = triangulate_stereo(self._pts, self._disp, self.K, self.baseline_m)
         self._pyr = pyr_l
         self._T_ref_last = np.eye(4)
         self._gap = 0

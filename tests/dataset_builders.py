@@ -17,9 +17,20 @@ P_ROWS = {
     "P2": [FX, 0, CX, 45.38225, 0, FX, CY, -0.1130887, 0, 0, 1, 0.003779761],
     "P3": [FX, 0, CX, -337.2877, 0, FX, CY, 2.369057, 0, 0, 1, 0.004915215],
 }
-TR_ROW = [4.276802e-04, -9.999672e-01, -8.084491e-03, -1.198459e-02,
-          -7.210626e-03, 8.081198e-03, -9.999413e-01, -5.403984e-02,
-          9.999738e-01, 4.859485e-04, -7.206933e-03, -2.921968e-01]
+TR_ROW = [
+    4.276802e-04,
+    -9.999672e-01,
+    -8.084491e-03,
+    -1.198459e-02,
+    -7.210626e-03,
+    8.081198e-03,
+    -9.999413e-01,
+    -5.403984e-02,
+    9.999738e-01,
+    4.859485e-04,
+    -7.206933e-03,
+    -2.921968e-01,
+]
 
 
 @dataclass
@@ -43,8 +54,9 @@ def random_poses(n: int, rng: np.random.Generator) -> np.ndarray:
     return poses
 
 
-def write_kitti_tree(root: Path, n: int = 3, size: tuple[int, int] = (40, 24),
-                     seed: int = 0, sequence: str = "00") -> KittiTree:
+def write_kitti_tree(
+    root: Path, n: int = 3, size: tuple[int, int] = (40, 24), seed: int = 0, sequence: str = "00"
+) -> KittiTree:
     """KITTI odometry layout: sequences/XX/{image_0..3, velodyne, calib.txt, times.txt} and
     poses/XX.txt, with random images, scans and poses."""
     rng = np.random.default_rng(seed)
@@ -75,21 +87,27 @@ def write_kitti_tree(root: Path, n: int = 3, size: tuple[int, int] = (40, 24),
     poses = random_poses(n, rng)
     (root / "poses").mkdir()
     (root / "poses" / f"{sequence}.txt").write_text(
-        "\n".join(fmt_row(T[:3].ravel()) for T in poses) + "\n")
+        "\n".join(fmt_row(T[:3].ravel()) for T in poses) + "\n"
+    )
     return KittiTree(root, images, scans, poses, times)
 
 
-def write_pcd(path: Path, fields: list[tuple[str, str, int]], data: np.ndarray,
-              mode: str = "binary") -> None:
+def write_pcd(
+    path: Path, fields: list[tuple[str, str, int]], data: np.ndarray, mode: str = "binary"
+) -> None:
     """PCD v0.7 file; fields = [(name, TYPE, SIZE)], data a structured array with those names."""
     header = [
-        "# .PCD v0.7 - Point Cloud Data file format", "VERSION 0.7",
+        "# .PCD v0.7 - Point Cloud Data file format",
+        "VERSION 0.7",
         "FIELDS " + " ".join(f[0] for f in fields),
         "SIZE " + " ".join(str(f[2]) for f in fields),
         "TYPE " + " ".join(f[1] for f in fields),
         "COUNT " + " ".join("1" for _ in fields),
-        f"WIDTH {len(data)}", "HEIGHT 1", "VIEWPOINT 0 0 0 1 0 0 0",
-        f"POINTS {len(data)}", f"DATA {mode}",
+        f"WIDTH {len(data)}",
+        "HEIGHT 1",
+        "VIEWPOINT 0 0 0 1 0 0 0",
+        f"POINTS {len(data)}",
+        f"DATA {mode}",
     ]
     head = ("\n".join(header) + "\n").encode()
     if mode == "ascii":

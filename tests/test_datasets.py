@@ -96,7 +96,9 @@ def test_kitti_colour_pair_geometry(tmp_path):
     for i in range(2):
         np.testing.assert_allclose(
             colour.gt_poses[i] @ colour.calibration.T_cam_lidar,
-            grey.gt_poses[i] @ grey.calibration.T_cam_lidar, atol=1e-12)
+            grey.gt_poses[i] @ grey.calibration.T_cam_lidar,
+            atol=1e-12,
+        )
     # baseline = x distance of the optical centres (OpenCV's decomposition as the reference)
     c2, c3 = (cv2.decomposeProjectionMatrix(P)[2].ravel() for P in (P2, P3))
     b = c3[0] / c3[3] - c2[0] / c2[3]
@@ -140,7 +142,8 @@ def test_folder_with_right_and_pose_files(tmp_path):
     poses[:, :3, 3] = np.arange(9).reshape(3, 3)
     (tmp_path / "p.txt").write_text("\n".join(" ".join(map(str, T[:3].ravel())) for T in poses))
     tum = "# t x y z qx qy qz qw\n" + "\n".join(
-        f"{0.5 * i} {T[0, 3]} {T[1, 3]} {T[2, 3]} 0 0 0 1" for i, T in enumerate(poses))
+        f"{0.5 * i} {T[0, 3]} {T[1, 3]} {T[2, 3]} 0 0 0 1" for i, T in enumerate(poses)
+    )
     (tmp_path / "p.tum").write_text(tum)
     s = load_sequence("folder", left, right="right", poses=tmp_path / "p.txt", baseline_m=0.2)
     assert [f.left[0, 0] for f in s] == [0, 1, 2]  # natural order: img_5 before img_10
@@ -162,7 +165,10 @@ def test_euroc_loop_pairs():
     assert c.image_size == (752, 480)
     assert c.K[0, 0] == pytest.approx(c.K[1, 1]) and 400 < c.fx < 460
     assert 300 < c.cx < 450 and 200 < c.cy < 300
-    left, right = read_sensor_yaml(path / "sensorLeft.yaml"), read_sensor_yaml(path / "sensorRight.yaml")
+    left, right = (
+        read_sensor_yaml(path / "sensorLeft.yaml"),
+        read_sensor_yaml(path / "sensorRight.yaml"),
+    )
     np.testing.assert_allclose(left.K[0], [458.654, 0, 367.215])
     # rectification keeps the distance between the optical centres
     b_ref = np.linalg.norm(left.T_BS[:3, 3] - right.T_BS[:3, 3])
@@ -188,7 +194,10 @@ def test_euroc_pose_convention_matches_rectified_pixels():
     after undistort-and-rectify, so gt_pose really is the rectified left camera's pose."""
     path = shared_path("euroc_loop_pairs")
     s = load_sequence("euroc", path)
-    left, right = read_sensor_yaml(path / "sensorLeft.yaml"), read_sensor_yaml(path / "sensorRight.yaml")
+    left, right = (
+        read_sensor_yaml(path / "sensorLeft.yaml"),
+        read_sensor_yaml(path / "sensorRight.yaml"),
+    )
     rect = StereoRectifier.from_cameras(left, right)
     T_W_raw = read_body_poses(path / "body_poses_tum.txt")["img_0"][1] @ left.T_BS
     pts_cam = np.array([[0.5, -0.3, 3.0], [-1.0, 0.6, 4.0], [0.1, 0.2, 2.0]])
@@ -226,8 +235,10 @@ def test_euroc_asl_layout_matches_snippet(tmp_path):
     body = read_body_poses(src / "body_poses_tum.txt")
     mav = tmp_path / "mav0"
     gt_rows = []
-    for cam, side, yaml_name in (("cam0", "left", "sensorLeft.yaml"),
-                                 ("cam1", "right", "sensorRight.yaml")):
+    for cam, side, yaml_name in (
+        ("cam0", "left", "sensorLeft.yaml"),
+        ("cam1", "right", "sensorRight.yaml"),
+    ):
         (mav / cam / "data").mkdir(parents=True)
         shutil.copy(src / yaml_name, mav / cam / "sensor.yaml")
         rows = ["#timestamp [ns],filename"]
@@ -247,8 +258,9 @@ def test_euroc_asl_layout_matches_snippet(tmp_path):
             gt_rows.append([ts + dt, *T[:3, 3], q[3], q[0], q[1], q[2]] + [0.0] * 9)
     gt = mav / "state_groundtruth_estimate0"
     gt.mkdir()
-    (gt / "data.csv").write_text("#timestamp,p...\n" + "\n".join(
-        ",".join(str(v) for v in row) for row in gt_rows) + "\n")
+    (gt / "data.csv").write_text(
+        "#timestamp,p...\n" + "\n".join(",".join(str(v) for v in row) for row in gt_rows) + "\n"
+    )
     asl = load_sequence("euroc", tmp_path)
     snippet = load_sequence("euroc", src)
     assert len(asl) == 5
@@ -307,13 +319,11 @@ def test_kitti_bin_scans():
 def test_pcd_ascii_and_field_orders(tmp_path):
     rng = np.random.default_rng(1)
     pts = rng.normal(0, 5, (50, 4)).astype(np.float32)
-    dt = np.dtype([("intensity", "<f4"), ("ring", "<u2"), ("z", "<f8"), ("x", "<f4"),
-                   ("y", "<f4")])
+    dt = np.dtype([("intensity", "<f4"), ("ring", "<u2"), ("z", "<f8"), ("x", "<f4"), ("y", "<f4")])
     data = np.zeros(50, dtype=dt)
     data["x"], data["y"], data["z"], data["intensity"] = pts.T
     data["ring"] = np.arange(50)
-    fields = [("intensity", "F", 4), ("ring", "U", 2), ("z", "F", 8), ("x", "F", 4),
-              ("y", "F", 4)]
+    fields = [("intensity", "F", 4), ("ring", "U", 2), ("z", "F", 8), ("x", "F", 4), ("y", "F", 4)]
     for mode in ("binary", "ascii"):
         write_pcd(tmp_path / f"{mode}.pcd", fields, data, mode)
         np.testing.assert_array_equal(read_scan(tmp_path / f"{mode}.pcd"), pts)
@@ -342,8 +352,16 @@ def test_kitti00_loop_matrix():
 
 def test_all_loop_files_load():
     folder = shared_path("loop_ground_truth")
-    sizes = {"CityCentre": 1237, "EuRoc": 2273, "KITTI02": 4661, "KITTI05": 2761,
-             "KITTI06": 1101, "Lip6O": 1063, "Malaga6L": 3474, "NC": 2624}
+    sizes = {
+        "CityCentre": 1237,
+        "EuRoc": 2273,
+        "KITTI02": 4661,
+        "KITTI05": 2761,
+        "KITTI06": 1101,
+        "Lip6O": 1063,
+        "Malaga6L": 3474,
+        "NC": 2624,
+    }
     for name, n in sizes.items():
         m = load_loop_matrix(folder / f"groundTruth{name}.mat")
         assert m.shape == (n, n) and m.sum() > 1000 and not np.triu(m).any()
@@ -413,3 +431,14 @@ def test_factory_registry_and_options(tmp_path):
     assert seen == [(tmp_path, True)]
     with pytest.raises(DatasetError, match="07: KITTI sequence folder not found"):
         load_sequence("kitti", tmp_path, sequence="07")
+
+
+def test_sensor_yaml_with_opencv_tags(tmp_path):
+    src = shared_path("euroc_loop_pairs", "sensorLeft.yaml")
+    text = src.read_text().replace("T_BS:\n", "T_BS: !!opencv-matrix\n  dt: d\n")
+    (tmp_path / "tagged.yaml").write_text(text)
+    tagged, plain = read_sensor_yaml(tmp_path / "tagged.yaml"), read_sensor_yaml(src)
+    np.testing.assert_array_equal(tagged.T_BS, plain.T_BS)
+    assert plain.T_BS[0, 3] == pytest.approx(-0.0216401454975)
+    np.testing.assert_allclose(plain.dist, [-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05])
+    assert plain.resolution == (752, 480) and plain.rate_hz == 20

@@ -39,30 +39,30 @@ class Corridor:
         uv = x[:, :2] / x[:, 2:]
         inside = (uv > 2).all(axis=1) & (uv[:, 0] < 638) & (uv[:, 1] < 478)
         vis = np.nonzero(inside)[0]
-        vis = self.rng.permutation(vis)[:300]
+        vis = self.rng.permutation(vis)[:200]
         kp = uv[vis] + self.rng.normal(0, 0.5, (len(vis), 2))
         desc = self.D[vis] + self.rng.normal(0, 0.05, (len(vis), 40))
-        noise_d = self.rng.normal(size=(100, 40))  # 100 clutter features per frame
+        noise_d = self.rng.normal(size=(50, 40))  # 50 clutter features per frame
         desc = np.vstack([desc, noise_d])
         desc /= np.linalg.norm(desc, axis=1, keepdims=True)
-        kp = np.vstack([kp, self.rng.uniform([0, 0], [640, 480], (100, 2))])
+        kp = np.vstack([kp, self.rng.uniform([0, 0], [640, 480], (50, 2))])
         local = LocalFeatures(kp.astype(np.float32), desc.astype(np.float32),
                               self.rng.uniform(20, 100, len(kp)).astype(np.float32))
         return g, local
 
 
 def _route():
-    """100 frames forward along 0..99 m, then 60 frames *backwards*-free revisit of 20..79."""
+    """100 frames forward along 0..99 m, then a revisit of 20..79 m 0.4 m to the side."""
     out = [(float(s), 0.0) for s in range(100)]
     out += [(20.0 + k, 0.4) for k in range(60)]
     return out
 
 
-def _run(config, seed=0):
+def _run(config, seed=0, n_frames=None):
     world = Corridor(seed)
     det = LoopDetector(config, fps=10.0, extractor=object())
     results = []
-    for i, (s, y) in enumerate(_route()):
+    for i, (s, y) in enumerate(_route()[:n_frames]):
         g, local = world.frame(s, y)
         results.append(det.process_features(g, local, i))
     return det, results
@@ -95,7 +95,8 @@ def test_window_and_reasons(corridor_run):
     for r in results:
         assert all(r.query_index - c.index >= 20 for c in r.candidates)
         assert r.reason
-    assert any("too few inliers" in r.reason for r in results[21:100])
+    first_pass = [r.reason for r in results[20:100]]
+    assert all(("too few inliers" in x or "verification failed" in x) for x in first_pass)
 
 
 def test_loop_result_geometry_and_timings(corridor_run):
@@ -121,7 +122,7 @@ def test_temporal_scores_reproduce_detector_decisions(corridor_run):
 
 def test_beta_one_accepts_first_revisit_query():
     cfg = DetectorConfig(psi_s=2.0, temporal=TemporalConfig(beta=1))
-    _, results = _run(cfg)
+    _, results = _run(cfg, n_frames=102)
     assert results[100].accepted and abs(results[100].match_index - 20) <= 2
 
 

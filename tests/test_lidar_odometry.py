@@ -43,7 +43,7 @@ def rot_deg(R: np.ndarray) -> float:
 
 @pytest.fixture(scope="module")
 def kaist_run(kaist03):
-    scans, gt = kaist03
+    scans, _ = kaist03
     odo = LidarOdometry(CFG, T_cam_lidar=TR_KITTI)
     steps = [odo.step(s, i) for i, s in enumerate(scans)]
     return odo, steps

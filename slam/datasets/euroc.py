@@ -124,8 +124,15 @@ class StereoRectifier:
         size = left.resolution
         T_rl = np.linalg.inv(right.T_BS) @ left.T_BS
         R1, R2, P1, P2, *_ = cv2.stereoRectify(
-            left.K, left.dist, right.K, right.dist, size, T_rl[:3, :3], T_rl[:3, 3:].copy(),
-            flags=cv2.CALIB_ZERO_DISPARITY, alpha=0,
+            left.K,
+            left.dist,
+            right.K,
+            right.dist,
+            size,
+            T_rl[:3, :3],
+            T_rl[:3, 3:].copy(),
+            flags=cv2.CALIB_ZERO_DISPARITY,
+            alpha=0,
         )
         maps = {
             side: cv2.initUndistortRectifyMap(cam.K, cam.dist, R, P, size, cv2.CV_32FC1)
@@ -185,15 +192,16 @@ def _snippet_frames(path: Path) -> tuple[list[Path], list[Path], list[str]]:
     lefts = sorted(path.glob("left_*.png"), key=natural_key)
     if not lefts:
         raise DatasetError(path, "no left_*.png images (EuRoC snippet layout)")
-    rights = [path / ("right_" + p.name[len("left_"):]) for p in lefts]
+    rights = [path / ("right_" + p.name[len("left_") :]) for p in lefts]
     for r in rights:
         if not r.is_file():
             raise DatasetError(r, "right image missing for its left image")
-    return lefts, rights, [p.stem[len("left_"):] for p in lefts]
+    return lefts, rights, [p.stem[len("left_") :] for p in lefts]
 
 
-def _load_snippet(path: Path) -> tuple[list[Path], list[Path], np.ndarray, np.ndarray | None,
-                                       CameraModel, CameraModel]:
+def _load_snippet(
+    path: Path,
+) -> tuple[list[Path], list[Path], np.ndarray, np.ndarray | None, CameraModel, CameraModel]:
     lefts, rights, stems = _snippet_frames(path)
     cam_l = read_sensor_yaml(path / "sensorLeft.yaml")
     cam_r = read_sensor_yaml(path / "sensorRight.yaml")
@@ -212,8 +220,11 @@ def _read_csv_rows(path: Path) -> list[list[str]]:
     if not path.is_file():
         raise DatasetError(path, "csv file not found")
     with path.open(newline="") as fh:
-        return [[c.strip() for c in row] for row in csv.reader(fh)
-                if row and not row[0].lstrip().startswith("#")]
+        return [
+            [c.strip() for c in row]
+            for row in csv.reader(fh)
+            if row and not row[0].lstrip().startswith("#")
+        ]
 
 
 def _camera_csv(cam_dir: Path) -> dict[str, int]:
@@ -251,8 +262,9 @@ def interpolate_ground_truth(path: Path, stamps_ns: np.ndarray) -> np.ndarray:
     return poses
 
 
-def _load_asl(path: Path) -> tuple[list[Path], list[Path], np.ndarray, np.ndarray | None,
-                                   CameraModel, CameraModel]:
+def _load_asl(
+    path: Path,
+) -> tuple[list[Path], list[Path], np.ndarray, np.ndarray | None, CameraModel, CameraModel]:
     mav = path / "mav0" if (path / "mav0").is_dir() else path
     cam0, cam1 = mav / "cam0", mav / "cam1"
     left_csv, right_csv = _camera_csv(cam0), _camera_csv(cam1)
@@ -265,16 +277,24 @@ def _load_asl(path: Path) -> tuple[list[Path], list[Path], np.ndarray, np.ndarra
     stamps = np.array([left_csv[n] for n in names], dtype=np.int64)
     gt_file = mav / "state_groundtruth_estimate0" / "data.csv"
     poses = interpolate_ground_truth(gt_file, stamps) if gt_file.is_file() else None
-    return ([cam0 / "data" / n for n in names], [cam1 / "data" / n for n in names],
-            stamps * 1e-9, poses, read_sensor_yaml(cam0 / "sensor.yaml"),
-            read_sensor_yaml(cam1 / "sensor.yaml"))
+    return (
+        [cam0 / "data" / n for n in names],
+        [cam1 / "data" / n for n in names],
+        stamps * 1e-9,
+        poses,
+        read_sensor_yaml(cam0 / "sensor.yaml"),
+        read_sensor_yaml(cam1 / "sensor.yaml"),
+    )
 
 
-def load_euroc(path: str | Path, *, fps: float | None = None,
-               name: str | None = None) -> FileSequence:
+def load_euroc(
+    path: str | Path, *, fps: float | None = None, name: str | None = None
+) -> FileSequence:
     """EuRoC stereo (snippet or ASL layout), undistorted and rectified on access.
 
     Frames without ground truth (ASL, outside the ground-truth time span) have gt_pose None.
+    Snippet frames keep the file order (img_0, img_1, ...), so their timestamps need not
+    increase; ASL frames are in time order.
     fps: default the camera's rate_hz.
     """
     path = Path(path)
@@ -288,7 +308,12 @@ def load_euroc(path: str | Path, *, fps: float | None = None,
     poses = None if body is None else body @ cam_l.T_BS @ rect.T_left_rect()
     calib = Calibration(K=rect.K, baseline_m=rect.baseline_m, image_size=rect.size)
     return FileSequence(
-        name=name or path.name, calibration=calib, fps=fps or cam_l.rate_hz,
-        left_files=lefts, right_files=rights, poses=poses, timestamps=stamps,
+        name=name or path.name,
+        calibration=calib,
+        fps=fps or cam_l.rate_hz,
+        left_files=lefts,
+        right_files=rights,
+        poses=poses,
+        timestamps=stamps,
         image_transform=rect,
     )

@@ -33,8 +33,12 @@ def _register_builtins() -> None:
     from slam.datasets.kitti import load_kitti
     from slam.datasets.scans import load_scans
 
-    for kind, fn in (("kitti", load_kitti), ("folder", load_folder), ("euroc", load_euroc),
-                     ("scans", load_scans)):
+    for kind, fn in (
+        ("kitti", load_kitti),
+        ("folder", load_folder),
+        ("euroc", load_euroc),
+        ("scans", load_scans),
+    ):
         _LOADERS.setdefault(kind, fn)
 
 
@@ -49,6 +53,11 @@ def get_loader(kind: str) -> Loader:
     _register_builtins()
     if kind not in _LOADERS and kind in _LAZY_MODULES:
         importlib.import_module(_LAZY_MODULES[kind])
+        if kind not in _LOADERS:
+            raise ValueError(
+                f"dataset kind {kind!r}: {_LAZY_MODULES[kind]} was imported but did not call "
+                f"register_loader({kind!r}, ...)"
+            )
     if kind not in _LOADERS:
         raise ValueError(f"unknown dataset kind {kind!r}; known: {', '.join(available_kinds())}")
     return _LOADERS[kind]

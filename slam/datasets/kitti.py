@@ -172,8 +172,9 @@ def load_kitti(
         right_files = list_images(layout.right_dir)
         if [p.stem for p in right_files] != [p.stem for p in left_files]:
             raise DatasetError(
-                layout.right_dir, f"right images ({len(right_files)}) do not match the left "
-                f"images ({len(left_files)}) name for name"
+                layout.right_dir,
+                f"right images ({len(right_files)}) do not match the left "
+                f"images ({len(left_files)}) name for name",
             )
     n = len(left_files)
     T_left_cam0 = calib.T_cam_cam0(p_left)

@@ -19,6 +19,18 @@ from slam.datasets.base import DatasetError
 _HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
 
 
+def _nonzero(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column indices of the nonzero entries, sorted by row then column; reads the
+    memory in storage order (MATLAB files load column-major)."""
+    order = "F" if m.flags.f_contiguous and not m.flags.c_contiguous else "C"
+    flat = np.flatnonzero(m.ravel(order=order))
+    i, j = np.unravel_index(flat, m.shape, order=order)
+    if order == "F":
+        sort = np.lexsort((j, i))
+        i, j = i[sort], j[sort]
+    return i, j
+
+
 def normalise_loop_matrix(path: str | Path, matrix: np.ndarray) -> np.ndarray:
     """Check a square 0/1 matrix and fold it into the strictly lower triangle as uint8."""
     m = np.asarray(matrix)
@@ -30,7 +42,7 @@ def normalise_loop_matrix(path: str | Path, matrix: np.ndarray) -> np.ndarray:
         raise DatasetError(path, "loop matrix has NaN or infinite entries")
     if not ((m == 0) | (m == 1)).all():
         raise DatasetError(path, "loop matrix entries must be 0 or 1")
-    i, j = np.nonzero(m)  # sparse: far faster than np.tril on a dense 4541^2 matrix
+    i, j = _nonzero(m)  # sparse: far faster than np.tril on a dense 4541^2 matrix
     out = np.zeros(m.shape, dtype=np.uint8)
     off = i != j
     out[np.maximum(i, j)[off], np.minimum(i, j)[off]] = 1
@@ -42,15 +54,22 @@ def _load_mat(path: Path) -> np.ndarray:
         head = fh.read(520)
     if head[512:520] == _HDF5_MAGIC or head.startswith(_HDF5_MAGIC):
         raise DatasetError(
-            path, "MATLAB v7.3 (HDF5) file: not readable with scipy.io.loadmat; re-save it in "
-            "MATLAB with save(..., '-v7') or convert it to .npy"
+            path,
+            "MATLAB v7.3 (HDF5) file: not readable with scipy.io.loadmat; re-save it in "
+            "MATLAB with save(..., '-v7') or convert it to .npy",
         )
     try:
         data = scipy.io.loadmat(str(path))
     except (ValueError, TypeError, OSError) as exc:
         raise DatasetError(path, f"not a readable MATLAB file ({exc})") from None
-    arrays = {k: v for k, v in data.items() if not k.startswith("__") and
-              isinstance(v, np.ndarray) and v.ndim == 2 and v.shape[0] == v.shape[1]}
+    arrays = {
+        k: v
+        for k, v in data.items()
+        if not k.startswith("__")
+        and isinstance(v, np.ndarray)
+        and v.ndim == 2
+        and v.shape[0] == v.shape[1]
+    }
     preferred = [k for k in arrays if k.startswith("groundTruthMatrix")]
     keys = preferred or list(arrays)
     if len(keys) != 1:
@@ -73,8 +92,9 @@ def _load_pairs(path: Path, n_frames: int | None) -> np.ndarray:
         except ValueError:
             raise DatasetError(path, f"line {lineno}: expected two frame indices 'i j'") from None
         if not (0 <= i < n_frames and 0 <= j < n_frames) or i == j:
-            raise DatasetError(path, f"line {lineno}: pair ({i}, {j}) invalid for {n_frames} "
-                               "frames")
+            raise DatasetError(
+                path, f"line {lineno}: pair ({i}, {j}) invalid for {n_frames} frames"
+            )
         m[i, j] = 1
     return m
 
@@ -101,8 +121,11 @@ def load_loop_matrix(path: str | Path, n_frames: int | None = None) -> np.ndarra
         raise DatasetError(path, f"unknown loop ground-truth format {suffix!r}")
     matrix = normalise_loop_matrix(path, raw)
     if n_frames is not None and matrix.shape[0] != n_frames:
-        raise DatasetError(path, f"loop matrix is {matrix.shape[0]} x {matrix.shape[0]}, "
-                           f"the sequence has {n_frames} frames")
+        raise DatasetError(
+            path,
+            f"loop matrix is {matrix.shape[0]} x {matrix.shape[0]}, "
+            f"the sequence has {n_frames} frames",
+        )
     return matrix
 
 
@@ -141,7 +164,7 @@ def loops_from_poses(
 
 def loop_pairs(matrix: np.ndarray) -> np.ndarray:
     """(M, 2) int64 array of (query, match) pairs with query > match, sorted by query."""
-    query, match = np.nonzero(np.asarray(matrix))  # sorted by row, then column
+    query, match = _nonzero(np.asarray(matrix))
     keep = query > match
     return np.stack([query[keep], match[keep]], axis=1).astype(np.int64)
 

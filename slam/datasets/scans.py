@@ -11,18 +11,29 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from slam.datasets.base import Calibration, DatasetError
 
+if TYPE_CHECKING:
+    from slam.datasets.folder import FileSequence
+
 log = logging.getLogger(__name__)
 
 SCAN_SUFFIXES = (".bin", ".pcd")
 _PCD_TYPES = {
-    ("F", 4): "<f4", ("F", 8): "<f8",
-    ("I", 1): "<i1", ("I", 2): "<i2", ("I", 4): "<i4", ("I", 8): "<i8",
-    ("U", 1): "<u1", ("U", 2): "<u2", ("U", 4): "<u4", ("U", 8): "<u8",
+    ("F", 4): "<f4",
+    ("F", 8): "<f8",
+    ("I", 1): "<i1",
+    ("I", 2): "<i2",
+    ("I", 4): "<i4",
+    ("I", 8): "<i8",
+    ("U", 1): "<u1",
+    ("U", 2): "<u2",
+    ("U", 4): "<u4",
+    ("U", 8): "<u8",
 }
 _INTENSITY_NAMES = ("intensity", "i", "reflectance", "remission", "reflectivity")
 
@@ -68,8 +79,9 @@ def _pcd_dtype(path: Path, header: dict[str, list[str]]) -> np.dtype:
         raise DatasetError(path, f"PCD header lacks or garbles FIELDS/SIZE/TYPE/COUNT ({exc})")
     if not len(fields) == len(sizes) == len(types) == len(counts):
         raise DatasetError(
-            path, f"unknown PCD field layout: {len(fields)} FIELDS, {len(sizes)} SIZE, "
-            f"{len(types)} TYPE, {len(counts)} COUNT entries"
+            path,
+            f"unknown PCD field layout: {len(fields)} FIELDS, {len(sizes)} SIZE, "
+            f"{len(types)} TYPE, {len(counts)} COUNT entries",
         )
     if not {"x", "y", "z"} <= set(fields):
         raise DatasetError(path, f"unknown PCD field layout: no x/y/z among fields {fields}")
@@ -77,9 +89,12 @@ def _pcd_dtype(path: Path, header: dict[str, list[str]]) -> np.dtype:
     for k, (name, size, typ, count) in enumerate(zip(fields, sizes, types, counts, strict=True)):
         if (typ, size) not in _PCD_TYPES or count < 1:
             raise DatasetError(
-                path, f"unknown PCD field layout: field {name!r} has TYPE {typ} SIZE {size} "
-                f"COUNT {count}"
+                path,
+                f"unknown PCD field layout: field {name!r} has TYPE {typ} SIZE {size} "
+                f"COUNT {count}",
             )
+        if name in ("x", "y", "z") and count != 1:
+            raise DatasetError(path, f"unknown PCD field layout: field {name!r} has COUNT {count}")
         name = name if name != "_" else f"_pad{k}"  # "_" marks padding in PCL files
         entries.append((name, _PCD_TYPES[(typ, size)], (count,) if count > 1 else ()))
     return np.dtype(entries)
@@ -94,14 +109,15 @@ def _read_ascii(path: Path, text: bytes, dtype: np.dtype, n_points: int) -> np.n
     width = sum(max(1, int(np.prod(dtype[n].shape))) for n in dtype.names)
     if table.shape != (n_points, width) and not (n_points == 0 and table.size == 0):
         raise DatasetError(
-            path, f"ascii PCD data is {table.shape[0]} x {table.shape[1]} values, header "
-            f"says {n_points} points x {width} values"
+            path,
+            f"ascii PCD data is {table.shape[0]} x {table.shape[1]} values, header "
+            f"says {n_points} points x {width} values",
         )
     out = np.zeros(n_points, dtype=[(n, "<f8", dtype[n].shape) for n in dtype.names])
     col = 0
     for n in dtype.names:
         k = max(1, int(np.prod(dtype[n].shape)))
-        out[n] = table[:, col:col + k].reshape(out[n].shape)
+        out[n] = table[:, col : col + k].reshape(out[n].shape)
         col += k
     return out
 
@@ -130,16 +146,18 @@ def read_pcd(path: str | Path) -> np.ndarray:
         need = n_points * dtype.itemsize
         if len(raw) - offset < need:
             raise DatasetError(
-                path, f"truncated binary PCD: {len(raw) - offset} data bytes, "
-                f"{n_points} points x {dtype.itemsize} bytes = {need} expected"
+                path,
+                f"truncated binary PCD: {len(raw) - offset} data bytes, "
+                f"{n_points} points x {dtype.itemsize} bytes = {need} expected",
             )
         data = np.frombuffer(raw, dtype=dtype, count=n_points, offset=offset)
     elif mode == "ascii":
         data = _read_ascii(path, raw[offset:], dtype, n_points)
     elif mode == "binary_compressed":
         raise DatasetError(
-            path, "PCD DATA binary_compressed (LZF) is not supported; re-save it as binary "
-            "(e.g. pcl_convert_pcd_ascii_binary in.pcd out.pcd 1)"
+            path,
+            "PCD DATA binary_compressed (LZF) is not supported; re-save it as binary "
+            "(e.g. pcl_convert_pcd_ascii_binary in.pcd out.pcd 1)",
         )
     else:
         raise DatasetError(path, f"unknown PCD DATA mode {mode!r} (expected ascii or binary)")
@@ -192,13 +210,22 @@ def scan_rows(files: list[Path]) -> np.ndarray:
 def _rows_of(path: Path, table: np.ndarray, rows: np.ndarray, what: str) -> np.ndarray:
     if rows.max() >= len(table):
         raise DatasetError(
-            path, f"{len(table)} {what} rows, but scan {rows.max()} needs row {rows.max()}"
+            path,
+            f"{len(table)} {what} rows, but the scan named {rows.max()} needs row "
+            f"{rows.max()} (0-based)",
         )
     return table[rows]
 
 
 def _first_existing(folder: Path, names: tuple[str, ...]) -> Path | None:
     return next((folder / n for n in names if (folder / n).is_file()), None)
+
+
+def _scan_folder(path: Path) -> Path:
+    """`path` itself when it holds scans, else `path/Scans` or `path/velodyne`."""
+    if any(p.suffix.lower() in SCAN_SUFFIXES for p in path.iterdir()):
+        return path
+    return next((path / d for d in ("Scans", "velodyne") if (path / d).is_dir()), path / "Scans")
 
 
 def load_scans(
@@ -209,11 +236,11 @@ def load_scans(
     times: str | Path | None = None,
     fps: float | None = None,
     name: str | None = None,
-):
+) -> FileSequence:
     """LiDAR-only sequence from a folder of scans (+ optional KITTI pose file and times file).
 
-    scans: scan folder; default `path` itself if it holds scans, else `path/Scans` or
-    `path/velodyne`. poses/times default to `optimized_poses.txt`/`poses.txt` and `times.txt`
+    scans: scan folder (relative to `path`); default `path` itself if it holds scans, else
+    `path/Scans` or `path/velodyne`. poses/times (paths as given) default to `optimized_poses.txt`/`poses.txt` and `times.txt`
     in `path` when present. Numeric scan names (000123.pcd) select that row of the pose and
     times files (keyframe subsets); otherwise rows follow the sorted order. fps: default from
     the median time step, else 10.
@@ -224,14 +251,11 @@ def load_scans(
     path = Path(path)
     if not path.is_dir():
         raise DatasetError(path, "scan sequence folder not found")
-    if scans is None:
-        has_scans = any(p.suffix.lower() in SCAN_SUFFIXES for p in path.iterdir())
-        scans = path if has_scans else next(
-            (path / d for d in ("Scans", "velodyne") if (path / d).is_dir()), path / "Scans")
-    files = list_scans(path / scans if not Path(scans).is_absolute() else scans)
+    files = list_scans(_scan_folder(path) if scans is None else path / scans)
     rows = scan_rows(files)
-    pose_path = Path(poses) if poses else _first_existing(path, ("optimized_poses.txt",
-                                                                  "poses.txt"))
+    pose_path = (
+        Path(poses) if poses else _first_existing(path, ("optimized_poses.txt", "poses.txt"))
+    )
     pose_array = None
     if pose_path is not None:
         pose_array = _rows_of(pose_path, read_kitti_poses(pose_path), rows, "pose")
@@ -244,6 +268,11 @@ def load_scans(
         fps = 1.0 / float(np.median(steps)) if steps.size and np.median(steps) > 0 else 10.0
     calib = Calibration(K=np.eye(3), baseline_m=None, T_cam_lidar=np.eye(4), image_size=None)
     return FileSequence(
-        name=name or path.name, calibration=calib, fps=fps, left_files=None,
-        lidar_files=list(files), poses=pose_array, timestamps=stamps,
+        name=name or path.name,
+        calibration=calib,
+        fps=fps,
+        left_files=None,
+        lidar_files=list(files),
+        poses=pose_array,
+        timestamps=stamps,
     )

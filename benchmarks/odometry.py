@@ -1,0 +1,180 @@
+"""Odometry and loop-pose speed on the real data in ../shared/data (and the synthetic world).
+
+Measures (frames preloaded, so disk I/O is excluded):
+- stereo VO ms per frame at KITTI resolution (kitti_stereo_snippets seq1 + seq2);
+- kiss-icp frames per second on MulRan KAIST03 keyframes and the two KITTI HDL-64 scans
+  (the adapter's covariance included: `total` vs `register` columns);
+- loop-pose ms per loop on the EuRoC pairs and, when given, a synthetic KITTI-layout world
+  (`--synthetic ROOT` with image_0/1, velodyne, calib.txt, poses/00.txt, loops/00.npy).
+
+Usage: .venv/bin/python benchmarks/odometry.py [--threads 2] [--synthetic ROOT]
+Prints a table and writes benchmarks/results/odometry.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from odometry.lidar import LidarOdometry, LidarOdometryConfig
+from odometry.loop_pose import LoopPoseConfig, estimate_loop_pose
+from slam.datasets.factory import load_sequence
+
+DATA = REPO.parent / "shared" / "data"
+
+
+def stats(ms: list[float]) -> dict:
+    a = np.asarray(ms, dtype=np.float64)
+    return {"n": int(a.size), "mean_ms": float(a.mean()), "median_ms": float(np.median(a)),
+            "p95_ms": float(np.percentile(a, 95)), "hz": float(1e3 / a.mean())}
+
+
+def bench_stereo_vo() -> dict:
+    from odometry.stereo import StereoOdometry
+
+    out = {}
+    for seq in ("seq1", "seq2"):
+        s = load_sequence("kitti", DATA / "kitti_stereo_snippets" / seq)
+        frames = [(f.left, f.right) for f in s]
+        vo = StereoOdometry(s.calibration.K, s.calibration.baseline_m)
+        ms = []
+        for i, (left, right) in enumerate(frames):
+            t0 = time.perf_counter()
+            vo.step(left, right, i)
+            ms.append(1e3 * (time.perf_counter() - t0))
+        out[f"stereo_vo_kitti_{seq}"] = {**stats(ms[1:]), "resolution": list(frames[0][0].shape)}
+    return out
+
+
+def bench_lidar(threads: int) -> dict:
+    out = {}
+    cfg = LidarOdometryConfig(max_num_threads=threads)
+    kaist = load_sequence("scans", DATA / "lidar_kaist03")
+    scans = [f.lidar for f in kaist]
+    for name, seq_scans, reps in (("kaist03", scans, 1),
+                                  ("kitti_hdl64", [f.lidar for f in load_sequence(
+                                      "scans", DATA / "lidar_kitti_scans")], 5)):
+        total, reg = [], []
+        for _ in range(reps):
+            odo = LidarOdometry(cfg)
+            for i, pts in enumerate(seq_scans):
+                t0 = time.perf_counter()
+                st = odo.step(pts, i)
+                total.append(1e3 * (time.perf_counter() - t0))
+                reg.append(st.timings_ms.get("register", np.nan))
+        out[f"kiss_icp_{name}"] = {**stats(total), "register_mean_ms": float(np.nanmean(reg)),
+                                   "points_per_scan": int(np.mean([len(s) for s in seq_scans]))}
+    return out
+
+
+def orb_pairs(query: np.ndarray, match: np.ndarray):
+    """Detector stand-in: ORB + ratio test + RANSAC F (seeded)."""
+    orb = cv2.ORB_create(2000)
+    kq, dq = orb.detectAndCompute(query, None)
+    km, dm = orb.detectAndCompute(match, None)
+    if dq is None or dm is None:
+        return np.zeros((0, 2)), np.zeros((0, 2)), None
+    pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(dq, dm, k=2)
+    good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.8 * p[1].distance]
+    pq = np.float32([kq[g.queryIdx].pt for g in good]).reshape(-1, 2)
+    pm = np.float32([km[g.trainIdx].pt for g in good]).reshape(-1, 2)
+    if len(good) < 8:
+        return pq, pm, None
+    cv2.setRNGSeed(0)
+    F, mask = cv2.findFundamentalMat(pm, pq, cv2.FM_RANSAC, 1.5, 0.999)
+    if F is None or F.shape != (3, 3):
+        return pq, pm, None
+    return pq[mask.ravel() > 0], pm[mask.ravel() > 0], F
+
+
+def loop_errors(lp, gt: np.ndarray) -> tuple[float, float]:
+    dR = lp.T_match_query[:3, :3].T @ gt[:3, :3]
+    rot = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+    return rot, float(np.linalg.norm(lp.T_match_query[:3, 3] - gt[:3, 3]))
+
+
+def bench_loops(seq, pairs: list[tuple[int, int]], name: str, extra: bool) -> dict:
+    cal = seq.calibration
+    cfg = LoopPoseConfig()
+    ms, rows = [], []
+    for q, m in pairs:
+        fq, fm = seq[q], seq[m]
+        kq, km, F = orb_pairs(fq.left, fm.left)
+        kw = {"query_left": fq.left} if extra else {}
+        if fq.lidar is not None and fm.lidar is not None:
+            kw.update(query_scan=fq.lidar, match_scan=fm.lidar, T_cam_lidar=cal.T_cam_lidar)
+        t0 = time.perf_counter()
+        lp = estimate_loop_pose(q, m, kq, km, cal.K, baseline_m=cal.baseline_m,
+                                match_left=fm.left, match_right=fm.right, F=F, config=cfg, **kw)
+        ms.append(1e3 * (time.perf_counter() - t0))
+        row = {"query": q, "match": m, "ok": lp.ok, "method": lp.method, "reason": lp.reason,
+               "n_inliers": lp.n_inliers, "ms": ms[-1]}
+        if fq.gt_pose is not None and fm.gt_pose is not None:
+            gt = np.linalg.inv(fm.gt_pose) @ fq.gt_pose
+            row["rot_err_deg"], row["trans_err_m"] = loop_errors(lp, gt)
+            row["dist_m"] = float(np.linalg.norm(gt[:3, 3]))
+        rows.append(row)
+    return {f"loop_pose_{name}": {**stats(ms), "loops": rows}}
+
+
+def synthetic_pairs(root: Path, n: int, seed: int = 0) -> list[tuple[int, int]]:
+    """Up to n (query, match) ground-truth loop pairs from loops/00.npy."""
+    loops = np.load(root / "loops" / "00.npy", allow_pickle=False)
+    if loops.ndim == 2 and loops.shape[0] == loops.shape[1]:
+        loops = np.argwhere(np.tril(loops, -1) > 0)
+    loops = np.asarray(loops, dtype=np.int64).reshape(-1, 2)
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(loops), size=min(n, len(loops)), replace=False)
+    return [(int(max(a, b)), int(min(a, b))) for a, b in loops[np.sort(pick)]]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--synthetic", type=Path, default=None)
+    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "odometry.json")
+    args = ap.parse_args()
+    cv2.setNumThreads(args.threads)
+    results: dict = {}
+    results.update(bench_stereo_vo())
+    results.update(bench_lidar(args.threads))
+    euroc = load_sequence("euroc", DATA / "euroc_loop_pairs")
+    results.update(bench_loops(euroc, [(0, 1), (2, 3), (0, 2)], "euroc", extra=False))
+    results.update(bench_loops(euroc, [(0, 1), (2, 3), (0, 2)], "euroc_extra_orb", extra=True))
+    if args.synthetic is not None:
+        syn = load_sequence("kitti", args.synthetic)
+        results.update(bench_loops(syn, synthetic_pairs(args.synthetic, 20), "synthetic",
+                                   extra=False))
+    results["_meta"] = {"threads": args.threads, "machine": platform.processor() or
+                        platform.machine(), "peak_rss_mb":
+                        resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+    print(f"{'benchmark':32s} {'n':>4s} {'mean ms':>9s} {'median':>9s} {'p95':>9s} {'Hz':>7s}")
+    for k, v in results.items():
+        if k.startswith("_"):
+            continue
+        print(f"{k:32s} {v['n']:4d} {v['mean_ms']:9.1f} {v['median_ms']:9.1f} "
+              f"{v['p95_ms']:9.1f} {v['hz']:7.1f}")
+        for row in v.get("loops", []):
+            err = (f" rot {row['rot_err_deg']:.2f} deg, t {row['trans_err_m']:.3f} m of "
+                   f"{row['dist_m']:.2f} m" if "rot_err_deg" in row and row["ok"] else "")
+            print(f"    {row['query']}->{row['match']}: ok={row['ok']} {row['method']}{err} "
+                  f"{row['reason']}")
+    print(f"peak RSS {results['_meta']['peak_rss_mb']:.0f} MB")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

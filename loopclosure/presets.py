@@ -1,0 +1,64 @@
+"""Named detector presets (`fildslam loops --config NAME` accepts these names too).
+
+- "default": DetectorConfig() - paper parameters, MAGSAC++ RANSAC (measured better).
+- "paper": the paper's pipeline as published: OpenCV FM_RANSAC.
+- "fast": the paper's low-cost scales (s_g = s_l = 0.25, 8 ms extraction in the paper), at
+  most 500 local features, ef = 20 (the value the paper's text selects).
+- "sift": SIFT local features (128-d) instead of attention features; int8 local store with a
+  128 KiB per-frame budget so all 1000 SIFT features are kept.
+- "xfeat": XFeat local features (64-d), int8 store.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from loopclosure.config import DetectorConfig
+
+
+def _default() -> DetectorConfig:
+    return DetectorConfig()
+
+
+def _paper() -> DetectorConfig:
+    return DetectorConfig.model_validate({"ransac": {"method": "FM_RANSAC"}})
+
+
+def _fast() -> DetectorConfig:
+    return DetectorConfig.model_validate(
+        {
+            "features": {"global_scale": 0.25, "local_scale": 0.25, "max_features": 500},
+            "hnsw": {"ef_construction": 20, "ef_search": 20},
+        }
+    )
+
+
+def _sift() -> DetectorConfig:
+    return DetectorConfig.model_validate(
+        {
+            "features": {"local_method": "sift"},
+            "store": {"dtype": "int8", "max_bytes_per_frame": 1000 * (4 + 128 + 2)},
+        }
+    )
+
+
+def _xfeat() -> DetectorConfig:
+    return DetectorConfig.model_validate(
+        {"features": {"local_method": "xfeat"}, "store": {"dtype": "int8"}}
+    )
+
+
+PRESETS: dict[str, Callable[[], DetectorConfig]] = {
+    "default": _default,
+    "paper": _paper,
+    "fast": _fast,
+    "sift": _sift,
+    "xfeat": _xfeat,
+}
+
+
+def get_preset(name: str) -> DetectorConfig:
+    """A fresh DetectorConfig for preset `name`."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown detector preset {name!r}; known: {', '.join(PRESETS)}")
+    return PRESETS[name]()

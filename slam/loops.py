@@ -1,0 +1,172 @@
+"""`fildslam loops`: run the FILD++ detector alone over a sequence and evaluate it.
+
+Writes DIR/loops.csv (one row per query), DIR/summary.json (recall at 100 % precision, the
+detector's precision / recall at its own tau, timing per stage, the config) and DIR/pr.png.
+Ground truth: `gt` (.mat/.npy/.txt), else PATH/loops/SEQUENCE.npy when the layout has one
+(the synthetic world writes it); without ground truth only counts and timings are reported.
+"""
+
+from __future__ import annotations
+
+import csv
+import inspect
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from loopclosure.config import DetectorConfig
+from loopclosure.detector import STAGES, LoopDetector
+from loopclosure.evaluation import (
+    is_true_positive,
+    positive_queries,
+    precision_recall_curve,
+    temporal_scores,
+)
+from slam.datasets.base import DatasetError
+from slam.datasets.factory import get_loader, load_sequence
+from slam.datasets.loop_truth import load_loop_matrix
+
+log = logging.getLogger(__name__)
+
+CSV_FIELDS = ["query", "match", "accepted", "similarity", "inliers", "reason"] + [
+    f"{s}_ms" for s in STAGES
+]
+
+
+def _resolve_config(config: str | Path | DetectorConfig | None) -> DetectorConfig:
+    if config is None:
+        return DetectorConfig()
+    if isinstance(config, DetectorConfig):
+        return config
+    from loopclosure.presets import PRESETS, get_preset
+
+    if isinstance(config, str) and config in PRESETS:
+        return get_preset(config)
+    return DetectorConfig.from_yaml(config)
+
+
+def _open(kind: str, path: Path, sequence: str):
+    accepts = inspect.signature(get_loader(kind)).parameters
+    options = {"sequence": sequence} if "sequence" in accepts else {}
+    return load_sequence(kind, path, **options)
+
+
+def _find_gt(path: Path, sequence: str, gt: str | Path | None, n_frames: int):
+    if gt is not None:
+        return load_loop_matrix(gt, n_frames=n_frames), Path(gt)
+    candidate = Path(path) / "loops" / f"{sequence}.npy"
+    if candidate.is_file():
+        return load_loop_matrix(candidate, n_frames=n_frames), candidate
+    return None, None
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    a = np.asarray(values, np.float64)
+    if a.size == 0:
+        return {"mean": 0.0, "p95": 0.0, "max": 0.0}
+    return {"mean": float(a.mean()), "p95": float(np.percentile(a, 95)), "max": float(a.max())}
+
+
+def run_detector(seq, detector: LoopDetector, max_frames: int | None, progress: bool):
+    """Feed the sequence's left images to the detector; corrupt frames are logged and skipped."""
+    n = len(seq) if max_frames is None else min(len(seq), int(max_frames))
+    frames = range(n)
+    if progress:
+        from tqdm import tqdm
+
+        frames = tqdm(frames, desc="loops", unit="frame")
+    results = []
+    for i in frames:
+        try:
+            frame = seq[i]
+        except DatasetError as exc:
+            log.warning("skipping frame %d: %s", i, exc)
+            continue
+        results.append(detector.process(frame.left, frame.index))
+    return results
+
+
+def _write_csv(path: Path, results) -> None:
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(CSV_FIELDS)
+        for r in results:
+            w.writerow(
+                [r.query_index, -1 if r.match_index is None else r.match_index, int(r.accepted),
+                 f"{r.similarity:.5f}", r.n_inliers, r.reason]
+                + [f"{r.timings_ms.get(s, 0.0):.3f}" for s in STAGES]
+            )
+
+
+def evaluate_results(results, gt: np.ndarray | None, config: DetectorConfig) -> dict:
+    """Counts, detector precision / recall at its tau, and the PR sweep over tau."""
+    q = np.array([r.query_index for r in results], np.int64)
+    m = np.array([-1 if r.match_index is None else r.match_index for r in results], np.int64)
+    inl = np.array([r.n_inliers for r in results], np.float64)
+    acc = np.array([r.accepted for r in results], bool)
+    out = {"n_queries": int(q.size), "n_detections": int(acc.sum())}
+    if gt is None:
+        return out
+    tol = config.temporal.tolerance_frames
+    scores = temporal_scores(q, m, inl, config.temporal.beta, tol)
+    keep = np.isfinite(scores)
+    curve = precision_recall_curve(q[keep], m[keep], scores[keep], gt, tol, processed=q)
+    tp = is_true_positive(gt, q[acc], m[acc], tol)
+    n_pos = int(positive_queries(gt, processed=q).size)
+    out.update(
+        n_gt_queries=n_pos,
+        true_positives=int(tp.sum()),
+        false_positives=int((~tp).sum()),
+        precision=float(tp.mean()) if tp.size else 1.0,
+        recall=float(tp.sum() / n_pos) if n_pos else 0.0,
+        recall_at_100_precision=curve.recall_at_100_precision(),
+        tau_at_100_precision=curve.threshold_at_100_precision(),
+        pr_curve=curve.to_dict(),
+    )
+    return out
+
+
+def run_loops(
+    kind: str,
+    path: str | Path,
+    sequence: str = "00",
+    gt: str | Path | None = None,
+    config: str | Path | DetectorConfig | None = None,
+    out: str | Path = Path("runs/loops"),
+    max_frames: int | None = None,
+    progress: bool = True,
+) -> dict:
+    """Run the detector over a sequence; write loops.csv, summary.json, pr.png; return summary."""
+    cfg = _resolve_config(config)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    seq = _open(kind, Path(path), sequence)
+    gt_matrix, gt_path = _find_gt(Path(path), sequence, gt, len(seq))
+    detector = LoopDetector(cfg, fps=seq.fps)
+    results = run_detector(seq, detector, max_frames, progress)
+    _write_csv(out / "loops.csv", results)
+    summary = {
+        "kind": kind,
+        "path": str(path),
+        "sequence": sequence,
+        "fps": float(seq.fps),
+        "ground_truth": None if gt_path is None else str(gt_path),
+        **evaluate_results(results, gt_matrix, cfg),
+        "timing_ms": {s: _stats([r.timings_ms.get(s, 0.0) for r in results]) for s in STAGES},
+        "features": detector.extractor.describe(),
+        "config": cfg.model_dump(mode="json"),
+    }
+    pr = summary.get("pr_curve")
+    if pr and pr["precision"]:
+        try:
+            from slam.plots import plot_pr_curve
+
+            plot_pr_curve(out / "pr.png", np.asarray(pr["precision"]), np.asarray(pr["recall"]),
+                          label=f"FILD++ ({cfg.features.backbone})", title=f"Loops {sequence}")
+            summary["pr_plot"] = str(out / "pr.png")
+        except ImportError as exc:  # plots are optional output
+            log.warning("no PR plot: %s", exc)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary

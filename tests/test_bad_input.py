@@ -1,0 +1,234 @@
+"""Broken files give a DatasetError that names the file and says what is wrong."""
+
+from __future__ import annotations
+
+import shutil
+from contextlib import contextmanager
+
+import cv2
+import numpy as np
+import pytest
+from conftest import shared_path
+from dataset_builders import fmt_row, write_kitti_tree, write_pcd
+
+from slam.datasets import DatasetError, load_sequence
+from slam.datasets.euroc import read_body_poses, read_sensor_yaml
+from slam.datasets.images import read_grey
+from slam.datasets.kitti import read_kitti_calib
+from slam.datasets.loop_truth import load_loop_matrix
+from slam.datasets.scans import read_kitti_bin, read_pcd, read_scan
+
+
+@contextmanager
+def raises_for(path, *words):
+    """Expect a DatasetError whose message names `path` and contains all `words`."""
+    with pytest.raises(DatasetError) as info:
+        yield info
+    msg = str(info.value)
+    assert str(path) in msg, msg
+    for word in words:
+        assert word in msg, msg
+
+
+def _seq(tmp_path):
+    write_kitti_tree(tmp_path, n=3)
+    return tmp_path / "sequences" / "00"
+
+
+def test_calib_without_p0(tmp_path):
+    seq = _seq(tmp_path)
+    calib = seq / "calib.txt"
+    calib.write_text(
+        "\n".join(ln for ln in calib.read_text().splitlines() if not ln.startswith("P0:"))
+    )
+    with raises_for(calib, "no P0"):
+        load_sequence("kitti", tmp_path)
+
+
+def test_calib_row_with_wrong_count(tmp_path):
+    calib = tmp_path / "calib.txt"
+    calib.write_text("P0: 1 0 0 0 0 1 0 0 0 0 1\n")
+    with raises_for(calib, "line 1", "P0", "expected 12", "got 11"):
+        read_kitti_calib(calib)
+
+
+def test_pose_row_with_11_numbers(tmp_path):
+    _seq(tmp_path)
+    poses = tmp_path / "poses" / "00.txt"
+    rows = poses.read_text().splitlines()
+    rows[1] = " ".join(rows[1].split()[:11])
+    poses.write_text("\n".join(rows) + "\n")
+    with raises_for(poses, "line 2", "12", "11"):
+        load_sequence("kitti", tmp_path)
+
+
+def test_nan_in_pose_file(tmp_path):
+    _seq(tmp_path)
+    poses = tmp_path / "poses" / "00.txt"
+    rows = poses.read_text().splitlines()
+    rows[2] = rows[2].replace(rows[2].split()[3], "nan", 1)
+    poses.write_text("\n".join(rows) + "\n")
+    with raises_for(poses, "line 3", "NaN"):
+        load_sequence("kitti", tmp_path)
+    tum = tmp_path / "p.tum"
+    tum.write_text("0 0 0 0 0 0 0 1\n0.1 nan 0 0 0 0 0 1\n0.2 0 0 0 0 0 0 1\n")
+    with raises_for(tum, "line 2", "NaN"):
+        load_sequence("folder", tmp_path / "sequences" / "00" / "image_0", poses=tum)
+
+
+def test_pose_count_mismatch(tmp_path):
+    _seq(tmp_path)
+    poses = tmp_path / "poses" / "00.txt"
+    poses.write_text("\n".join(poses.read_text().splitlines()[:2]) + "\n")
+    with raises_for(poses, "2 poses but 3 images"):
+        load_sequence("kitti", tmp_path)
+
+
+def test_times_count_mismatch(tmp_path):
+    seq = _seq(tmp_path)
+    (seq / "times.txt").write_text("0.0\n0.1\n")
+    with raises_for(seq / "times.txt", "2 timestamps but 3 images"):
+        load_sequence("kitti", tmp_path)
+
+
+def test_unreadable_png(tmp_path):
+    seq = _seq(tmp_path)
+    bad = seq / "image_0" / "000001.png"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\n" + b"garbage" * 10)
+    s = load_sequence("kitti", tmp_path)  # construction reads only frame 0
+    assert s[0].left.shape == (24, 40)
+    with raises_for(bad, "unreadable or corrupt image"):
+        s[1]
+    with raises_for(tmp_path / "none.png", "not found"):
+        read_grey(tmp_path / "none.png")
+
+
+def test_missing_image_folder(tmp_path):
+    seq = _seq(tmp_path)
+    shutil.rmtree(seq / "image_0")
+    with raises_for(seq / "image_0", "image folder not found"):
+        load_sequence("kitti", tmp_path)
+    with raises_for(tmp_path / "nowhere", "image folder not found"):
+        load_sequence("folder", tmp_path / "nowhere")
+    (tmp_path / "empty").mkdir()
+    with raises_for(tmp_path / "empty", "no image files"):
+        load_sequence("folder", tmp_path / "empty")
+
+
+def test_right_images_do_not_match(tmp_path):
+    seq = _seq(tmp_path)
+    (seq / "image_1" / "000002.png").unlink()
+    with raises_for(seq / "image_1", "do not match"):
+        load_sequence("kitti", tmp_path)
+
+
+def test_truncated_bin(tmp_path):
+    seq = _seq(tmp_path)
+    scan = seq / "velodyne" / "000002.bin"
+    scan.write_bytes(scan.read_bytes()[:-6])
+    with raises_for(scan, "not a multiple of 16"):
+        read_kitti_bin(scan)
+    s = load_sequence("kitti", tmp_path)
+    with raises_for(scan, "truncated"):
+        s[2]
+
+
+def test_pcd_unknown_field_layout(tmp_path):
+    data = np.zeros(4, dtype=[("a", "<f4"), ("b", "<f4"), ("c", "<f4")])
+    no_xyz = tmp_path / "abc.pcd"
+    write_pcd(no_xyz, [("a", "F", 4), ("b", "F", 4), ("c", "F", 4)], data)
+    with raises_for(no_xyz, "unknown PCD field layout", "no x/y/z"):
+        read_scan(no_xyz)
+    odd = tmp_path / "odd.pcd"
+    odd.write_text(
+        "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F X\nCOUNT 1 1 1\n"
+        "WIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA ascii\n1 2 3\n"
+    )
+    with raises_for(odd, "unknown PCD field layout", "'z'"):
+        read_pcd(odd)
+    short = tmp_path / "short.pcd"
+    short.write_text(
+        "VERSION 0.7\nFIELDS x y z\nSIZE 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+        "WIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA ascii\n1 2 3\n"
+    )
+    with raises_for(short, "unknown PCD field layout", "2 SIZE"):
+        read_pcd(short)
+
+
+def test_pcd_truncated_compressed_and_bad_ascii(tmp_path):
+    xyz = np.ones(10, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
+    fields = [("x", "F", 4), ("y", "F", 4), ("z", "F", 4)]
+    cut = tmp_path / "cut.pcd"
+    write_pcd(cut, fields, xyz)
+    cut.write_bytes(cut.read_bytes()[:-5])
+    with raises_for(cut, "truncated binary PCD"):
+        read_pcd(cut)
+    comp = tmp_path / "comp.pcd"
+    write_pcd(comp, fields, xyz, mode="binary_compressed")
+    with raises_for(comp, "binary_compressed"):
+        read_pcd(comp)
+    rows = tmp_path / "rows.pcd"
+    write_pcd(rows, fields, xyz, mode="ascii")
+    rows.write_text(rows.read_text().replace("POINTS 10", "POINTS 11"))
+    with raises_for(rows, "header says 11 points"):
+        read_pcd(rows)
+    with raises_for(tmp_path / "x.ply", "unknown scan format"):
+        read_scan(tmp_path / "x.ply")
+
+
+def test_euroc_bad_yaml_and_poses(tmp_path):
+    src = shared_path("euroc_loop_pairs")
+    bad = tmp_path / "sensorLeft.yaml"
+    bad.write_text(src.joinpath("sensorLeft.yaml").read_text().replace("intrinsics:", "intr:"))
+    with raises_for(bad, "missing key 'intrinsics'"):
+        read_sensor_yaml(bad)
+    fish = tmp_path / "fish.yaml"
+    fish.write_text(
+        src.joinpath("sensorLeft.yaml").read_text().replace("radial-tangential", "equidistant")
+    )
+    with raises_for(fish, "unsupported distortion_model"):
+        read_sensor_yaml(fish)
+    poses = tmp_path / "body_poses_tum.txt"
+    poses.write_text("img_0 1403715386762142976 1 2 3 0.5 0.5 0.5 0.9\n")
+    with raises_for(poses, "line 1", "quaternion"):
+        read_body_poses(poses)
+    for name in ("left_img_0.png", "right_img_0.png", "sensorLeft.yaml", "sensorRight.yaml"):
+        shutil.copy(src / name, tmp_path / name)
+    poses.write_text("img_7 1403715386762142976 1 2 3 0 0 0 1\n")
+    with raises_for(poses, "no pose for image stem", "img_0"):
+        load_sequence("euroc", tmp_path)
+    poses.unlink()
+    cv2.imwrite(str(tmp_path / "left_img_0.png"), np.zeros((10, 10), np.uint8))
+    s = load_sequence("euroc", tmp_path)
+    with raises_for(tmp_path / "left_img_0.png", "752x480"):
+        s[0]
+
+
+def test_bad_loop_ground_truth(tmp_path):
+    np.save(tmp_path / "rect.npy", np.zeros((3, 4), np.uint8))
+    with raises_for(tmp_path / "rect.npy", "square"):
+        load_loop_matrix(tmp_path / "rect.npy")
+    np.save(tmp_path / "two.npy", np.full((3, 3), 2, np.uint8))
+    with raises_for(tmp_path / "two.npy", "0 or 1"):
+        load_loop_matrix(tmp_path / "two.npy")
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("3 1\n")
+    with raises_for(pairs, "needs n_frames"):
+        load_loop_matrix(pairs)
+    pairs.write_text("3 1\n9 2\n")
+    with raises_for(pairs, "line 2", "(9, 2)"):
+        load_loop_matrix(pairs, n_frames=5)
+    v73 = tmp_path / "v73.mat"
+    v73.write_bytes(b"MATLAB 7.3 MAT-file".ljust(512, b" ") + b"\x89HDF\r\n\x1a\n" + bytes(64))
+    with raises_for(v73, "v7.3"):
+        load_loop_matrix(v73)
+
+
+def test_scans_pose_file_too_short(tmp_path):
+    scans = tmp_path / "Scans"
+    scans.mkdir()
+    np.zeros((5, 4), np.float32).tofile(scans / "000004.bin")
+    eye = fmt_row(np.eye(4)[:3].ravel())
+    (tmp_path / "poses.txt").write_text("\n".join([eye] * 3) + "\n")
+    with raises_for(tmp_path / "poses.txt", "3 pose rows", "needs row 4"):
+        load_sequence("scans", tmp_path)

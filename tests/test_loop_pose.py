@@ -1,0 +1,180 @@
+"""Metric loop relative poses against ground truth, and their rejection reasons."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from conftest import shared_path
+
+from odometry.geometry import se3_exp, se3_inverse, so3_log
+from odometry.loop_pose import (
+    LoopPoseConfig,
+    estimate_loop_pose,
+    pose_fundamental,
+    refine_with_icp,
+)
+from odometry.types import LoopPose
+
+
+def rot_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.linalg.norm(so3_log(R))))
+
+
+def orb_pairs(query: np.ndarray, match: np.ndarray, n: int = 2000):
+    """Keypoint pairs standing in for the detector's: ORB + ratio test + RANSAC F."""
+    orb = cv2.ORB_create(n)
+    kq, dq = orb.detectAndCompute(query, None)
+    km, dm = orb.detectAndCompute(match, None)
+    pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(dq, dm, k=2)
+    good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.8 * p[1].distance]
+    pq = np.float32([kq[g.queryIdx].pt for g in good])
+    pm = np.float32([km[g.trainIdx].pt for g in good])
+    if len(good) < 8:
+        return pq, pm, None
+    cv2.setRNGSeed(0)
+    F, mask = cv2.findFundamentalMat(pm, pq, cv2.FM_RANSAC, 1.5, 0.999)
+    if F is None or F.shape != (3, 3):
+        return pq, pm, None
+    keep = mask.ravel() > 0
+    return pq[keep], pm[keep], F
+
+
+@pytest.fixture(scope="module")
+def euroc():
+    from slam.datasets.factory import load_sequence
+
+    return load_sequence("euroc", shared_path("euroc_loop_pairs"))
+
+
+def euroc_loop(seq, q: int, m: int, **kw) -> tuple[LoopPose, np.ndarray]:
+    fq, fm = seq[q], seq[m]
+    kq, km, F = orb_pairs(fq.left, fm.left)
+    cal = seq.calibration
+    lp = estimate_loop_pose(q, m, kq, km, cal.K, baseline_m=cal.baseline_m, match_left=fm.left,
+                            match_right=fm.right, F=F, **kw)
+    return lp, se3_inverse(fm.gt_pose) @ fq.gt_pose
+
+
+@pytest.mark.parametrize("q,m", [(0, 1), (2, 3)])
+@pytest.mark.parametrize("extra", [False, True])
+def test_euroc_true_loops_within_3deg_15cm(euroc, q, m, extra):
+    """img_0 <-> img_1 (0.41 m, 37.5 deg) and img_2 <-> img_3 (0.32 m, 15.6 deg) vs Vicon."""
+    kw = {"query_left": euroc[q].left} if extra else {}
+    lp, gt = euroc_loop(euroc, q, m, **kw)
+    assert lp.ok, lp.reason
+    assert lp.method == "stereo" and lp.n_inliers >= 100
+    assert rot_deg(lp.T_match_query[:3, :3].T @ gt[:3, :3]) < 3.0
+    assert np.linalg.norm(lp.T_match_query[:3, 3] - gt[:3, 3]) < 0.15
+    assert lp.rmse_px < 1.5
+    ev = np.linalg.eigvalsh(lp.covariance)
+    assert np.all(ev > 0) and np.sqrt(ev.max()) < 0.05
+
+
+def test_euroc_non_loop_is_rejected(euroc):
+    """img_0 vs img_2 (3.4 m, 152 deg apart) is not a loop."""
+    lp, _ = euroc_loop(euroc, 0, 2, query_left=euroc[0].left)
+    assert not lp.ok and lp.reason
+    assert np.all(np.diag(lp.covariance) >= 1e5)
+
+
+def test_euroc_rejection_reasons(euroc):
+    f0, f1 = euroc[0], euroc[1]
+    cal = euroc.calibration
+    kq, km, F = orb_pairs(f0.left, f1.left)
+    stereo = {"baseline_m": cal.baseline_m, "match_left": f1.left, "match_right": f1.right}
+
+    few = estimate_loop_pose(0, 1, kq[:12], km[:12], cal.K, F=F, **stereo)
+    assert not few.ok and "too few 3-D points" in few.reason
+
+    band = np.abs(kq[:, 1] - np.median(kq[:, 1])) < 4  # one image row band
+    flat = estimate_loop_pose(0, 1, kq[band], km[band], cal.K, F=F, **stereo)
+    assert not flat.ok and "degenerate geometry" in flat.reason, flat.reason
+
+    # F of a different motion: the pairs are not its inliers / PnP disagrees with it
+    wrong_F = pose_fundamental(se3_exp([0.0, 0.3, 0.0, 0.3, 0.0, 0.0]), cal.K)
+    bad_f = estimate_loop_pose(0, 1, kq, km, cal.K, F=wrong_F, **stereo)
+    assert not bad_f.ok and "PnP disagrees with F" in bad_f.reason, bad_f.reason
+
+    rng = np.random.default_rng(0)
+    noisy = estimate_loop_pose(0, 1, kq + rng.normal(0, 6.0, kq.shape), km, cal.K, **stereo)
+    assert not noisy.ok
+    assert "PnP" in noisy.reason or "RMSE" in noisy.reason, noisy.reason
+
+    with pytest.raises(ValueError, match="query_keypoints"):
+        estimate_loop_pose(0, 1, kq[:, :1], km, cal.K)
+    with pytest.raises(ValueError, match="differ in length"):
+        estimate_loop_pose(0, 1, kq[:5], km, cal.K)
+    with pytest.raises(ValueError, match="match_right"):
+        estimate_loop_pose(0, 1, kq, km, cal.K, baseline_m=0.11, match_left=f1.left,
+                           match_right=f1.right[:100])
+
+
+def two_view(rng: np.random.Generator, T_match_query: np.ndarray, K: np.ndarray, n: int = 300,
+             noise_px: float = 0.5):
+    """Random 3-D points seen by both cameras, projected with pixel noise."""
+    X = np.c_[rng.uniform(-8, 8, n), rng.uniform(-3, 3, n), rng.uniform(6, 30, n)]  # match
+    Y = X @ se3_inverse(T_match_query)[:3, :3].T + se3_inverse(T_match_query)[:3, 3]
+    keep = Y[:, 2] > 1
+    X, Y = X[keep], Y[keep]
+
+    def proj(P):
+        uv = P[:, :2] / P[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+        return uv + rng.normal(0, noise_px, uv.shape)
+
+    return proj(Y), proj(X)
+
+
+def test_mono_essential_direction_and_free_scale():
+    rng = np.random.default_rng(1)
+    K = np.array([[718.9, 0, 607.2], [0, 718.9, 185.2], [0, 0, 1.0]])
+    T = se3_exp([0.02, -0.25, 0.03, 1.5, 0.1, -2.0])  # 14 deg yaw, 2.5 m
+    kq, km = two_view(rng, T, K)
+    lp = estimate_loop_pose(5, 1, kq, km, K)
+    assert lp.ok and lp.method == "mono-essential", lp.reason
+    assert rot_deg(lp.T_match_query[:3, :3].T @ T[:3, :3]) < 0.5
+    t = lp.T_match_query[:3, 3]
+    assert abs(np.linalg.norm(t) - 1.0) < 1e-9
+    assert np.degrees(np.arccos(t @ T[:3, 3] / np.linalg.norm(T[:3, 3]))) < 3.0
+    # scale direction (translation direction in the query frame) is unconstrained
+    u = lp.T_match_query[:3, :3].T @ t
+    assert u @ lp.covariance[3:, 3:] @ u > 1e5
+    w, V = np.linalg.eigh(lp.covariance)
+    assert abs(abs(V[3:, -1] @ u) - 1) < 1e-6 and w[-2] < 1e-2
+    # same answer from the fundamental matrix when given
+    lp_f = estimate_loop_pose(5, 1, kq, km, K, F=pose_fundamental(T, K))
+    assert lp_f.ok and rot_deg(lp_f.T_match_query[:3, :3].T @ T[:3, :3]) < 0.5
+
+
+@pytest.fixture(scope="module")
+def kaist_pair():
+    from slam.datasets.scans import read_pcd
+    from slam.trajectory import read_kitti_poses
+
+    root = shared_path("lidar_kaist03")
+    poses = read_kitti_poses(root / "optimized_poses.txt")
+    return (read_pcd(root / "Scans" / "000010.pcd"), read_pcd(root / "Scans" / "000006.pcd"),
+            se3_inverse(poses[6]) @ poses[10])
+
+
+def test_icp_refines_a_visual_estimate_on_real_scans(kaist_pair):
+    """Scan 10 against scan 6 (4.7 m apart): ICP from a 0.3 m / 3 deg-off initial guess."""
+    q_scan, m_scan, gt = kaist_pair
+    init = gt @ se3_exp([0.01, -0.03, 0.04, 0.2, -0.2, 0.1])
+    vis = LoopPose(10, 6, init, np.eye(6) * 1e-2, True, "stereo")
+    out = refine_with_icp(vis, q_scan, m_scan)
+    assert out.ok and out.method == "stereo+icp" and out.icp_fitness > 0.5
+    assert np.linalg.norm(out.T_match_query[:3, 3] - gt[:3, 3]) < 0.05
+    assert rot_deg(out.T_match_query[:3, :3].T @ gt[:3, :3]) < 0.3
+    assert np.all(np.linalg.eigvalsh(out.covariance) > 0)
+    assert np.sqrt(np.diag(out.covariance)[3:]).max() < 0.1
+    # with a camera extrinsic the same refinement comes back in the camera frame
+    X = se3_exp([1.2, -1.2, 1.2, 0.1, -0.3, 0.2])
+    vis_c = LoopPose(10, 6, X @ init @ se3_inverse(X), np.eye(6), True, "stereo")
+    out_c = refine_with_icp(vis_c, q_scan, m_scan, T_cam_lidar=X)
+    np.testing.assert_allclose(out_c.T_match_query, X @ out.T_match_query @ se3_inverse(X),
+                               atol=1e-3)
+    # a wrong visual estimate (10 m off) finds no overlap: rejected
+    far = LoopPose(10, 6, gt @ se3_exp([0, 0, 0, 10.0, 0, 0]), np.eye(6), True, "stereo")
+    bad = refine_with_icp(far, q_scan, m_scan, config=LoopPoseConfig(icp_max_distance_m=0.5))
+    assert not bad.ok and "ICP fitness" in bad.reason

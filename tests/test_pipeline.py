@@ -1,0 +1,84 @@
+"""End to end on the synthetic world in KITTI layout: the whole pipeline corrects drift.
+
+Ground truth: the world's exact poses and loop labels (loops/00.npy).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from slam.config import SlamConfig
+from slam.datasets.factory import load_sequence
+from slam.graph import PoseGraph
+from slam.odometry_sources import make_odometry_source
+from slam.pipeline import Pipeline
+from slam.run import run_sequence
+
+OUTPUT_FILES = ["poses_odometry.txt", "poses_corrected.txt", "poses_odometry_tum.txt",
+                "poses_corrected_tum.txt", "loops.csv", "graph.g2o", "summary.json",
+                "trajectory.png", "ate_along_path.png", "timing.png", "pr_curve.png"]
+
+
+@pytest.fixture(scope="module")
+def full_run(synthetic_kitti, tmp_path_factory):
+    """kitti_correction.py (stereo VO + FILD++ + loop pose + iSAM2) over the synthetic world."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+    import kitti_correction
+
+    out = tmp_path_factory.mktemp("kitti_correction")
+    summary = kitti_correction.main([str(synthetic_kitti), "--sequence", "00", "--out", str(out)])
+    return out, summary
+
+
+def test_full_pipeline_corrects_drift(full_run):
+    out, summary = full_run
+    assert summary["n_loops_accepted"] >= 5
+    assert summary["n_loops_accepted_false"] == 0
+    assert summary["ate_corrected_m"] <= 0.25 * summary["ate_odometry_m"]
+    assert summary["recall_at_100_precision"] >= 0.9
+
+
+def test_run_writes_every_output(full_run):
+    out, summary = full_run
+    for name in OUTPUT_FILES:
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    saved = json.loads((out / "summary.json").read_text())
+    for key in ("ate_odometry_m", "ate_corrected_m", "n_loops_accepted", "n_loops_rejected",
+                "timing_ms", "config"):
+        assert key in saved
+    for stage in ("odometry", "detector", "loop_pose", "graph", "total"):
+        assert saved["timing_ms"][stage]["mean"] >= 0
+    corrected = np.loadtxt(out / "poses_corrected.txt")
+    assert corrected.shape == (saved["n_frames"], 12)
+
+
+def test_gt_noisy_odometry_is_deterministic_and_drifts(synthetic_kitti):
+    """Back-end study mode: gt-noisy odometry drifts, identically for the same seed."""
+    seq = load_sequence("kitti", synthetic_kitti, sequence="00")
+    cfg = SlamConfig()
+    runs = []
+    for _ in range(2):
+        src = make_odometry_source("gt-noisy", seq, cfg.gt_noise)
+        pipe = Pipeline(seq, src, detector=None, graph=PoseGraph(cfg.graph), max_frames=200)
+        runs.append(pipe.run())
+    np.testing.assert_array_equal(runs[0].odometry_poses, runs[1].odometry_poses)
+    gt = seq.gt_poses[:200]
+    end_err = np.linalg.norm(runs[0].odometry_poses[-1, :3, 3] - gt[-1, :3, 3])
+    assert end_err > 0.01  # noise was applied
+    np.testing.assert_allclose(runs[0].corrected_poses, runs[0].odometry_poses, atol=1e-6)
+
+
+def test_run_sequence_odometry_only(synthetic_kitti, tmp_path):
+    cfg = SlamConfig()
+    cfg.run.detect_loops = False
+    summary = run_sequence("kitti", synthetic_kitti, tmp_path, config=cfg, odometry="gt-noisy",
+                           max_frames=120)
+    assert summary["n_frames"] == 120
+    assert summary["n_loops_accepted"] == 0
+    assert summary["ate_corrected_m"] == pytest.approx(summary["ate_odometry_m"], rel=1e-6)
