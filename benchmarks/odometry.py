@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import sys
@@ -34,10 +35,24 @@ from slam.datasets.factory import load_sequence
 DATA = REPO.parent / "shared" / "data"
 
 
-def stats(ms: list[float]) -> dict:
-    a = np.asarray(ms, dtype=np.float64)
+class Clock:
+    """Wall and process-CPU milliseconds of a block (CPU sums all threads of the process)."""
+
+    def __enter__(self):
+        self.w, self.c = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, *exc):
+        self.wall = 1e3 * (time.perf_counter() - self.w)
+        self.cpu = 1e3 * (time.process_time() - self.c)
+
+
+def stats(clocks: list[Clock]) -> dict:
+    a = np.asarray([c.wall for c in clocks], dtype=np.float64)
+    cpu = np.asarray([c.cpu for c in clocks], dtype=np.float64)
     return {"n": int(a.size), "mean_ms": float(a.mean()), "median_ms": float(np.median(a)),
-            "p95_ms": float(np.percentile(a, 95)), "hz": float(1e3 / a.mean())}
+            "p95_ms": float(np.percentile(a, 95)), "hz": float(1e3 / a.mean()),
+            "cpu_mean_ms": float(cpu.mean())}
 
 
 def bench_stereo_vo() -> dict:
@@ -50,9 +65,9 @@ def bench_stereo_vo() -> dict:
         vo = StereoOdometry(s.calibration.K, s.calibration.baseline_m)
         ms = []
         for i, (left, right) in enumerate(frames):
-            t0 = time.perf_counter()
-            vo.step(left, right, i)
-            ms.append(1e3 * (time.perf_counter() - t0))
+            with Clock() as c:
+                vo.step(left, right, i)
+            ms.append(c)
         out[f"stereo_vo_kitti_{seq}"] = {**stats(ms[1:]), "resolution": list(frames[0][0].shape)}
     return out
 
@@ -69,9 +84,9 @@ def bench_lidar(threads: int) -> dict:
         for _ in range(reps):
             odo = LidarOdometry(cfg)
             for i, pts in enumerate(seq_scans):
-                t0 = time.perf_counter()
-                st = odo.step(pts, i)
-                total.append(1e3 * (time.perf_counter() - t0))
+                with Clock() as c:
+                    st = odo.step(pts, i)
+                total.append(c)
                 reg.append(st.timings_ms.get("register", np.nan))
         out[f"kiss_icp_{name}"] = {**stats(total), "register_mean_ms": float(np.nanmean(reg)),
                                    "points_per_scan": int(np.mean([len(s) for s in seq_scans]))}
@@ -114,12 +129,13 @@ def bench_loops(seq, pairs: list[tuple[int, int]], name: str, extra: bool) -> di
         kw = {"query_left": fq.left} if extra else {}
         if fq.lidar is not None and fm.lidar is not None:
             kw.update(query_scan=fq.lidar, match_scan=fm.lidar, T_cam_lidar=cal.T_cam_lidar)
-        t0 = time.perf_counter()
-        lp = estimate_loop_pose(q, m, kq, km, cal.K, baseline_m=cal.baseline_m,
-                                match_left=fm.left, match_right=fm.right, F=F, config=cfg, **kw)
-        ms.append(1e3 * (time.perf_counter() - t0))
+        with Clock() as c:
+            lp = estimate_loop_pose(q, m, kq, km, cal.K, baseline_m=cal.baseline_m,
+                                    match_left=fm.left, match_right=fm.right, F=F, config=cfg,
+                                    **kw)
+        ms.append(c)
         row = {"query": q, "match": m, "ok": lp.ok, "method": lp.method, "reason": lp.reason,
-               "n_inliers": lp.n_inliers, "ms": ms[-1]}
+               "n_inliers": lp.n_inliers, "ms": c.wall, "timings_ms": lp.timings_ms}
         if fq.gt_pose is not None and fm.gt_pose is not None:
             gt = np.linalg.inv(fm.gt_pose) @ fq.gt_pose
             row["rot_err_deg"], row["trans_err_m"] = loop_errors(lp, gt)
@@ -156,15 +172,17 @@ def main() -> None:
         syn = load_sequence("kitti", args.synthetic)
         results.update(bench_loops(syn, synthetic_pairs(args.synthetic, 20), "synthetic",
                                    extra=False))
-    results["_meta"] = {"threads": args.threads, "machine": platform.processor() or
+    results["_meta"] = {"threads": args.threads, "load_avg_1min": os.getloadavg()[0],
+                        "cpu_count": os.cpu_count(), "machine": platform.processor() or
                         platform.machine(), "peak_rss_mb":
                         resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
-    print(f"{'benchmark':32s} {'n':>4s} {'mean ms':>9s} {'median':>9s} {'p95':>9s} {'Hz':>7s}")
+    print(f"{'benchmark':32s} {'n':>4s} {'mean ms':>9s} {'median':>9s} {'p95':>9s} {'Hz':>7s}"
+          f" {'cpu ms':>8s}")
     for k, v in results.items():
         if k.startswith("_"):
             continue
         print(f"{k:32s} {v['n']:4d} {v['mean_ms']:9.1f} {v['median_ms']:9.1f} "
-              f"{v['p95_ms']:9.1f} {v['hz']:7.1f}")
+              f"{v['p95_ms']:9.1f} {v['hz']:7.1f} {v['cpu_mean_ms']:8.1f}")
         for row in v.get("loops", []):
             err = (f" rot {row['rot_err_deg']:.2f} deg, t {row['trans_err_m']:.3f} m of "
                    f"{row['dist_m']:.2f} m" if "rot_err_deg" in row and row["ok"] else "")

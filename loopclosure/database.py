@@ -6,13 +6,13 @@ N_non = round(psi * fps) frames. Before query i is searched, the FIFO releases i
 entries into HNSW while it holds >= max(N_non, 1) frames, so query i can only retrieve frames
 j with i - j >= N_non (counting processed frames); query i itself is pushed after its search.
 
-Local-feature storage, per feature: keypoints as uint16 of round(2 x) (exact for the integer
-and half-integer receptive-field centres of CNN features; at most 0.25 px rounding for
-sub-pixel detectors such as SIFT; coordinates 0..32767.5 px, sub-pixel negatives down to -1 px
-at the border are clipped to 0), descriptors as float16
-(2 B x D) or int8 (x127, 1 B x D, re-normalised on read) and float16 scores. A frame is capped
+Local-feature storage, per feature: keypoints as uint16 of round(2 x): exact for integer and
+half-integer positions, at most 0.25 px rounding otherwise (the CNN extractor's receptive-field
+centres at local scale 1.4 are not on a half-pixel grid, SIFT is sub-pixel); coordinates
+0..32767.5 px, border values down to -1 px are clipped to 0. Descriptors as int8 (default;
+x127, re-normalised on read, max abs error 0.004) or float16; scores float16. A frame is capped
 at `max_bytes_per_frame` (64 KiB) by keeping its highest-scored features: with D = 40 that is
-762 features in float16 (86 B each) or 1424 in int8 (46 B each).
+1424 features in int8 (46 B each, so all 1000 fit in 46 KB) or 762 in float16 (86 B each).
 """
 
 from __future__ import annotations

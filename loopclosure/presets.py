@@ -1,7 +1,8 @@
 """Named detector presets (`fildslam loops --config NAME` accepts these names too).
 
-- "default": DetectorConfig() - paper parameters, MAGSAC++ RANSAC (measured better).
-- "paper": the paper's pipeline as published: OpenCV FM_RANSAC.
+- "default" / "paper": DetectorConfig() - the paper's parameters and its RANSAC (OpenCV
+  FM_RANSAC, which also measured better than MAGSAC++ for re-ranking).
+- "magsac": the same with OpenCV USAC_MAGSAC (MAGSAC++).
 - "fast": the paper's low-cost scales (s_g = s_l = 0.25, 8 ms extraction in the paper), at
   most 500 local features, ef = 20 (the value the paper's text selects).
 - "sift": SIFT local features (128-d) instead of attention features; int8 local store with a
@@ -20,8 +21,8 @@ def _default() -> DetectorConfig:
     return DetectorConfig()
 
 
-def _paper() -> DetectorConfig:
-    return DetectorConfig.model_validate({"ransac": {"method": "FM_RANSAC"}})
+def _magsac() -> DetectorConfig:
+    return DetectorConfig.model_validate({"ransac": {"method": "USAC_MAGSAC"}})
 
 
 def _fast() -> DetectorConfig:
@@ -50,7 +51,8 @@ def _xfeat() -> DetectorConfig:
 
 PRESETS: dict[str, Callable[[], DetectorConfig]] = {
     "default": _default,
-    "paper": _paper,
+    "paper": _default,
+    "magsac": _magsac,
     "fast": _fast,
     "sift": _sift,
     "xfeat": _xfeat,

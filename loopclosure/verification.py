@@ -8,6 +8,7 @@ Convention: F maps match points to epipolar lines in the query, x_query^T F x_ma
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field
 
@@ -17,7 +18,10 @@ import numpy as np
 from loopclosure.config import MatchingConfig, RansacConfig
 from loopclosure.types import LocalFeatures
 
+log = logging.getLogger(__name__)
+
 MIN_POINTS_F = 8
+DEGENERATE_SPREAD_PX = 2.0  # inliers whose minor-axis spread (std, px) is below this: no F
 
 _METHODS = {
     "FM_RANSAC": cv2.FM_RANSAC,
@@ -93,17 +97,33 @@ def estimate_fundamental(
     if n < MIN_POINTS_F:
         return None, np.zeros(n, bool)
     cv2.setRNGSeed(int(seed))
-    F, mask = cv2.findFundamentalMat(
-        pts_match,
-        pts_query,
-        method=_METHODS[config.method],
-        ransacReprojThreshold=config.threshold_px,
-        confidence=config.confidence,
-        maxIters=config.max_iters,
-    )
+    try:
+        F, mask = cv2.findFundamentalMat(
+            pts_match,
+            pts_query,
+            method=_METHODS[config.method],
+            ransacReprojThreshold=config.threshold_px,
+            confidence=config.confidence,
+            maxIters=config.max_iters,
+        )
+    except cv2.error as exc:  # USAC asserts on degenerate samples: no model, not a crash
+        log.debug("findFundamentalMat failed on %d points: %s", n, exc)
+        return None, np.zeros(n, bool)
     if F is None or F.shape != (3, 3) or mask is None:
         return None, np.zeros(n, bool)
-    return F, mask.reshape(-1).astype(bool)
+    mask = mask.reshape(-1).astype(bool)
+    if _degenerate(pts_query[mask]) or _degenerate(pts_match[mask]):
+        return None, np.zeros(n, bool)
+    return F, mask
+
+
+def _degenerate(pts: np.ndarray, min_spread_px: float = DEGENERATE_SPREAD_PX) -> bool:
+    """Inliers (nearly) on one line or point leave F undetermined: reject such models."""
+    if len(pts) < MIN_POINTS_F:
+        return True
+    centred = pts - pts.mean(axis=0)
+    minor = np.linalg.svd(centred, compute_uv=False)[-1] / np.sqrt(len(pts))
+    return bool(minor < min_spread_px)
 
 
 def verify(

@@ -218,6 +218,57 @@ def refine_pose(
     return T, cov, rmse, per_point
 
 
+def pnp_ransac(
+    points3d: np.ndarray,
+    points2d: np.ndarray,
+    K: np.ndarray,
+    *,
+    T_guess: np.ndarray | None = None,
+    reproj_threshold_px: float = 2.0,
+    ransac_iterations: int = 200,
+    confidence: float = 0.999,
+    min_inliers: int = 20,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """RANSAC (AP3P) pose T_ref_cam and its inlier mask, without refinement.
+
+    T_guess (a prior T_ref_cam) wins when it explains more points than the RANSAC pose.
+    Raises PnPError with fewer than `min_inliers` inliers.
+    """
+    X = np.ascontiguousarray(points3d, dtype=np.float64).reshape(-1, 3)
+    uv = np.ascontiguousarray(points2d, dtype=np.float64).reshape(-1, 2)
+    if X.shape[0] != uv.shape[0]:
+        raise ValueError(f"PnP: {X.shape[0]} 3-D points but {uv.shape[0]} 2-D points")
+    good = np.isfinite(X).all(axis=1) & np.isfinite(uv).all(axis=1) & (X[:, 2] > 0)
+    idx = np.flatnonzero(good)
+    if len(idx) < max(min_inliers, 6):
+        raise PnPError(f"too few valid correspondences for PnP: {len(idx)} < {min_inliers}")
+    cv2.setRNGSeed(int(seed))
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(
+        X[idx], uv[idx], np.asarray(K, dtype=np.float64), None,
+        iterationsCount=int(ransac_iterations), reprojectionError=float(reproj_threshold_px),
+        confidence=float(confidence), flags=cv2.SOLVEPNP_AP3P,
+    )
+    candidates = []
+    if ok and inl is not None and len(inl) >= 6:
+        T_cam_ref = np.eye(4)
+        T_cam_ref[:3, :3] = cv2.Rodrigues(rvec)[0]
+        T_cam_ref[:3, 3] = tvec.reshape(3)
+        candidates.append(se3_inverse(T_cam_ref))
+    if T_guess is not None:
+        candidates.append(np.asarray(T_guess, dtype=np.float64))
+    best_T, best_n, mask = None, -1, np.zeros(len(X), dtype=bool)
+    for T in candidates:
+        m = _reprojection_error(se3_inverse(T), X[idx], uv[idx], K) < reproj_threshold_px
+        if m.sum() > best_n:
+            best_T, best_n = T, int(m.sum())
+            mask[:] = False
+            mask[idx[m]] = True
+    if best_T is None or best_n < min_inliers:
+        raise PnPError(f"too few PnP inliers: {max(best_n, 0)} < {min_inliers}")
+    return best_T, mask
+
+
 def pnp_ransac_refine(
     points3d: np.ndarray,
     points2d: np.ndarray,
@@ -240,63 +291,31 @@ def pnp_ransac_refine(
     points3d: (N, 3) in the reference frame; points2d: (N, 2) pixels in the observing (left)
     camera; u_right: optional (N,) right-image x of the same points (NaN where unknown) for
     a rectified stereo camera with `baseline_m`, adding one residual per point.
-    T_guess: optional prior T_ref_cam; its inliers are kept when it explains more points
-    than the RANSAC hypothesis. Returns `PnPResult(T_ref_cam, inlier_mask, covariance, rmse)`.
-    Raises PnPError when fewer than `min_inliers` points agree.
+    T_guess: optional prior T_ref_cam, kept when it explains more points than RANSAC's pose.
+    RANSAC (`pnp_ransac`), Gauss-Newton refinement on the inliers, inlier re-selection at the
+    refined pose, final refinement. Returns `PnPResult(T_ref_cam, inlier_mask, covariance,
+    rmse)`; raises PnPError when fewer than `min_inliers` points agree.
     """
     X = np.ascontiguousarray(points3d, dtype=np.float64).reshape(-1, 3)
     uv = np.ascontiguousarray(points2d, dtype=np.float64).reshape(-1, 2)
-    if X.shape[0] != uv.shape[0]:
-        raise ValueError(f"pnp_ransac_refine: {X.shape[0]} 3-D points but {uv.shape[0]} 2-D")
-    good = np.isfinite(X).all(axis=1) & np.isfinite(uv).all(axis=1) & (X[:, 2] > 0)
+    T, mask = pnp_ransac(X, uv, K, T_guess=T_guess, reproj_threshold_px=reproj_threshold_px,
+                         ransac_iterations=ransac_iterations, confidence=confidence,
+                         min_inliers=min_inliers, seed=seed)
     if u_right is not None:
         u_right = np.asarray(u_right, dtype=np.float64).reshape(-1)
-    idx = np.flatnonzero(good)
-    if len(idx) < max(min_inliers, 6):
-        raise PnPError(f"too few valid correspondences for PnP: {len(idx)} < {min_inliers}")
-    cv2.setRNGSeed(int(seed))
-    ok, rvec, tvec, inl = cv2.solvePnPRansac(
-        X[idx], uv[idx], np.asarray(K, dtype=np.float64), None,
-        iterationsCount=int(ransac_iterations), reprojectionError=float(reproj_threshold_px),
-        confidence=float(confidence), flags=cv2.SOLVEPNP_AP3P,
-    )
-    candidates = []
-    if ok and inl is not None and len(inl) >= 6:
-        T_cam_ref = np.eye(4)
-        T_cam_ref[:3, :3] = cv2.Rodrigues(rvec)[0]
-        T_cam_ref[:3, 3] = tvec.reshape(3)
-        candidates.append(se3_inverse(T_cam_ref))
-    if T_guess is not None:
-        candidates.append(np.asarray(T_guess, dtype=np.float64))
-    if not candidates:
-        raise PnPError("RANSAC PnP found no pose hypothesis")
-    best_T, best_mask = None, None
-    for T in candidates:
-        err = _reprojection_error(se3_inverse(T), X[idx], uv[idx], K)
-        mask = err < reproj_threshold_px
-        if best_mask is None or mask.sum() > best_mask.sum():
-            best_T, best_mask = T, mask
-    sub = idx[best_mask]
-    if len(sub) < min_inliers:
-        raise PnPError(f"too few PnP inliers: {len(sub)} < {min_inliers}")
-    ur = u_right[sub] if u_right is not None else None
-    T, _, _, _ = refine_pose(best_T, X[sub], uv[sub], K, u_right=ur, baseline_m=baseline_m,
-                             iterations=refine_iterations, huber_px=huber_px,
-                             sigma_floor_px=sigma_floor_px)
-    # Re-select inliers at the refined pose (left and right image), refine once more.
-    err = _reprojection_error(se3_inverse(T), X[idx], uv[idx], K, _subset(u_right, idx),
-                              baseline_m)
-    sub = idx[err < reproj_threshold_px]
-    if len(sub) < min_inliers:
-        raise PnPError(f"too few PnP inliers after refinement: {len(sub)} < {min_inliers}")
-    ur = u_right[sub] if u_right is not None else None
-    T, cov, rmse, _ = refine_pose(T, X[sub], uv[sub], K, u_right=ur, baseline_m=baseline_m,
-                                  iterations=refine_iterations, huber_px=huber_px,
-                                  sigma_floor_px=sigma_floor_px)
+    kw = {"baseline_m": baseline_m, "iterations": refine_iterations, "huber_px": huber_px,
+          "sigma_floor_px": sigma_floor_px}
+    T, _, _, _ = refine_pose(T, X[mask], uv[mask], K, u_right=_subset(u_right, mask), **kw)
+    valid = np.isfinite(X).all(axis=1) & np.isfinite(uv).all(axis=1)
+    err = np.full(len(X), np.inf)
+    err[valid] = _reprojection_error(se3_inverse(T), X[valid], uv[valid], K,
+                                     _subset(u_right, valid), baseline_m)
+    mask = err < reproj_threshold_px
+    if mask.sum() < min_inliers:
+        raise PnPError(f"too few PnP inliers after refinement: {mask.sum()} < {min_inliers}")
+    T, cov, rmse, _ = refine_pose(T, X[mask], uv[mask], K, u_right=_subset(u_right, mask), **kw)
     if not (np.isfinite(T).all() and np.isfinite(cov).all()):
         raise PnPError("non-finite pose or covariance after PnP refinement")
-    mask = np.zeros(len(X), dtype=bool)
-    mask[sub] = True
     return PnPResult(T=T, inlier_mask=mask, covariance=cov, rmse=rmse)
 
 
@@ -364,16 +383,17 @@ def refine_stereo_two_view(
         return r, w, Jp, Jc
 
     def schur(r, w, Jp, Jc):
-        Jpw = Jp * w[:, :, None]
-        Hpp = np.einsum("nki,nkj->nij", Jpw, Jp) + 1e-9 * np.eye(3)
-        Hpc = np.einsum("nki,nkj->nij", Jpw, Jc)
-        bp = np.einsum("nki,nk->ni", Jpw, r)
-        Hcc = np.einsum("nki,nkj->ij", Jc * w[:, :, None], Jc)
-        bc = np.einsum("nki,nk->i", Jc * w[:, :, None], r)
+        JpwT = np.swapaxes(Jp * w[:, :, None], 1, 2)  # (n, 3, 6)
+        JcwT = np.swapaxes(Jc * w[:, :, None], 1, 2)  # (n, 6, 6)
+        Hpp = JpwT @ Jp + 1e-9 * np.eye(3)
+        Hpc = JpwT @ Jc
+        bp = (JpwT @ r[:, :, None])[:, :, 0]
+        Hcc = (JcwT @ Jc).sum(axis=0)
+        bc = (JcwT @ r[:, :, None]).sum(axis=0)[:, 0]
         Hpp_inv = np.linalg.inv(Hpp)
-        A = np.einsum("nji,njk->nik", Hpc, Hpp_inv)  # Hpc^T Hpp^-1, (n, 6, 3)
-        S = Hcc - np.einsum("nik,nkj->ij", A, Hpc)
-        g = bc - np.einsum("nik,nk->i", A, bp)
+        A = np.swapaxes(Hpc, 1, 2) @ Hpp_inv  # Hpc^T Hpp^-1, (n, 6, 3)
+        S = Hcc - (A @ Hpc).sum(axis=0)
+        g = bc - (A @ bp[:, :, None]).sum(axis=0)[:, 0]
         return S, g, Hpp_inv, Hpc, bp
 
     for _ in range(iterations):
@@ -383,7 +403,7 @@ def refine_stereo_two_view(
             dxi = np.linalg.solve(S, g)
         except np.linalg.LinAlgError as exc:
             raise PnPError(f"singular reduced system in two-view refinement: {exc}") from exc
-        dX = np.einsum("nij,nj->ni", Hpp_inv, bp - np.einsum("nij,j->ni", Hpc, dxi))
+        dX = (Hpp_inv @ (bp - Hpc @ dxi)[:, :, None])[:, :, 0]
         T = T @ se3_exp(dxi)
         X = X + dX
         if np.linalg.norm(dxi) < 1e-7:

@@ -6,7 +6,7 @@ This adapter adds what the pose graph needs and kiss-icp does not give:
   steps and a constant-velocity fallback instead of a crash;
 - the step expressed in the *camera* frame through the LiDAR-to-camera extrinsic
   (T_prev_curr_cam = T_cam_lidar @ T_prev_curr_lidar @ inv(T_cam_lidar));
-- a covariance from the point-to-point Gauss-Newton Hessian of the registered scan against
+- a covariance from the point-to-plane Gauss-Newton Hessian of the registered scan against
   the previous scan (see `icp_covariance`).
 """
 
@@ -14,13 +14,16 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 
 import numpy as np
+import open3d as o3d
 from kiss_icp.config import KISSConfig
 from kiss_icp.kiss_icp import KissICP
 from pydantic import BaseModel, Field
 from scipy.spatial import cKDTree
 
+from odometry.geometry import skew
 from odometry.types import OdometryStep
 
 log = logging.getLogger(__name__)
@@ -46,11 +49,12 @@ class LidarOdometryConfig(BaseModel):
     max_num_threads: int = Field(0, ge=0)  # 0: kiss-icp picks
     min_points: int = Field(100, ge=1)  # fewer valid points: no registration, fallback
     min_correspondences: int = Field(50, ge=6)  # fewer: the step is flagged not ok
+    degenerate_sigma_m: float = Field(0.5, gt=0)  # larger translation std: flagged not ok
     # Neighbouring LiDAR residuals are strongly correlated, so the independent-residual
     # Hessian is over-confident; its covariance is multiplied by this factor (variance).
     covariance_inflation: float = Field(4.0, gt=0)
     # Lower bound for the residual variance used in the covariance (m), and the per-axis
-    # standard deviations of a failed (fallback) step (rad, m).
+    # standard deviations of a failed (fallback) step (rad, m), also the covariance's prior.
     min_residual_sigma: float = Field(0.02, gt=0)
     fallback_sigma_rot: float = Field(0.1, gt=0)
     fallback_sigma_trans: float = Field(1.0, gt=0)
@@ -71,15 +75,6 @@ class LidarOdometryConfig(BaseModel):
         return cfg
 
 
-def skew(v: np.ndarray) -> np.ndarray:
-    """Cross-product matrices of (N, 3) vectors -> (N, 3, 3)."""
-    s = np.zeros((*v.shape[:-1], 3, 3))
-    s[..., 0, 1], s[..., 0, 2] = -v[..., 2], v[..., 1]
-    s[..., 1, 0], s[..., 1, 2] = v[..., 2], -v[..., 0]
-    s[..., 2, 0], s[..., 2, 1] = -v[..., 1], v[..., 0]
-    return s
-
-
 def adjoint(T: np.ndarray) -> np.ndarray:
     """6x6 adjoint of T in (rotation, translation) tangent order: xi_a = Ad(T_a_b) xi_b."""
     R, t = T[:3, :3], T[:3, 3]
@@ -90,15 +85,13 @@ def adjoint(T: np.ndarray) -> np.ndarray:
     return ad
 
 
-def point_to_point_hessian(points_curr: np.ndarray) -> np.ndarray:
-    """Gauss-Newton Hessian sum(J^T J) of point-to-point residuals r = T Exp(xi) p - q.
-
-    With a right perturbation xi = (rho_rot, rho_trans) in the current frame, the Jacobian
-    of one residual is R [-[p]x, I]; R cancels in J^T J.
-    """
-    J = np.concatenate([-skew(points_curr), np.broadcast_to(np.eye(3), (len(points_curr), 3, 3))],
-                       axis=2)
-    return np.einsum("nki,nkj->ij", J, J)
+def plane_normals(points: np.ndarray, tree: cKDTree, k: int) -> np.ndarray:
+    """Unit surface normals (N, 3) of points from the PCA of their k nearest neighbours."""
+    _, nn = tree.query(points, k=k)
+    nb = tree.data[nn]  # (N, k, 3)
+    c = nb - nb.mean(axis=1, keepdims=True)
+    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", c, c))
+    return vecs[:, :, 0]  # eigenvector of the smallest eigenvalue
 
 
 def icp_covariance(
@@ -108,25 +101,84 @@ def icp_covariance(
     max_distance: float,
     min_sigma: float,
     inflation: float,
+    k_normals: int = 10,
+    prior_sigma: tuple[float, float] = (0.1, 1.0),
 ) -> tuple[np.ndarray, int, float]:
-    """Covariance of a registered step from its point-to-point correspondences.
+    """Covariance of a registered scan pair from its point-to-plane Gauss-Newton Hessian.
 
-    Correspondences: nearest previous-scan point of each current source point within
-    max_distance after applying T_prev_curr. Covariance = inflation * s^2 * inv(H) with
-    s^2 the mean squared residual (at least min_sigma^2) and H the Gauss-Newton Hessian,
-    so it grows with misalignment, with few correspondences and along degenerate directions
-    (long corridors). Returns (6x6 covariance in the current frame, n_corr, rmse_m).
+    Correspondences: nearest target point of each source point within max_distance after
+    applying T_prev_curr; the residual is its distance to the target's local plane (normal
+    from k_normals neighbours), r = n^T (T Exp(xi) p - q), with Jacobian n^T R [-[p]x, I]
+    for a right perturbation xi (GTSAM order, source frame). Covariance = inflation *
+    s^2 * inv(H), s^2 the mean squared residual (at least min_sigma^2), H = sum J^T J: it
+    grows with misalignment, with few correspondences and along directions the geometry
+    does not constrain (a corridor's axis), unlike a point-to-point Hessian. A weak prior
+    of prior_sigma (rad, m) per axis bounds it where the scans constrain nothing (a scan of
+    only the ground plane leaves the in-plane motion at the prior's 1 m).
+    Returns (6x6 covariance, n_correspondences, rmse_m).
     """
-    moved = source_curr @ T_prev_curr[:3, :3].T + T_prev_curr[:3, 3]
-    dist, _ = cKDTree(target_prev).query(moved, distance_upper_bound=max_distance)
+    R = T_prev_curr[:3, :3]
+    moved = source_curr @ R.T + T_prev_curr[:3, 3]
+    tree = cKDTree(target_prev)
+    dist, idx = tree.query(moved, distance_upper_bound=max_distance)
     inl = np.isfinite(dist)
     n = int(inl.sum())
-    if n < 6:
+    if n < 6 or len(target_prev) < k_normals:
         return np.full((6, 6), np.nan), n, float("nan")
-    rmse = float(np.sqrt(np.mean(dist[inl] ** 2)))
-    H = point_to_point_hessian(source_curr[inl])
-    cov = inflation * max(rmse, min_sigma) ** 2 * np.linalg.pinv(H)
+    normals = plane_normals(target_prev[idx[inl]], tree, k_normals)
+    r = np.einsum("ni,ni->n", normals, moved[inl] - target_prev[idx[inl]])
+    rmse = float(np.sqrt(np.mean(r**2)))
+    nR = normals @ R  # n^T R
+    J = np.concatenate([np.cross(source_curr[inl], nR), nR], axis=1)  # n^T R [-[p]x, I]
+    info = J.T @ J / (inflation * max(rmse, min_sigma) ** 2)
+    info += np.diag([prior_sigma[0] ** -2] * 3 + [prior_sigma[1] ** -2] * 3)
+    cov = np.linalg.inv(info)
     return 0.5 * (cov + cov.T), n, rmse
+
+
+@dataclass
+class ScanAlignment:
+    """Result of `align_scans`: T_target_source, its covariance (source frame) and quality."""
+
+    T: np.ndarray
+    covariance: np.ndarray
+    fitness: float
+    inlier_rmse: float
+    n_correspondences: int
+
+
+def align_scans(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, *, voxel: float,
+                max_distance: float, iterations: int = 50,
+                inflation: float = 4.0) -> ScanAlignment:
+    """Point-to-plane ICP (open3d) of a source scan onto a target scan from T_init.
+
+    Scans: (N, >=3) points, non-finite rows dropped, voxel-downsampled. fitness is the
+    fraction of source points with a target point within max_distance; the covariance is
+    `icp_covariance` at the result (right perturbation, source frame, GTSAM order).
+    """
+    src, tgt = (_cloud(s, name, voxel) for s, name in ((source, "source scan"),
+                                                       (target, "target scan")))
+    if len(src.points) < 6 or len(tgt.points) < 6:
+        raise ValueError(f"align_scans: too few finite points ({len(src.points)} source, "
+                         f"{len(tgt.points)} target after voxelisation)")
+    tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
+    reg = o3d.pipelines.registration.registration_icp(
+        src, tgt, max_distance, np.asarray(T_init, dtype=np.float64),
+        o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations))
+    T = np.array(reg.transformation)
+    cov, n, _ = icp_covariance(np.asarray(src.points), np.asarray(tgt.points), T, max_distance,
+                               0.02, inflation)
+    return ScanAlignment(T, cov, float(reg.fitness), float(reg.inlier_rmse), n)
+
+
+def _cloud(scan: np.ndarray, name: str, voxel: float) -> o3d.geometry.PointCloud:
+    arr = np.asarray(scan)
+    if arr.ndim != 2 or arr.shape[1] < 3:
+        raise ValueError(f"{name}: expected an (N, >=3) point array, got shape {arr.shape}")
+    xyz = arr[:, :3].astype(np.float64)
+    xyz = xyz[np.isfinite(xyz).all(1)]
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz)).voxel_down_sample(voxel)
 
 
 def check_scan(points: np.ndarray, index: int) -> np.ndarray:
@@ -217,12 +269,19 @@ class LidarOdometry:
                                 n_features=len(source), timings_ms=timings)
         T_l = np.linalg.inv(prev_pose) @ pose
         gate = 3.0 * self._kiss.adaptive_threshold.get_threshold()
+        c = self.config
         cov_l, n_corr, _ = icp_covariance(np.asarray(source), prev_scan, T_l, gate,
-                                          self.config.min_residual_sigma,
-                                          self.config.covariance_inflation)
+                                          c.min_residual_sigma, c.covariance_inflation,
+                                          prior_sigma=(c.fallback_sigma_rot,
+                                                       c.fallback_sigma_trans))
         ok = n_corr >= self.config.min_correspondences and bool(np.all(np.isfinite(cov_l)))
         if ok:
             cov = self._ad @ cov_l @ self._ad.T
+            worst = float(np.sqrt(np.linalg.eigvalsh(cov_l[3:, 3:]).max()))
+            if worst > c.degenerate_sigma_m:
+                ok = False
+                reasons.append(f"degenerate scan geometry: translation std {worst:.2f} m")
+                log.warning("LiDAR scan %d: %s", index, reasons[-1])
         else:
             reasons.append(f"only {n_corr} ICP correspondences")
             log.warning("LiDAR scan %d: only %d correspondences, step flagged", index, n_corr)

@@ -2,17 +2,20 @@
 
 Methods (chosen from the inputs given):
 - "stereo": the match frame's keypoints are triangulated from its rectified stereo pair
-  (right-image correspondence by KLT along the row with a left-right consistency check),
+  (right-image correspondence by ZNCC block matching along the row, left-right checked),
   then PnP RANSAC + Gauss-Newton refinement against the query keypoints gives T_match_query
-  and its covariance (odometry.geometry.pnp_ransac_refine). The result is checked against
-  the epipolar geometry (rotation and translation direction from E = K^T F K, or E fitted
-  to the keypoints when F is None).
+  (odometry.geometry.pnp_ransac_refine); its covariance adds the stereo points' depth
+  noise (`stereo_pnp_covariance`). The pose must agree with the epipolar geometry: the
+  pairs consistent with F and with the PnP pose must largely coincide (`_disagreement`).
 - "stereo+icp": as "stereo", then refined by point-to-plane ICP between the two LiDAR scans
   (open3d), initialised from the visual estimate; the covariance then comes from the ICP's
   point-to-point Hessian (odometry.lidar.icp_covariance).
 - "mono-essential": rotation and unit translation direction from the essential matrix;
   the covariance comes from the Sampson-error Hessian and leaves the scale unconstrained
-  (variance `mono_scale_variance` along the translation direction).
+  (variance `mono_scale_variance` along the translation direction). Without a scale, no
+  LiDAR refinement is attempted for it. At small baselines (EuRoC pairs: 0.3-0.4 m at 3-5 m
+  depth) E's rotation can be off by 10+ degrees while fitting the pairs to < 1 px
+  (bas-relief ambiguity): prefer stereo.
 
 Detector keypoints are often sparse and coarse (deep features on a stride-16 grid). When
 `query_left` and `match_left` are both given and `extra_features` is on, ORB corners are
@@ -26,11 +29,10 @@ import time
 
 import cv2
 import numpy as np
-import open3d as o3d
 from pydantic import BaseModel, Field
 
 from odometry.geometry import PnPError, pnp_ransac_refine, se3_exp, se3_inverse, skew, so3_log
-from odometry.lidar import adjoint, icp_covariance
+from odometry.lidar import adjoint, align_scans
 from odometry.types import LoopPose
 
 
@@ -43,10 +45,11 @@ class LoopPoseConfig(BaseModel):
     max_rmse_px: float = Field(2.0, gt=0)
     min_sigma_px: float = Field(0.5, gt=0)  # floor of the keypoint noise in the covariance
     ransac_iterations: int = Field(500, ge=10)
-    # stereo correspondence of the match keypoints
-    klt_window: int = Field(21, ge=5)
-    klt_levels: int = Field(4, ge=0)
-    max_row_error_px: float = Field(1.0, gt=0)
+    # stereo correspondence of the match keypoints (ZNCC block matching along the row)
+    block_size: int = Field(11, ge=3)
+    max_disparity_px: int = Field(160, ge=8)
+    min_ncc: float = Field(0.8, ge=-1, le=1)
+    uniqueness: float = Field(0.95, gt=0, le=1)  # 2nd peak (beyond +-2 px) below this x best
     max_lr_error_px: float = Field(1.0, gt=0)
     min_disparity_px: float = Field(1.0, gt=0)
     max_depth_m: float = Field(80.0, gt=0)
@@ -198,32 +201,53 @@ def extra_matches(query_left: np.ndarray, match_left: np.ndarray, F: np.ndarray 
     return pq[keep], pm[keep]
 
 
+def _row_search(src: np.ndarray, dst: np.ndarray, x: float, y: float, direction: int,
+                cfg: LoopPoseConfig) -> tuple[float, float]:
+    """Best ZNCC match of src's patch at (x, y) along dst's row y, at x - direction * d.
+
+    d runs over 0..max_disparity_px; returns (sub-pixel x in dst, score), x NaN when the
+    best score is below min_ncc or the peak is not unique.
+    """
+    b, D = cfg.block_size, cfg.max_disparity_px
+    patch = cv2.getRectSubPix(src, (b, b), (x, y))
+    strip = cv2.getRectSubPix(dst, (D + b, b), (x - direction * D / 2.0, y))
+    score = cv2.matchTemplate(strip, patch, cv2.TM_CCOEFF_NORMED).ravel()  # D + 1 values
+    k = int(np.argmax(score))
+    best = float(score[k])
+    others = np.r_[score[: max(k - 2, 0)], score[k + 3:]]
+    if best < cfg.min_ncc or (others.size and others.max() > cfg.uniqueness * best):
+        return float("nan"), best
+    off = 0.0
+    if 0 < k < len(score) - 1:  # parabola through the peak and its neighbours
+        den = score[k - 1] - 2 * score[k] + score[k + 1]
+        off = 0.5 * (score[k - 1] - score[k + 1]) / den if den < 0 else 0.0
+    # strip column k is at dst x = x - direction * D / 2 - D / 2 + k
+    return x - direction * D / 2.0 - D / 2.0 + k + off, best
+
+
 def stereo_right_x(left: np.ndarray, right: np.ndarray, kps: np.ndarray,
                    cfg: LoopPoseConfig) -> np.ndarray:
     """Right-image x of left keypoints in a rectified pair (NaN where not found).
 
-    Pyramidal KLT left -> right, then right -> left; kept when the row moves less than
-    max_row_error_px, the round trip closes within max_lr_error_px and the disparity is at
-    least min_disparity_px.
+    1-D ZNCC block matching along the row (disparity 0..max_disparity_px, sub-pixel
+    parabola), then back from the right match to the left image: kept when the round trip
+    closes within max_lr_error_px and the disparity is at least min_disparity_px.
     """
     left, right = _grey(left, "match_left"), _grey(right, "match_right")
     if left.shape != right.shape:
         raise ValueError(f"match_left {left.shape} and match_right {right.shape} differ in size")
     out = np.full(len(kps), np.nan)
-    if len(kps) == 0:
-        return out
-    p0 = kps.astype(np.float32).reshape(-1, 1, 2)
-    lk = {"winSize": (cfg.klt_window, cfg.klt_window), "maxLevel": cfg.klt_levels,
-          "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)}
-    p1, st1, _ = cv2.calcOpticalFlowPyrLK(left, right, p0, None, **lk)
-    p2, st2, _ = cv2.calcOpticalFlowPyrLK(right, left, p1, None, **lk)
-    p0, p1, p2 = p0.reshape(-1, 2), p1.reshape(-1, 2), p2.reshape(-1, 2)
-    disp = p0[:, 0] - p1[:, 0]
-    ok = ((st1.ravel() == 1) & (st2.ravel() == 1)
-          & (np.abs(p1[:, 1] - p0[:, 1]) < cfg.max_row_error_px)
-          & (np.linalg.norm(p2 - p0, axis=1) < cfg.max_lr_error_px)
-          & (disp >= cfg.min_disparity_px))
-    out[ok] = p1[ok, 0]
+    h, w = left.shape
+    half = cfg.block_size // 2
+    for i, (x, y) in enumerate(np.asarray(kps, dtype=np.float64)):
+        if not (half <= x < w - half and half <= y < h - half):
+            continue
+        xr, _ = _row_search(left, right, x, y, +1, cfg)
+        if not np.isfinite(xr) or x - xr < cfg.min_disparity_px or xr < half:
+            continue
+        xl, _ = _row_search(right, left, xr, y, -1, cfg)
+        if np.isfinite(xl) and abs(xl - x) <= cfg.max_lr_error_px:
+            out[i] = xr
     return out
 
 
@@ -390,55 +414,32 @@ def _disagreement(T_match_query: np.ndarray, kq: np.ndarray, km: np.ndarray, K: 
 def refine_with_icp(vis: LoopPose, query_scan: np.ndarray, match_scan: np.ndarray,
                     T_cam_lidar: np.ndarray | None = None, config: LoopPoseConfig | None = None,
                     timings: dict | None = None) -> LoopPose:
-    """Point-to-plane ICP of the query scan onto the match scan from a visual estimate.
+    """Refine a visual loop pose by point-to-plane ICP of the query scan onto the match scan.
 
     Scans are (N, >=3) LiDAR-frame points; the estimate is moved into the LiDAR frame with
-    T_cam_lidar (identity if None), refined, and moved back. Rejected (ok False) when the
-    ICP fitness (fraction of query points with a match within icp_max_distance_m) is below
-    min_icp_fitness. The covariance is the ICP's point-to-point Hessian covariance
-    (odometry.lidar.icp_covariance), transformed to the query camera frame.
+    T_cam_lidar (identity if None), refined (odometry.lidar.align_scans) and moved back.
+    Rejected (ok False) when the ICP fitness (fraction of query points with a match within
+    icp_max_distance_m) is below min_icp_fitness. The covariance is the ICP's Hessian
+    covariance, transformed to the query camera frame.
     """
     cfg = config or LoopPoseConfig()
-    timings = {} if timings is None else timings
     t0 = time.perf_counter()
     X = np.eye(4) if T_cam_lidar is None else _check_matrix(T_cam_lidar, (4, 4), "T_cam_lidar")
     Xi = se3_inverse(X)
-    src, tgt = (_cloud(s, name, cfg.icp_voxel_m)
-                for s, name in ((query_scan, "query_scan"), (match_scan, "match_scan")))
-    init = Xi @ vis.T_match_query @ X
-    tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * cfg.icp_voxel_m,
-                                                              max_nn=30))
-    reg = o3d.pipelines.registration.registration_icp(
-        src, tgt, cfg.icp_max_distance_m, init,
-        o3d.pipelines.registration.TransformationEstimationPointToPlane(),
-        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=cfg.icp_iterations))
-    timings["icp"] = _ms(t0)
-    fitness = float(reg.fitness)
-    if fitness < cfg.min_icp_fitness:
-        vis.ok = False
-        vis.reason = f"ICP fitness {fitness:.2f} < {cfg.min_icp_fitness} (RMSE " \
-                     f"{reg.inlier_rmse:.3f} m)"
-        vis.icp_fitness = fitness
-        vis.covariance = REJECTED_COVARIANCE.copy()
-        return vis
-    T_l = np.asarray(reg.transformation)
-    cov_l, _, _ = icp_covariance(np.asarray(src.points), np.asarray(tgt.points), T_l,
-                                      cfg.icp_max_distance_m, 0.02, cfg.icp_covariance_inflation)
+    al = align_scans(query_scan, match_scan, Xi @ vis.T_match_query @ X, voxel=cfg.icp_voxel_m,
+                     max_distance=cfg.icp_max_distance_m, iterations=cfg.icp_iterations,
+                     inflation=cfg.icp_covariance_inflation)
+    if timings is not None:
+        timings["icp"] = _ms(t0)
+    common = {"n_points": vis.n_points, "n_inliers": vis.n_inliers, "rmse_px": vis.rmse_px,
+              "icp_fitness": al.fitness, "timings_ms": dict(vis.timings_ms)}
+    quality = f"ICP fitness {al.fitness:.2f}, inlier RMSE {al.inlier_rmse:.3f} m"
+    if al.fitness < cfg.min_icp_fitness:
+        return _reject(vis.query_index, vis.match_index, "stereo+icp",
+                       f"{quality}: fitness < {cfg.min_icp_fitness}", **common)
     ad = adjoint(X)
-    return LoopPose(vis.query_index, vis.match_index, X @ T_l @ Xi, ad @ cov_l @ ad.T, True,
-                    "stereo+icp", f"ICP inlier RMSE {reg.inlier_rmse:.3f} m",
-                    n_points=vis.n_points, n_inliers=vis.n_inliers, rmse_px=vis.rmse_px,
-                    icp_fitness=fitness, timings_ms=vis.timings_ms)
-
-
-def _cloud(scan: np.ndarray, name: str, voxel: float) -> o3d.geometry.PointCloud:
-    arr = np.asarray(scan)
-    if arr.ndim != 2 or arr.shape[1] < 3:
-        raise ValueError(f"{name}: expected an (N, >=3) point array, got shape {arr.shape}")
-    xyz = arr[:, :3].astype(np.float64)
-    xyz = xyz[np.isfinite(xyz).all(1)]
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
-    return pc.voxel_down_sample(voxel)
+    return LoopPose(vis.query_index, vis.match_index, X @ al.T @ Xi, ad @ al.covariance @ ad.T,
+                    True, "stereo+icp", quality, **common)
 
 
 def _sampson(T_query_match: np.ndarray, xq: np.ndarray, xm: np.ndarray) -> np.ndarray:

@@ -26,7 +26,8 @@ import numpy as np
 from odometry.config import StereoVOConfig, TrackingConfig
 from odometry.geometry import (
     PnPError,
-    pnp_ransac_refine,
+    pnp_ransac,
+    refine_pose,
     refine_stereo_two_view,
     se3_inverse,
     transform_points,
@@ -109,7 +110,7 @@ def detect_corners(
     kps = detector.detect(img)
     if not kps:
         return np.zeros((0, 2), np.float32)
-    pts = np.array([k.pt for k in kps], dtype=np.float32)
+    pts = cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32)
     resp = np.array([k.response for k in kps], dtype=np.float32)
     b = cfg.border_px
     keep = (pts[:, 0] >= b) & (pts[:, 0] < w - b) & (pts[:, 1] >= b) & (pts[:, 1] < h - b)
@@ -204,9 +205,44 @@ class StereoOdometry:
             return self._fail(index, "tracking lost: re-initialised on this frame", t0,
                               keep_state=True)
         T_pred = self._T_ref_last @ self._velocity  # current camera in the reference frame
-        t1 = time.perf_counter()
         guess = _project(transform_points(se3_inverse(T_pred), self._X), self.K)
         guess = np.where(np.isfinite(guess), guess, self._pts)
+        try:
+            T_ref_curr, cov, rmse, inl, pts, disp = self._track_and_estimate(
+                pyr_l, pyr_r, T_pred, guess, index, timings)
+        except PnPError as exc:
+            # The motion prior may be wrong (first steps, sudden turn): retry from the
+            # global image shift between the frames.
+            shift = _global_shift(self._pyr, pyr_l)
+            try:
+                T_ref_curr, cov, rmse, inl, pts, disp = self._track_and_estimate(
+                    pyr_l, pyr_r, self._T_ref_last, self._pts + shift, index, timings)
+            except PnPError as exc2:
+                return self._fail(index, f"PnP failed: {exc}; retry from image shift "
+                                  f"{shift.round(1).tolist()} px: {exc2}", t0)
+        T_prev_curr = se3_inverse(self._T_ref_last) @ T_ref_curr
+        step_m = float(np.linalg.norm(T_prev_curr[:3, 3]))
+        if step_m > cfg.max_step_m:
+            return self._fail(index, f"implausible motion {step_m:.2f} m in one frame", t0)
+        reason = f"recovered: matched against the frame {self._gap + 1} back" if self._gap else ""
+        self._velocity = T_prev_curr if self._gap == 0 else self._velocity
+        keep = inl & np.isfinite(disp)
+        self._set_state(pyr_l, pyr_r, pts[keep], disp[keep], timings)
+        return OdometryStep(index, T_prev_curr, cov * cfg.covariance_scale, ok=True,
+                            reason=reason, n_features=len(pts), n_inliers=int(inl.sum()),
+                            rmse_px=rmse, timings_ms=_total(timings, t0))
+
+    # -- internals -------------------------------------------------------------------------
+
+    def _track_and_estimate(self, pyr_l: np.ndarray, pyr_r: np.ndarray, T_pred: np.ndarray,
+                            guess: np.ndarray, index: int, timings: dict[str, float]):
+        """Track the reference features from `guess`, match them in stereo, estimate the pose.
+
+        Returns (T_ref_curr, covariance, rmse, inlier mask, tracked pts, disparities) over the
+        tracked features; raises PnPError.
+        """
+        cfg, tc = self.config, self.config.tracking
+        t1 = time.perf_counter()
         pts, ok = track_klt(self._pyr, pyr_l, self._pts, guess, tc, tc.klt_levels, tc.fb_check_px)
         timings["track"] = _ms(t1)
         t1 = time.perf_counter()
@@ -214,60 +250,55 @@ class StereoOdometry:
         Z_pred = transform_points(se3_inverse(T_pred), X_ref)[:, 2]
         disp_guess = np.where(Z_pred > 0, self.K[0, 0] * self.baseline_m / np.maximum(Z_pred, 1e-6),
                               0.0)
-        disp = self._disparity(pyr_l, pyr_r, pts, disp_guess)
+        disp = self._disparity(pyr_l, pyr_r, pts, disp_guess, cfg.stereo_guided_levels)
         timings["stereo"] = _ms(t1)
         t1 = time.perf_counter()
-        try:
-            res = pnp_ransac_refine(
-                X_ref, pts, self.K, u_right=pts[:, 0] - disp, baseline_m=self.baseline_m,
-                T_guess=T_pred, reproj_threshold_px=cfg.ransac_threshold_px,
-                ransac_iterations=cfg.ransac_iterations, confidence=cfg.ransac_confidence,
-                min_inliers=cfg.min_inliers, refine_iterations=cfg.refine_iterations,
-                huber_px=cfg.huber_px, sigma_floor_px=cfg.sigma_floor_px, seed=tc.seed + index,
-            )
-        except PnPError as exc:
-            return self._fail(index, f"PnP failed: {exc} ({len(pts)} tracked)", t0)
-        inl = res.inlier_mask
-        T_ref_curr, cov = res.T, res.covariance
-        if cfg.two_view_ba:
-            obs_prev = np.c_[self._pts[ok][inl], self._pts[ok][inl, 0] - self._disp[ok][inl]]
-            obs_curr = np.c_[pts[inl], pts[inl, 0] - disp[inl]]
-            try:
-                T_ref_curr, cov, rmse, _, _ = refine_stereo_two_view(
-                    res.T, X_ref[inl], obs_prev, obs_curr, self.K, self.baseline_m,
-                    iterations=cfg.refine_iterations, huber_px=cfg.huber_px,
-                    sigma_floor_px=cfg.sigma_floor_px)
-                res = res._replace(T=T_ref_curr, covariance=cov, rmse=rmse)
-            except PnPError as exc:
-                log.debug("frame %d: two-view refinement failed (%s); keeping PnP", index, exc)
+        obs_prev = np.c_[self._pts[ok], self._pts[ok][:, 0] - self._disp[ok]]
+        obs_curr = np.c_[pts, pts[:, 0] - disp]
+        T, cov, rmse, inl = self._estimate(X_ref, obs_prev, obs_curr, T_pred, index)
         timings["pnp"] = _ms(t1)
-        T_prev_curr = se3_inverse(self._T_ref_last) @ res.T
-        step_m = float(np.linalg.norm(T_prev_curr[:3, 3]))
-        if step_m > cfg.max_step_m:
-            return self._fail(index, f"implausible motion {step_m:.2f} m in one frame", t0)
-        reason = f"recovered: matched against the frame {self._gap + 1} back" if self._gap else ""
-        self._velocity = T_prev_curr if self._gap == 0 else self._velocity
-        keep = res.inlier_mask & np.isfinite(disp)
-        n_tracked = len(pts)
-        self._set_state(pyr_l, pyr_r, pts[keep], disp[keep], timings)
-        timings = _total(timings, t0)
-        return OdometryStep(index, T_prev_curr, res.covariance * cfg.covariance_scale, ok=True,
-                            reason=reason, n_features=n_tracked,
-                            n_inliers=int(res.inlier_mask.sum()), rmse_px=res.rmse,
-                            timings_ms=timings)
+        return T, cov, rmse, inl, pts, disp
 
-    # -- internals -------------------------------------------------------------------------
+    def _estimate(self, X_ref: np.ndarray, obs_prev: np.ndarray, obs_curr: np.ndarray,
+                  T_pred: np.ndarray, index: int
+                  ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+        """PnP RANSAC, then two-view stereo BA (or left+right PnP refinement) on the inliers.
 
-    def _disparity(self, pyr_l: np.ndarray, pyr_r: np.ndarray, pts: np.ndarray, guess: np.ndarray
-                   ) -> np.ndarray:
+        Returns (T_ref_curr, covariance, rmse_px, inlier mask); raises PnPError.
+        """
+        cfg = self.config
+        T, inl = pnp_ransac(X_ref, obs_curr[:, :2], self.K, T_guess=T_pred,
+                            reproj_threshold_px=cfg.ransac_threshold_px,
+                            ransac_iterations=cfg.ransac_iterations,
+                            confidence=cfg.ransac_confidence, min_inliers=cfg.min_inliers,
+                            seed=cfg.tracking.seed + index)
+        if cfg.two_view_ba:
+            T, cov, rmse, _, err = refine_stereo_two_view(
+                T, X_ref[inl], obs_prev[inl], obs_curr[inl], self.K, self.baseline_m,
+                iterations=cfg.ba_iterations, huber_px=cfg.huber_px,
+                sigma_floor_px=cfg.sigma_floor_px)
+            inl[np.flatnonzero(inl)[err > cfg.ransac_threshold_px]] = False
+        else:
+            T, cov, rmse, _ = refine_pose(
+                T, X_ref[inl], obs_curr[inl, :2], self.K, u_right=obs_curr[inl, 2],
+                baseline_m=self.baseline_m, iterations=cfg.refine_iterations,
+                huber_px=cfg.huber_px, sigma_floor_px=cfg.sigma_floor_px)
+        if not (np.isfinite(T).all() and np.isfinite(cov).all()):
+            raise PnPError("non-finite pose or covariance")
+        if inl.sum() < cfg.min_inliers:
+            raise PnPError(f"too few inliers after refinement: {inl.sum()} < {cfg.min_inliers}")
+        return T, cov, rmse, inl
+
+    def _disparity(self, pyr_l: np.ndarray, pyr_r: np.ndarray, pts: np.ndarray, guess: np.ndarray,
+                   levels: int) -> np.ndarray:
         """Disparity per left point by KLT along the row; NaN where the match is rejected."""
         cfg = self.config
         if len(pts) == 0:
             return np.zeros(0)
         init = pts.astype(np.float32).copy()
         init[:, 0] -= guess.astype(np.float32)
-        pr, valid = track_klt(pyr_l, pyr_r, pts, init, cfg.tracking, cfg.stereo_levels,
-                              cfg.tracking.fb_check_px)
+        pr, valid = track_klt(pyr_l, pyr_r, pts, init, cfg.tracking, levels,
+                              cfg.stereo_fb_check_px)
         d = pts[:, 0].astype(np.float64) - pr[:, 0]
         valid &= np.abs(pr[:, 1] - pts[:, 1]) < cfg.stereo_row_tol_px
         valid &= (d >= cfg.min_disparity_px) & (d <= cfg.max_disparity_px)
@@ -282,7 +313,7 @@ class StereoOdometry:
             new = detect_corners(pyr_l, pts, tc, self._fast)
             if len(new):
                 guess = np.full(len(new), np.nanmedian(disp) if np.isfinite(disp).any() else 0.0)
-                d_new = self._disparity(pyr_l, pyr_r, new, guess)
+                d_new = self._disparity(pyr_l, pyr_r, new, guess, self.config.stereo_levels)
                 ok = np.isfinite(d_new)
                 pts = np.concatenate([pts, new[ok]])
                 disp = np.concatenate([disp, d_new[ok]])
@@ -311,6 +342,15 @@ class StereoOdometry:
         sig = np.r_[np.full(3, cfg.fallback_rot_sigma_rad), np.full(3, cfg.fallback_trans_sigma_m)]
         return OdometryStep(index, guess, np.diag(sig**2), ok=False, reason=reason,
                             timings_ms={"total": _ms(t0)})
+
+
+def _global_shift(img0: np.ndarray, img1: np.ndarray, factor: int = 4) -> np.ndarray:
+    """Dominant image translation (px) from img0 to img1, by phase correlation at 1/factor."""
+    size = (img0.shape[1] // factor, img0.shape[0] // factor)
+    a = cv2.resize(img0, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+    b = cv2.resize(img1, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+    (dx, dy), _ = cv2.phaseCorrelate(a, b)
+    return np.array([dx, dy], dtype=np.float32) * factor
 
 
 def _project(X: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -14,11 +14,14 @@ loop stream with a known share of wrong loops, all reproducible from a seed:
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 from pydantic import BaseModel, Field
+
+from slam.graph import GraphConfig, PoseGraph
 
 
 class SimConfig(BaseModel):
@@ -169,3 +172,49 @@ def simulate(gt: np.ndarray, loop_matrix: np.ndarray, cfg: SimConfig) -> SimRun:
             wrong.append(SimLoop(q, m, template.copy(), loop_cov, False))
     loops = sorted(true_loops + wrong, key=lambda lp: (lp.query, lp.match))
     return SimRun(gt=gt, steps=steps, odo_covariance=odo_cov, loops=loops)
+
+
+@dataclass
+class OnlineResult:
+    """What an online back-end run over a SimRun produced (frame_ms: graph time per frame)."""
+
+    poses: np.ndarray
+    loops: list  # slam.graph.LoopRecord, indexed by loop_id
+    truth: list[bool]
+    frame_ms: np.ndarray
+    graph: PoseGraph
+
+    def count(self, true: bool, status: str) -> int:
+        return sum(t == true and r.status == status for r, t in zip(self.loops, self.truth,
+                                                                    strict=True))
+
+    def summary(self) -> dict[str, float | int]:
+        n_true = sum(self.truth)
+        return {
+            "loops_true": n_true, "loops_wrong": len(self.truth) - n_true,
+            "kept_true": self.count(True, "accepted"), "kept_wrong": self.count(False, "accepted"),
+            "true_lost": n_true - self.count(True, "accepted"),
+            "rejected_wrong": self.count(False, "rejected"),
+            "pending_wrong": self.count(False, "pending"),
+            "ms_per_frame_mean": float(self.frame_ms.mean()),
+            "ms_per_frame_p95": float(np.percentile(self.frame_ms, 95)),
+            "ms_per_frame_max": float(self.frame_ms.max()),
+        }
+
+
+def run_online(sim: SimRun, config: GraphConfig | None = None) -> OnlineResult:
+    """Feed a SimRun frame by frame to slam.graph.PoseGraph (one iSAM2 update per frame)."""
+    graph = PoseGraph(config)
+    arrivals = sim.loops_at()
+    truth: list[bool] = []
+    frame_ms = np.empty(len(sim.gt))
+    for i in range(len(sim.gt)):
+        t0 = time.perf_counter()
+        graph.add_odometry(i, np.eye(4) if i == 0 else sim.steps[i - 1], sim.odo_covariance)
+        for loop in arrivals.get(i, []):
+            graph.add_loop(loop.query, loop.match, loop.T_match_query, loop.covariance,
+                           source="sim")
+            truth.append(loop.true)
+        graph.update()
+        frame_ms[i] = 1e3 * (time.perf_counter() - t0)
+    return OnlineResult(graph.poses(), graph.loops(), truth, frame_ms, graph)

@@ -9,8 +9,11 @@ gate, pairwise consistency), and `recheck_gnc()` runs the batch GNC re-check on 
 
 from __future__ import annotations
 
+import csv
+import json
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 import gtsam
@@ -29,6 +32,7 @@ from slam.outliers import (
     mahalanobis2,
     transport,
 )
+from slam.trajectory import write_kitti_poses, write_tum_poses
 
 log = logging.getLogger(__name__)
 
@@ -40,12 +44,17 @@ class GraphConfig(BaseModel):
 
     prior_rot_sigma: float = Field(1e-4, gt=0)
     prior_trans_sigma: float = Field(1e-4, gt=0)
-    relinearize_threshold: float = Field(0.01, gt=0)
-    relinearize_skip: int = Field(1, ge=1)
+    relinearize_threshold: float = Field(0.1, gt=0)
+    relinearize_skip: int = Field(10, ge=1)
+    factorization: Literal["QR", "CHOLESKY"] = Field(
+        "QR", description="QR: stable on long loop-free chains, where Cholesky can fail")
     loop_kernel: Kernel = "cauchy"
     loop_kernel_param: float = Field(3.0, gt=0)
-    loop_iterations: int = Field(5, ge=0, description="extra iSAM2 updates after a loop joins")
+    loop_iterations: int = Field(1, ge=0, description="extra iSAM2 updates after a loop joins")
+    loop_warm_start: float = Field(
+        3.0, ge=0, description="insert Gaussian while whitened residual > this x kernel param")
     optimize_every: int = Field(1, ge=1, description="frames between iSAM2 updates")
+    loop_batch_frames: int = Field(10, ge=1, description="frames between loop insertions")
     outliers: OutlierConfig = Field(default_factory=OutlierConfig)
 
 
@@ -118,20 +127,23 @@ class PoseGraph:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(self.config.relinearize_threshold)
         params.relinearizeSkip = self.config.relinearize_skip
+        params.setFactorization(self.config.factorization)
         self._isam = gtsam.ISAM2(params)
         self._indices: list[int] = []
         self._pos: dict[int, int] = {}
         self._chain = OdometryChain()
         self._pcm = ConsistencySet(self.config.outliers)
-        self._new_factors = gtsam.NonlinearFactorGraph()
+        self._pending: list[tuple[gtsam.NonlinearFactor, gtsam.NonlinearFactor, None]] = []
         self._new_values = gtsam.Values()
+        self._loop_queue: dict[int, tuple[gtsam.NonlinearFactor, gtsam.NonlinearFactor]] = {}
         self._remove: list[int] = []
         self._factors: list[tuple[gtsam.NonlinearFactor, gtsam.NonlinearFactor]] = []
         self._owners: list[int | None] = []  # loop id per factor (None: prior / odometry)
         self._removed: set[int] = set()
         self._records: list[LoopRecord] = []
         self._frames_since_update = 0
-        self._loops_changed = False
+        self._frames_since_loops = 0
+        self._warm: set[int] = set()  # loops inserted Gaussian, robust model still to come
 
     # ----- building -------------------------------------------------------------------
     def add_odometry(self, index: int, T_prev_curr: np.ndarray, covariance: np.ndarray) -> None:
@@ -148,7 +160,7 @@ class PoseGraph:
             prior = gtsam.PriorFactorPose3(
                 index, gtsam.Pose3(T), gtsam.noiseModel.Diagonal.Sigmas(np.array(sig))
             )
-            self._queue(prior, prior, None)
+            self._pending.append((prior, prior, None))
             self._new_values.insert(index, gtsam.Pose3(T))
             self._chain.append(None, None)
         else:
@@ -156,12 +168,13 @@ class PoseGraph:
             prev = self._indices[-1]
             model = gtsam.noiseModel.Gaussian.Covariance(cov)
             factor = gtsam.BetweenFactorPose3(prev, index, gtsam.Pose3(T), model)
-            self._queue(factor, factor, None)
+            self._pending.append((factor, factor, None))
             self._new_values.insert(index, self._pose3(prev).compose(gtsam.Pose3(T)))
             self._chain.append(T, cov)
         self._pos[index] = len(self._indices)
         self._indices.append(index)
         self._frames_since_update += 1
+        self._frames_since_loops += 1
 
     def add_loop(
         self,
@@ -183,7 +196,7 @@ class PoseGraph:
         rec = LoopRecord(len(self._records), q, m, Z, S, source)
         self._records.append(rec)
         if self._new_values.exists(q) or self._new_values.exists(m):
-            self._push()
+            self._push(with_loops=False)
         out = self.config.outliers
         if out.gate:
             rec.chi2 = self._gate_chi2(rec)
@@ -209,21 +222,33 @@ class PoseGraph:
             self._resolve_pcm()
 
     def update(self, force: bool = False) -> None:
-        """One iSAM2 update with the pending factors (every `optimize_every` frames, or at
-        once when loops changed, or when forced); extra iterations after loop changes."""
-        loops = self._loops_changed
-        due = self._frames_since_update >= self.config.optimize_every
-        if not (force or loops or due):
+        """One iSAM2 update with the pending factors: odometry every `optimize_every` frames,
+        loop insertions/removals batched every `loop_batch_frames` frames (both at once when
+        forced), then `loop_iterations` extra iterations when loops changed."""
+        cfg = self.config
+        has_loops = bool(self._loop_queue or self._remove)
+        loops_due = has_loops and (force or self._frames_since_loops >= cfg.loop_batch_frames)
+        odo_due = force or self._frames_since_update >= cfg.optimize_every
+        if not (loops_due or odo_due):
             return
-        self._push()
-        if loops:
-            for _ in range(self.config.loop_iterations):
-                self._isam.update()
+        self._push(with_loops=loops_due)
+        if loops_due:
+            self.iterate(cfg.loop_iterations, force=False)
+            self._finish_warm_starts()
+            if force:  # leave nothing queued: the swaps go in now
+                self._push(with_loops=True)
+
+    def iterate(self, n: int, force: bool = True) -> None:
+        """n extra iSAM2 iterations (no new factors); force: relinearize despite the skip."""
+        self._push(with_loops=True)
+        for _ in range(n):
+            self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(),
+                              force_relinearize=force)
 
     # ----- results --------------------------------------------------------------------
     def poses(self) -> np.ndarray:
-        """Current estimate (N, 4, 4) in frame order (pending frames are flushed first)."""
-        self._push()
+        """Current estimate (N, 4, 4) in frame order (everything pending is flushed first)."""
+        self.update(force=True)
         est = self._isam.calculateEstimate()
         return np.stack([est.atPose3(i).matrix() for i in self._indices])
 
@@ -236,6 +261,7 @@ class PoseGraph:
 
     def factor_graph(self, robust: bool = True) -> gtsam.NonlinearFactorGraph:
         """The active factors as a batch graph; robust=False swaps in the base noise models."""
+        self.update(force=True)
         graph = gtsam.NonlinearFactorGraph()
         for k, (factor, base) in enumerate(self._factors):
             if k not in self._removed:
@@ -243,7 +269,7 @@ class PoseGraph:
         return graph
 
     def estimate(self) -> gtsam.Values:
-        self._push()
+        self.update(force=True)
         return self._isam.calculateEstimate()
 
     def error(self) -> float:
@@ -279,34 +305,76 @@ class PoseGraph:
         bad = [(i, w) for i, w in zip(ids, weights, strict=True) if w < threshold]
         for i, w in bad:
             self.remove_loop(i, f"GNC weight {w:.2f} < {threshold}")
-        self.update(force=True)
+        if bad:
+            self.iterate(self.config.outliers.gnc_iterations)
         return [i for i, _ in bad]
 
-    # ----- internals ------------------------------------------------------------------
-    def _queue(self, factor, base, owner: int | None) -> None:
-        """Stage a factor; its position in self._factors is its iSAM2 factor index."""
-        self._new_factors.add(factor)
-        self._factors.append((factor, base))
-        self._owners.append(owner)
+    # ----- export -------------------------------------------------------------------
+    def write_g2o(self, path: str | Path) -> Path:
+        """g2o file of the active factors at the current estimate. gtsam.writeG2o rejects
+        robust noise models, so loops are written with their base Gaussian models."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        gtsam.writeG2o(self.factor_graph(robust=False), self.estimate(), str(path))
+        return path
 
-    def _push(self) -> None:
-        if self._new_factors.size() == 0 and not self._remove:
+    def write_poses(self, path: str | Path, fmt: str = "kitti",
+                    timestamps: np.ndarray | None = None) -> Path:
+        """Current poses as a KITTI or TUM file (TUM timestamps default to frame indices)."""
+        poses = self.poses()
+        if fmt == "kitti":
+            return write_kitti_poses(path, poses)
+        if fmt == "tum":
+            ts = np.asarray(self._indices, float) if timestamps is None else timestamps
+            return write_tum_poses(path, ts, poses)
+        raise ValueError(f"unknown pose format {fmt!r}; expected 'kitti' or 'tum'")
+
+    def write_loops(self, path: str | Path) -> Path:
+        """Loop list (every loop offered, with status and reason) as .csv or .json."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rows = [loop_row(r) for r in self._records]
+        if path.suffix.lower() == ".json":
+            path.write_text(json.dumps(rows, indent=1))
+        elif path.suffix.lower() == ".csv":
+            with path.open("w", newline="") as fh:
+                writer = csv.DictWriter(fh, fieldnames=list(LOOP_COLUMNS))
+                writer.writeheader()
+                writer.writerows(rows)
+        else:
+            raise ValueError(f"{path}: loop list must end in .csv or .json")
+        return path
+
+    # ----- internals ------------------------------------------------------------------
+    def _push(self, with_loops: bool) -> None:
+        """iSAM2 update with the pending odometry (and the queued loop changes); the local
+        factor list grows in the order iSAM2 numbers its factor slots."""
+        batch = list(self._pending)
+        remove: list[int] = []
+        if with_loops:
+            batch += [(f, b, lid) for lid, (f, b) in self._loop_queue.items()]
+            remove = self._remove
+        if not batch and not remove:
             return
-        first = len(self._factors) - self._new_factors.size()
-        result = self._isam.update(self._new_factors, self._new_values, self._remove)
+        graph = gtsam.NonlinearFactorGraph()
+        for factor, _, _ in batch:
+            graph.add(factor)
+        first = len(self._factors)
+        result = self._isam.update(graph, self._new_values, remove)
         new = list(result.getNewFactorsIndices())
-        if new != list(range(first, first + len(new))):
+        if new != list(range(first, first + len(batch))):
             raise RuntimeError(f"iSAM2 factor slots {new[:3]}... differ from the local list")
-        for fi in new:
-            owner = self._owners[fi]
+        for fi, (factor, base, owner) in zip(new, batch, strict=True):
+            self._factors.append((factor, base))
+            self._owners.append(owner)
             if owner is not None:
                 self._records[owner].factor_index = int(fi)
-        self._removed.update(self._remove)
-        self._new_factors = gtsam.NonlinearFactorGraph()
-        self._new_values = gtsam.Values()
-        self._remove = []
+        self._removed.update(remove)
+        self._pending, self._new_values = [], gtsam.Values()
         self._frames_since_update = 0
-        self._loops_changed = False
+        if with_loops:
+            self._loop_queue, self._remove = {}, []
+            self._frames_since_loops = 0
 
     def _pose3(self, index: int) -> gtsam.Pose3:
         if self._new_values.exists(index):
@@ -349,24 +417,53 @@ class PoseGraph:
                 rec.reason = f"PCM: {n_ok} of {self.config.outliers.pcm_min_support} partners"
 
     def _accept(self, rec: LoopRecord, reason: str) -> None:
-        base = gtsam.noiseModel.Gaussian.Covariance(rec.covariance)
-        model = robust_model(self.config.loop_kernel, self.config.loop_kernel_param, base)
-        Z = gtsam.Pose3(rec.T_match_query)
-        factor = gtsam.BetweenFactorPose3(rec.match_index, rec.query_index, Z, model)
-        plain = gtsam.BetweenFactorPose3(rec.match_index, rec.query_index, Z, base)
-        self._queue(factor, plain, rec.loop_id)
+        """Queue the loop factor: robust, or Gaussian first (warm start) while its whitened
+        residual is beyond the kernel's reach, so a redescending kernel cannot null a true
+        loop that closes a large drift; `_finish_warm_starts` swaps in the robust one."""
+        cfg = self.config
+        warm = cfg.loop_kernel != "none" and cfg.loop_warm_start > 0 and (
+            self._whitened2(rec) > (cfg.loop_warm_start * cfg.loop_kernel_param) ** 2)
+        self._loop_queue[rec.loop_id] = self._loop_factors(rec, robust=not warm)
+        self._warm.discard(rec.loop_id)
+        if warm:
+            self._warm.add(rec.loop_id)
         rec.status, rec.reason = "accepted", reason
-        self._loops_changed = True
+
+    def _loop_factors(self, rec: LoopRecord, robust: bool):
+        base = gtsam.noiseModel.Gaussian.Covariance(rec.covariance)
+        Z = gtsam.Pose3(rec.T_match_query)
+        plain = gtsam.BetweenFactorPose3(rec.match_index, rec.query_index, Z, base)
+        if not robust:
+            return plain, plain
+        model = robust_model(self.config.loop_kernel, self.config.loop_kernel_param, base)
+        return gtsam.BetweenFactorPose3(rec.match_index, rec.query_index, Z, model), plain
+
+    def _whitened2(self, rec: LoopRecord) -> float:
+        """Squared whitened residual of the loop alone at the current estimate."""
+        T_mq = self._pose3(rec.match_index).between(self._pose3(rec.query_index)).matrix()
+        r = log_se3(inverse(rec.T_match_query) @ T_mq)
+        return float(mahalanobis2(r, rec.covariance))
+
+    def _finish_warm_starts(self) -> None:
+        """Swap warm-started loops whose residual is now within reach to the robust model."""
+        cfg = self.config
+        bound = (cfg.loop_warm_start * cfg.loop_kernel_param) ** 2
+        for lid in sorted(self._warm):
+            rec = self._records[lid]
+            if rec.factor_index is None or rec.status != "accepted":
+                continue
+            if self._whitened2(rec) <= bound:
+                self._remove.append(rec.factor_index)
+                rec.factor_index = None
+                self._loop_queue[lid] = self._loop_factors(rec, robust=True)
+                self._warm.discard(lid)
 
     def _unaccept(self, rec: LoopRecord) -> None:
         if rec.factor_index is not None:
             self._remove.append(rec.factor_index)
             rec.factor_index = None
-        else:  # still pending in the queue: push first so it gets an index, then remove
-            self._push()
-            self._remove.append(rec.factor_index)
-            rec.factor_index = None
-        self._loops_changed = True
+        else:  # accepted but still queued: drop it from the queue
+            self._loop_queue.pop(rec.loop_id, None)
 
     def _reject(self, rec: LoopRecord, reason: str) -> None:
         if rec.status == "accepted":
@@ -377,3 +474,78 @@ class PoseGraph:
         return LoopDecision(rec.loop_id, rec.status == "accepted", rec.status, rec.reason,
                             rec.chi2, rec.factor_index)
 
+
+LOOP_COLUMNS = ("loop_id", "query_index", "match_index", "status", "reason", "chi2",
+                "factor_index", "source", "tx", "ty", "tz")
+
+
+def loop_row(rec: LoopRecord) -> dict:
+    """One loop record as a flat, JSON-serialisable dict (translation of T_match_query)."""
+    t = rec.T_match_query[:3, 3]
+    return {"loop_id": rec.loop_id, "query_index": rec.query_index,
+            "match_index": rec.match_index, "status": rec.status, "reason": rec.reason,
+            "chi2": None if np.isnan(rec.chi2) else round(rec.chi2, 3),
+            "factor_index": rec.factor_index, "source": rec.source,
+            "tx": float(t[0]), "ty": float(t[1]), "tz": float(t[2])}
+
+
+def _pose2_to_3(p: gtsam.Pose2) -> gtsam.Pose3:
+    return gtsam.Pose3(gtsam.Rot3.Rz(p.theta()), np.array([p.x(), p.y(), 0.0]))
+
+
+def _cov2_to_3(cov2: np.ndarray, flat_sigma: float) -> np.ndarray:
+    """(x, y, theta) covariance -> Pose3 (rx, ry, rz, tx, ty, tz), out-of-plane stiff."""
+    cov = np.diag([flat_sigma**2] * 6)
+    idx = [3, 4, 2]
+    cov[np.ix_(idx, idx)] = cov2
+    return cov
+
+
+def g2o_config() -> GraphConfig:
+    """Config for trusted benchmark graphs: no outlier layers, Gaussian loops."""
+    return GraphConfig(loop_kernel="none", outliers=OutlierConfig(gate=False, pcm=False))
+
+
+def load_g2o(path: str | Path, is3D: bool, config: GraphConfig | None = None,
+             online: bool = True, flat_sigma: float = 0.1) -> PoseGraph:
+    """Feed a g2o pose graph through the PoseGraph API, pose by pose (iSAM2 online).
+
+    Edges (k-1, k) are odometry, all others loops, added once both poses exist; online=False
+    makes one iSAM2 update at the end (a batch elimination) instead of one per pose. 2-D graphs
+    become planar Pose3 graphs (rz = theta, out-of-plane sigmas `flat_sigma`); their cost
+    equals the Pose2 cost because Pose3's log of a planar motion is Pose2's log.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: g2o file not found")
+    try:
+        graph, initial = gtsam.readG2o(str(path), is3D)
+    except RuntimeError as err:
+        raise ValueError(f"{path}: not a readable g2o file ({err})") from err
+    odometry: dict[int, tuple[gtsam.Pose3, np.ndarray]] = {}
+    loops: dict[int, list[tuple[int, int, gtsam.Pose3, np.ndarray]]] = {}
+    for k in range(graph.size()):
+        f = graph.at(k)
+        a, b = (int(x) for x in f.keys())  # noqa: SIM118 (gtsam KeyVector)
+        meas = f.measured() if is3D else _pose2_to_3(f.measured())
+        cov = f.noiseModel().covariance()
+        cov = cov if is3D else _cov2_to_3(cov, flat_sigma)
+        if b == a + 1 and b not in odometry:
+            odometry[b] = (meas, cov)
+        else:
+            loops.setdefault(max(a, b), []).append((b, a, meas, cov))
+    keys = sorted(int(k) for k in initial.keys())  # noqa: SIM118
+    if keys != list(range(keys[0], keys[0] + len(keys))) or set(odometry) != set(keys[1:]):
+        raise ValueError(f"{path}: poses are not one chain of consecutive ids with odometry")
+    first = initial.atPose3(keys[0]) if is3D else _pose2_to_3(initial.atPose2(keys[0]))
+    pg = PoseGraph(config or g2o_config())
+    pg.add_odometry(keys[0], first.matrix(), np.eye(6))
+    for key in keys[1:]:
+        meas, cov = odometry[key]
+        pg.add_odometry(key, meas.matrix(), cov)
+        for query, match, z, zcov in loops.get(key, []):
+            pg.add_loop(query, match, z.matrix(), zcov, source="g2o")
+        if online:
+            pg.update()
+    pg.update(force=True)
+    return pg

@@ -69,10 +69,11 @@ def _stats(values: list[float]) -> dict[str, float]:
     return {"mean": float(a.mean()), "p95": float(np.percentile(a, 95)), "max": float(a.max())}
 
 
-def run_detector(seq, detector: LoopDetector, max_frames: int | None, progress: bool):
-    """Feed the sequence's left images to the detector; corrupt frames are logged and skipped."""
+def run_detector(seq, detector: LoopDetector, max_frames: int | None, progress: bool,
+                 stride: int = 1):
+    """Feed every stride-th left image to the detector; unreadable frames are logged, skipped."""
     n = len(seq) if max_frames is None else min(len(seq), int(max_frames))
-    frames = range(n)
+    frames = range(0, n, stride)
     if progress:
         from tqdm import tqdm
 
@@ -100,8 +101,14 @@ def _write_csv(path: Path, results) -> None:
             )
 
 
-def evaluate_results(results, gt: np.ndarray | None, config: DetectorConfig) -> dict:
-    """Counts, detector precision / recall at its tau, and the PR sweep over tau."""
+def evaluate_results(
+    results, gt: np.ndarray | None, config: DetectorConfig, gt_tolerance_frames: int = 0
+) -> dict:
+    """Counts, detector precision / recall at its tau, and the PR sweep over tau.
+
+    The sweep scores each query by `temporal_scores` (the detector's own temporal rule), so
+    the point at tau = config.min_inliers is exactly the detector's output.
+    """
     q = np.array([r.query_index for r in results], np.int64)
     m = np.array([-1 if r.match_index is None else r.match_index for r in results], np.int64)
     inl = np.array([r.n_inliers for r in results], np.float64)
@@ -109,8 +116,8 @@ def evaluate_results(results, gt: np.ndarray | None, config: DetectorConfig) -> 
     out = {"n_queries": int(q.size), "n_detections": int(acc.sum())}
     if gt is None:
         return out
-    tol = config.temporal.tolerance_frames
-    scores = temporal_scores(q, m, inl, config.temporal.beta, tol)
+    tol = gt_tolerance_frames
+    scores = temporal_scores(q, m, inl, config.temporal.beta, config.temporal.tolerance_frames)
     keep = np.isfinite(scores)
     curve = precision_recall_curve(q[keep], m[keep], scores[keep], gt, tol, processed=q)
     tp = is_true_positive(gt, q[acc], m[acc], tol)
@@ -137,23 +144,33 @@ def run_loops(
     out: str | Path = Path("runs/loops"),
     max_frames: int | None = None,
     progress: bool = True,
+    stride: int = 1,
+    gt_tolerance_frames: int = 0,
 ) -> dict:
-    """Run the detector over a sequence; write loops.csv, summary.json, pr.png; return summary."""
+    """Run the detector over a sequence; write loops.csv, summary.json, pr.png; return summary.
+
+    stride > 1 processes every stride-th frame (the detector then runs at fps / stride, so
+    psi stays in seconds); a detection (i, j) is true when gt[i, j +- gt_tolerance_frames].
+    """
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
     cfg = _resolve_config(config)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     seq = _open(kind, Path(path), sequence)
     gt_matrix, gt_path = _find_gt(Path(path), sequence, gt, len(seq))
-    detector = LoopDetector(cfg, fps=seq.fps)
-    results = run_detector(seq, detector, max_frames, progress)
+    detector = LoopDetector(cfg, fps=seq.fps / stride)
+    results = run_detector(seq, detector, max_frames, progress, stride)
     _write_csv(out / "loops.csv", results)
     summary = {
         "kind": kind,
         "path": str(path),
         "sequence": sequence,
         "fps": float(seq.fps),
+        "stride": stride,
         "ground_truth": None if gt_path is None else str(gt_path),
-        **evaluate_results(results, gt_matrix, cfg),
+        "gt_tolerance_frames": gt_tolerance_frames,
+        **evaluate_results(results, gt_matrix, cfg, gt_tolerance_frames),
         "timing_ms": {s: _stats([r.timings_ms.get(s, 0.0) for r in results]) for s in STAGES},
         "features": detector.extractor.describe(),
         "config": cfg.model_dump(mode="json"),

@@ -33,14 +33,14 @@ class OutlierConfig(BaseModel):
 
     gate: bool = True
     gate_probability: float = Field(0.9999, gt=0, lt=1)
-    gate_covariance: str = Field("isam2", pattern="^(isam2|odometry)$")
+    gate_covariance: str = Field("odometry", pattern="^(isam2|odometry)$")
     pcm: bool = True
     pcm_probability: float = Field(0.999, gt=0, lt=1)
     pcm_max_cycle_frames: int = Field(300, ge=1, description="longest tested odometry leg")
     pcm_min_support: int = Field(2, ge=0, description="consistent partners needed to join")
     gnc_weight_threshold: float = Field(0.5, gt=0, lt=1)
     gnc_probability: float = Field(0.99, gt=0, lt=1, description="GNC inlier cost bound")
-    gnc_max_iterations: int = Field(100, ge=1)
+    gnc_iterations: int = Field(10, ge=0, description="iSAM2 iterations after GNC removals")
 
 
 def chi2_bound(probability: float, dof: int = 6) -> float:
@@ -258,7 +258,6 @@ def gnc_loop_weights(
     every other factor is a known inlier. Returns (weights of those loops, GNC estimate)."""
     params = gtsam.GncLMParams()
     params.setLossType(gtsam.GncLossType.TLS)
-    params.setMaxIterations(config.gnc_max_iterations)
     slots = set(loop_factor_slots)
     params.setKnownInliers([k for k in range(graph.size()) if k not in slots])
     optimizer = gtsam.GncLMOptimizer(graph, initial, params)

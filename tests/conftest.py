@@ -24,3 +24,38 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real data not available: {SHARED_DATA} is absent")
     return SHARED_DATA
+
+
+# --- synthetic revisit world (slam.datasets.synthetic) -----------------------------------
+SYNTHETIC_KITTI_OPTIONS = {"n_frames": 600, "seed": 0}
+"""The session world `synthetic_kitti`: the `make demo` default (600 frames, 640x192 stereo,
+64-beam LiDAR, one ~42 s lap, >= 100 same-direction revisit frames > 400 frames later, then
+a U-turn and an opposite-direction stretch with no loops)."""
+
+SYNTHETIC_SMALL_OPTIONS = {"n_frames": 360, "seed": 0, "lidar": False, "revisit_after_s": 20.0,
+                           "loop_min_gap_s": 15.0, "same_fraction": 1.0}
+"""The session world `synthetic_small`: 360 frames, stereo only, a ~29 s lap then ~70
+same-direction revisit frames; loop truth uses a 15 s minimum gap (run the detector with
+psi <= 15 s on it)."""
+
+
+def _write_synthetic(tmp_path_factory, name: str, options: dict) -> Path:
+    from slam.datasets.synthetic import make_sequence, write_kitti_layout
+
+    out = tmp_path_factory.mktemp(name)
+    return write_kitti_layout(make_sequence(**options), out, workers=2)
+
+
+@pytest.fixture(scope="session")
+def synthetic_kitti(tmp_path_factory) -> Path:
+    """Root OUT of a KITTI-layout synthetic world written once per session:
+    OUT/sequences/00/{image_0,image_1,velodyne,calib.txt,times.txt,synthetic.json},
+    OUT/poses/00.txt, OUT/loops/00.npy. Open it with
+    `load_sequence("kitti", OUT, sequence="00")`; per-frame phases are in synthetic.json."""
+    return _write_synthetic(tmp_path_factory, "synthetic_kitti", SYNTHETIC_KITTI_OPTIONS)
+
+
+@pytest.fixture(scope="session")
+def synthetic_small(tmp_path_factory) -> Path:
+    """Like `synthetic_kitti` but short and without LiDAR (SYNTHETIC_SMALL_OPTIONS)."""
+    return _write_synthetic(tmp_path_factory, "synthetic_small", SYNTHETIC_SMALL_OPTIONS)

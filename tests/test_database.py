@@ -35,7 +35,7 @@ def test_fifo_window_hides_recent_frames():
     for i, v in enumerate(vecs):
         db.release()
         searchable = set(db._index.get_ids_list()) if len(db) else set()
-        assert searchable == set(range(0, i - 5 + 1))
+        assert searchable == set(range(i - 5 + 1))
         hits = db.search(v, 100)
         assert all(i - j >= 5 for j, _ in hits)
         db.push(i, v, None)

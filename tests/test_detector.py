@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
+from conftest import shared_path
 
 from loopclosure.config import DetectorConfig, TemporalConfig
 from loopclosure.detector import STAGES, LoopDetector
 from loopclosure.evaluation import temporal_scores
 from loopclosure.types import LocalFeatures
-from loopclosure.verification import sampson_errors
+from loopclosure.verification import sampson_errors, verify
 
 K = np.array([[400.0, 0, 320], [0, 400.0, 240], [0, 0, 1]])
 
@@ -134,3 +136,185 @@ def test_bad_inputs_are_rejected():
     g[0] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         det.process_features(g, local, 0)
+
+
+# --------------------------------------------------------------------------- config, presets
+
+
+def test_config_yaml_round_trip_and_errors(tmp_path):
+    from loopclosure.presets import PRESETS, get_preset
+
+    cfg = get_preset("sift")
+    path = tmp_path / "det.yaml"
+    cfg.to_yaml(path)
+    assert DetectorConfig.from_yaml(path) == cfg
+    assert DetectorConfig().window_frames(10.0) == 400  # psi = 40 s at 10 Hz
+    for name in PRESETS:
+        assert isinstance(get_preset(name), DetectorConfig)
+    (tmp_path / "bad.yaml").write_text("n_neighbours: 5\nbogus: 1\n")
+    with pytest.raises(ValueError, match="bad.yaml"):
+        DetectorConfig.from_yaml(tmp_path / "bad.yaml")
+    with pytest.raises(ValueError, match="not found"):
+        DetectorConfig.from_yaml(tmp_path / "missing.yaml")
+    with pytest.raises(ValueError, match="unknown detector preset"):
+        get_preset("nope")
+
+
+# --------------------------------------------------------------------------- real data
+
+
+
+@pytest.fixture(scope="module")
+def extractor():
+    import torch
+
+    from loopclosure.features import build_extractor
+
+    torch.set_num_threads(1)  # 2 cores shared by the whole suite: more threads only thrash
+    return build_extractor(DetectorConfig().features)
+
+
+def _read(path):
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    assert img is not None, path
+    return img
+
+
+def test_euroc_loop_pairs_verified_and_non_loop_rejected(extractor):
+    root = shared_path("euroc_loop_pairs")
+    cfg = DetectorConfig()
+    feats = [extractor.extract_local(_read(root / f"left_img_{k}.png")) for k in range(4)]
+
+    def inliers(a, b):
+        return verify(feats[a], feats[b], cfg.matching, cfg.ransac, cfg.seed).n_inliers
+
+    assert inliers(0, 1) >= cfg.min_inliers  # 0.41 m, 37.5 deg apart
+    assert inliers(2, 3) >= cfg.min_inliers  # 0.32 m, 15.6 deg apart
+    assert inliers(0, 2) < cfg.min_inliers  # 3.4 m, 152 deg: not a loop
+
+
+def _vpr(extractor):
+    root = shared_path("vpr_corridor")
+    gt = np.load(root / "ground_truth_new.npy", allow_pickle=True)  # known shared file
+    truth = {int(q): {int(r) for r in refs} for q, refs in gt}
+    q_files = sorted((root / "query").glob("*.jpg"))
+    r_files = sorted((root / "ref").glob("*.jpg"))
+    q = [extractor.extract(_read(f)) for f in q_files]
+    r = [extractor.extract(_read(f)) for f in r_files]
+    return truth, q, r
+
+
+def test_vpr_corridor_recall_at_1_global_and_reranked(extractor):
+    """Recall@1 of the global descriptor alone and after re-ranking its top 5 by inliers."""
+    truth, q, r = _vpr(extractor)
+    cfg = DetectorConfig()
+    G_r = np.stack([g for g, _ in r])
+    hit_global, hit_rerank = 0, 0
+    for i, (g, local) in enumerate(q):
+        top = np.argsort(-(G_r @ g))[:5]
+        n_in = [verify(local, r[j][1], cfg.matching, cfg.ransac, cfg.seed).n_inliers for j in top]
+        rerank = top[int(np.argmax(n_in))] if max(n_in) > 0 else top[0]
+        hit_global += int(top[0]) in truth[i]
+        hit_rerank += int(rerank) in truth[i]
+    r_global, r_rerank = hit_global / len(q), hit_rerank / len(q)
+    print(f"vpr_corridor recall@1: global {r_global:.3f}, re-ranked top-5 {r_rerank:.3f}")
+    assert r_rerank >= r_global
+    chance = np.mean([len(v) for v in truth.values()]) / len(r)  # ~0.035
+    assert r_global > 4 * chance
+
+
+def _kitti(extractor, seq, step):
+    root = shared_path("kitti_stereo_snippets", seq)
+    files = sorted((root / "image_l").glob("*.png"))[::step]
+    P = np.loadtxt(root / "poses.txt").reshape(-1, 3, 4)[::step]
+    K = np.loadtxt(root / "calib.txt")[0].reshape(3, 4)[:, :3]
+    poses = np.tile(np.eye(4), (len(P), 1, 1))
+    poses[:, :3, :] = P
+    return [extractor.extract(_read(f)) for f in files], poses, K
+
+
+@pytest.fixture(scope="module")
+def kitti(extractor):
+    step = 5  # every 5th frame (~6 m apart) keeps the CPU cost of the test down
+    return {s: _kitti(extractor, s, step) for s in ("seq1", "seq2")}
+
+
+def test_kitti_different_places_never_detected(kitti):
+    """seq1 and seq2 are different KITTI sequences: every seq2 query is a real non-loop.
+
+    The window equals the seq1 length, so seq2 queries can only retrieve seq1 frames.
+    """
+    f1, f2 = kitti["seq1"][0], kitti["seq2"][0]
+    cfg = DetectorConfig(psi_s=len(f1) / 10.0)
+    det = LoopDetector(cfg, fps=10.0, extractor=object())
+    results = [det.process_features(g, lf, i) for i, (g, lf) in enumerate(f1 + f2)]
+    queries = results[len(f1):]
+    assert all(c.index < len(f1) for r in queries for c in r.candidates)
+    assert sum(len(r.candidates) for r in queries) > 0
+    assert not any(r.accepted for r in results)
+    print("max inliers seq2 -> seq1:", max(r.n_inliers for r in queries))
+
+
+def _skew(t):
+    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+
+
+def test_kitti_short_window_matches_are_true_geometry(kitti):
+    """With the window shortened to 2 processed frames (~12 m) a straight drive shows the same
+    road ahead again: such matches are real overlaps, not revisits (which is why the paper
+    keeps psi = 40 s). We require every verified match's inliers to obey the ground-truth
+    epipolar geometry, i.e. verification never accepts a geometrically wrong pair."""
+    feats, poses, K = kitti["seq1"]
+    det = LoopDetector(DetectorConfig(psi_s=0.2), fps=10.0, extractor=object())
+    Kinv = np.linalg.inv(K)
+    rng = np.random.default_rng(0)
+    checked = []
+    for i, (g, lf) in enumerate(feats):
+        r = det.process_features(g, lf, i)
+        if r.n_inliers < det.config.min_inliers:
+            continue
+        T = np.linalg.inv(poses[i]) @ poses[r.match_index]  # X_query = R X_match + t
+        F_gt = Kinv.T @ _skew(T[:3, 3]) @ T[:3, :3] @ Kinv
+        q, m = r.query_keypoints.astype(float), r.match_keypoints.astype(float)
+        err = np.median(sampson_errors(F_gt, q, m))
+        shuffled = np.median(sampson_errors(F_gt, q, m[rng.permutation(len(m))]))
+        checked.append((i, r.match_index, r.n_inliers, round(err, 2), round(shuffled, 2)))
+    print("short-window verified pairs (query, match, inliers, GT-F error px, shuffled px):")
+    print(checked)
+    assert len(checked) >= 3
+    for _, _, _, err, shuffled in checked:
+        # keypoints sit on a 16 / 1.4 = 11 px grid: a few px of epipolar error is expected
+        assert err < 6.0 and shuffled > 3 * err
+
+
+# --------------------------------------------------------------------------- synthetic world
+
+SYNTH_STRIDE = 3  # every 3rd frame (detector at 10/3 Hz, psi still 40 s): keeps CPU time low
+
+
+@pytest.fixture(scope="module")
+def synthetic_root(request):
+    try:
+        return request.getfixturevalue("synthetic_kitti")
+    except pytest.FixtureLookupError:
+        pytest.skip("the synthetic_kitti fixture (tests/conftest.py) is not available")
+
+
+def test_synthetic_world_recall_at_full_precision(synthetic_root, tmp_path):
+    """`fildslam loops` end to end on the synthetic revisit world, default detector config."""
+    import json
+
+    from slam.loops import run_loops
+
+    out = tmp_path / "loops"
+    summary = run_loops("kitti", synthetic_root, sequence="00", out=out, progress=False,
+                        stride=SYNTH_STRIDE)
+    print({k: summary[k] for k in ("n_queries", "n_gt_queries", "n_detections", "precision",
+                                   "recall", "recall_at_100_precision", "tau_at_100_precision")})
+    assert summary["recall_at_100_precision"] >= 0.9
+    assert summary["precision"] == 1.0
+    assert (out / "loops.csv").is_file() and (out / "pr.png").is_file()
+    saved = json.loads((out / "summary.json").read_text())
+    assert saved["n_queries"] == summary["n_queries"] > 0
+    assert set(saved["timing_ms"]) == set(STAGES)
+    assert DetectorConfig.model_validate(saved["config"]) == DetectorConfig()

@@ -116,3 +116,20 @@ def test_real_euroc_loop_pair_verifies_and_non_loop_does_not():
     assert loop01.n_inliers >= 30 and loop23.n_inliers >= 30
     assert non02.n_inliers < 20
     assert non02.n_inliers < min(loop01.n_inliers, loop23.n_inliers) / 3
+
+
+def test_collinear_inliers_give_no_model():
+    """MAGSAC returns an F for matches along one line; F is undetermined there: rejected."""
+    a = np.c_[np.linspace(0, 100, 20), np.linspace(0, 50, 20)]
+    F, mask = estimate_fundamental(a, a + 1.0, RansacConfig(method="USAC_MAGSAC"))
+    assert F is None and not mask.any()
+
+
+def test_opencv_failure_is_no_model_not_a_crash(monkeypatch):
+    def boom(*args, **kwargs):
+        raise cv2.error("degenerate sample")
+
+    monkeypatch.setattr(cv2, "findFundamentalMat", boom)
+    x_q, x_m, _ = _two_views(n=30)
+    F, mask = estimate_fundamental(x_q, x_m, RansacConfig())
+    assert F is None and mask.shape == (30,) and not mask.any()

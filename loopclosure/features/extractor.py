@@ -172,23 +172,30 @@ class FeatureExtractor:
         grey = validate_image(image)
         if self._local_backend is not None:
             return self._local_backend.extract(grey)
+        kps, desc, scores = self.local_raw(grey)
+        if self.pca is not None:
+            desc = self.pca.transform(desc)
+        return LocalFeatures(keypoints=kps, descriptors=np.ascontiguousarray(desc, np.float32),
+                             scores=scores)
+
+    @torch.inference_mode()
+    def local_raw(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Selected cells before PCA: keypoints, L2-normalised float64 backbone descriptors,
+        scores (for fitting PCA and calibrating the threshold)."""
         fmap, shape = self._features(grey, self.cfg.local_scale, self.local_layer)
         if self.attention is not None:
             scores = self.attention(fmap)[0, 0]
         else:
             scores = fmap[0].norm(dim=0)
-        h, w = scores.shape
+        w = scores.shape[1]
         flat = scores.flatten()
         keep = torch.nonzero(flat > self.score_threshold).flatten()
         order = torch.argsort(flat[keep], descending=True, stable=True)
         keep = keep[order[: self.cfg.max_features]]
         desc = F.normalize(fmap[0].flatten(1)[:, keep].T.double(), dim=1).cpu().numpy()
-        if self.pca is not None:
-            desc = self.pca.transform(desc)
         rows, cols = (keep // w).cpu().numpy(), (keep % w).cpu().numpy()
         kps = self._keypoints(rows, cols, shape, grey.shape)
-        return LocalFeatures(keypoints=kps, descriptors=np.ascontiguousarray(desc, np.float32),
-                             scores=flat[keep].float().cpu().numpy())
+        return kps, desc, flat[keep].float().cpu().numpy()
 
     def extract(self, image: np.ndarray) -> tuple[np.ndarray, LocalFeatures]:
         """Both passes: (global descriptor, local features)."""

@@ -15,18 +15,46 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from slam.datasets.base import DatasetError
+
 DENS = 20.0  # facade / object texels per metre
 GROUND_DENS = 16.0  # ground texels per metre
 _LEVELS = 7
 _LETTERS = np.array(list("ABCDEFGHIJKLMNOPRSTUVWXYZ0123456789"))
 
 
+_BANK = 1024
+_BANK_CELLS = 1.5 * 1.6 ** np.arange(12)
+_banks: dict[int, np.ndarray] = {}
+
+
+def _bank(k: int) -> np.ndarray:
+    """Tileable value-noise table (fixed seed, like Perlin's permutation table) for cell k."""
+    if k not in _banks:
+        cell = _BANK_CELLS[k]
+        n = max(int(round(_BANK / cell)), 2)
+        coarse = np.random.default_rng(1000 + k).uniform(-1, 1, (n, n)).astype(np.float32)
+        pad = np.pad(coarse, 3, mode="wrap")
+        size = int(round((n + 6) * _BANK / n))
+        big = cv2.resize(pad, (size, size), interpolation=cv2.INTER_CUBIC)
+        o = int(round(3 * _BANK / n))
+        _banks[k] = np.ascontiguousarray(big[o:o + _BANK, o:o + _BANK])
+    return _banks[k]
+
+
 def noise(rng: np.random.Generator, h: int, w: int, cell: float) -> np.ndarray:
-    """Smooth value noise in [-1, 1] with feature size `cell` texels (bicubic upsampling)."""
-    ch, cw = int(np.ceil(h / cell)) + 3, int(np.ceil(w / cell)) + 3
-    coarse = rng.uniform(-1.0, 1.0, (ch, cw)).astype(np.float32)
-    big = cv2.resize(coarse, (int(cw * cell), int(ch * cell)), interpolation=cv2.INTER_CUBIC)
-    return big[:h, :w]
+    """Smooth value noise in [-1, 1] with feature size ~`cell` texels: a random (seeded) window
+    of a tileable noise table, optionally transposed/flipped."""
+    k = int(np.argmin(np.abs(np.log(_BANK_CELLS / cell))))
+    bank = _bank(k)
+    if rng.random() < 0.5:
+        bank = bank.T
+    oy = int(rng.integers(0, max(_BANK - h, 0) + 1))
+    ox = int(rng.integers(0, max(_BANK - w, 0) + 1))
+    sign = 1.0 if rng.random() < 0.5 else -1.0
+    if h > _BANK or w > _BANK:  # larger than the table: tile it (it is seamless)
+        bank = np.tile(bank, (h // _BANK + 1, w // _BANK + 1))
+    return sign * bank[oy:oy + h, ox:ox + w]
 
 
 def fbm(rng: np.random.Generator, h: int, w: int, cells=(2.0, 8.0, 32.0),
@@ -149,25 +177,30 @@ def _text(img, text, org, font, scale, value, thick):
 
 
 def _poster(rng, img, x0, y0, x1, y1, photos: list[np.ndarray]):
+    """A poster or billboard inside [x0, x1] x [y0, y1] (clipped to the texture)."""
+    x0, y0 = max(int(x0), 0), max(int(y0), 0)
+    x1, y1 = min(int(x1), img.shape[1]), min(int(y1), img.shape[0])
+    pw, ph = x1 - x0, y1 - y0
+    if pw < 4 or ph < 4:
+        return
     if photos and rng.random() < 0.7:
         photo = photos[int(rng.integers(len(photos)))]
-        ph, pw = photo.shape
-        cw, chh = int(pw * rng.uniform(0.5, 1.0)), int(ph * rng.uniform(0.5, 1.0))
-        ox, oy = int(rng.integers(0, pw - cw + 1)), int(rng.integers(0, ph - chh + 1))
-        tile = cv2.resize(photo[oy:oy + chh, ox:ox + cw].astype(np.float32),
-                          (max(int(x1 - x0), 1), max(int(y1 - y0), 1)), interpolation=cv2.INTER_AREA)
-        img[int(y0):int(y0) + tile.shape[0], int(x0):int(x0) + tile.shape[1]] = tile[
-            : img[int(y0):int(y1), int(x0):int(x1)].shape[0], : img.shape[1] - int(x0)]
+        hh, ww = photo.shape
+        cw, chh = int(ww * rng.uniform(0.5, 1.0)), int(hh * rng.uniform(0.5, 1.0))
+        ox, oy = int(rng.integers(0, ww - cw + 1)), int(rng.integers(0, hh - chh + 1))
+        img[y0:y1, x0:x1] = cv2.resize(photo[oy:oy + chh, ox:ox + cw].astype(np.float32),
+                                       (pw, ph), interpolation=cv2.INTER_AREA)
         return
-    _rect(img, x0, y0, x1, y1, rng.uniform(180, 250))
+    patch = np.full((ph, pw), rng.uniform(170, 250), np.float32)
     for _ in range(int(rng.integers(2, 6))):
-        cx, cy = rng.uniform(x0, x1), rng.uniform(y0, y1)
-        r = rng.uniform(0.1, 0.35) * (x1 - x0)
+        cx, cy = rng.uniform(0, pw), rng.uniform(0, ph)
+        r = rng.uniform(0.1, 0.3) * min(pw, ph)
         if rng.random() < 0.5:
-            cv2.circle(img, (int(cx), int(cy)), int(r), rng.uniform(0, 120), -1)
+            cv2.circle(patch, (int(cx), int(cy)), int(r), rng.uniform(0, 120), -1)
         else:
-            _rect(img, cx - r, cy - r / 2, cx + r, cy + r / 2, rng.uniform(0, 120))
-    _sign(rng, img, x0 + 2, y0 + 2, x1 - 2, y0 + 0.25 * (y1 - y0))
+            _rect(patch, cx - r, cy - r / 2, cx + r, cy + r / 2, rng.uniform(0, 120))
+    _sign(rng, patch, 1, 1, pw - 2, max(0.25 * ph, 4))
+    img[y0:y1, x0:x1] = patch
 
 
 def _graffiti(rng, img, x0: int, x1: int):
@@ -320,15 +353,15 @@ def load_photos(photo_dir: str | Path | None, max_photos: int = 64) -> list[np.n
         return []
     folder = Path(photo_dir)
     if not folder.is_dir():
-        raise FileNotFoundError(f"{folder}: photo_dir is not a folder")
+        raise DatasetError(folder, "photo_dir is not a folder")
     exts = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
     files = sorted(p for p in folder.iterdir() if p.suffix.lower() in exts)[:max_photos]
     photos = []
     for p in files:
         img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
         if img is None:
-            raise ValueError(f"{p}: unreadable image in photo_dir")
+            raise DatasetError(p, "unreadable image in photo_dir")
         photos.append(img)
     if not photos:
-        raise ValueError(f"{folder}: photo_dir has no images ({', '.join(sorted(exts))})")
+        raise DatasetError(folder, f"photo_dir has no images ({', '.join(sorted(exts))})")
     return photos

@@ -1,0 +1,192 @@
+"""PoseGraph: online iSAM2 bookkeeping, loop removal, export, and the g2o benchmark graphs
+solved through the graph API to the cost of GTSAM's batch Levenberg-Marquardt."""
+
+from __future__ import annotations
+
+import json
+
+import gtsam
+import numpy as np
+import pytest
+from conftest import shared_path
+
+from slam.backend_sim import compose_steps, exp_se3
+from slam.graph import GraphConfig, PoseGraph, load_g2o, robust_model
+from slam.outliers import OutlierConfig
+from slam.trajectory import read_kitti_poses, read_tum_poses
+
+ODO_COV = np.diag([1e-3**2] * 3 + [0.02**2] * 3)
+LOOP_COV = np.diag([0.005**2] * 3 + [0.05**2] * 3)
+ODO_SIG = np.sqrt(np.diag(ODO_COV))
+
+
+def circle(n=330, radius=50.0, seed=0):
+    """Ground truth on a circle (yaw about camera y) and noisy, slightly yaw-biased steps."""
+    steps = np.repeat(exp_se3([0, 1.0 / radius, 0, 0, 0, 1.0])[None], n, axis=0)
+    gt = compose_steps(steps)
+    rng = np.random.default_rng(seed)
+    bias = np.array([0, 5e-5, 0, 0, 0, 0])
+    noisy = np.stack([s @ exp_se3(rng.normal(size=6) * ODO_SIG + bias) for s in steps])
+    return gt, noisy
+
+
+def true_loop(gt, q, m):
+    return np.linalg.inv(gt[m]) @ gt[q]
+
+
+def build(gt, steps, loops=(), config=None):
+    graph = PoseGraph(config)
+    graph.add_odometry(0, np.eye(4), ODO_COV)
+    decisions = {}
+    for k, s in enumerate(steps, start=1):
+        graph.add_odometry(k, s, ODO_COV)
+        for q, m in loops:
+            if q == k:
+                decisions[(q, m)] = graph.add_loop(q, m, true_loop(gt, q, m), LOOP_COV)
+        graph.update()
+    return graph, decisions
+
+
+def pos_err(poses, gt):
+    return np.linalg.norm(poses[:, :3, 3] - gt[:, :3, 3], axis=1).max()
+
+
+def rmse(poses, gt):
+    return float(np.sqrt(np.mean(np.sum((poses[:, :3, 3] - gt[:, :3, 3]) ** 2, axis=1))))
+
+
+def batch_poses(graph):
+    values, _ = graph.optimize()
+    return np.stack([values.atPose3(i).matrix() for i in graph.indices])
+
+
+def test_odometry_only_graph_reproduces_dead_reckoning_and_adds_factors_once():
+    gt, steps = circle(120)
+    graph, _ = build(gt, steps)
+    np.testing.assert_allclose(graph.poses(), compose_steps(steps), atol=1e-6)
+    isam_factors = graph._isam.getFactorsUnsafe()
+    assert isam_factors.size() == 1 + len(steps)  # prior + one between factor per step
+    assert graph.indices == list(range(121))
+
+
+def test_true_loops_are_accepted_and_remove_the_drift():
+    gt, steps = circle()
+    loops = [(k, k - 314) for k in range(315, 331, 3)]
+    graph, decisions = build(gt, steps, loops)
+    drift = pos_err(compose_steps(steps), gt)
+    assert drift > 3.0
+    poses = graph.poses()  # flushes the loop batch still queued at the last frame
+    assert all(r.status == "accepted" and r.factor_index is not None for r in graph.loops())
+    assert rmse(poses, gt) < rmse(compose_steps(steps), gt) / 2.5
+    assert np.linalg.norm(poses[-1, :3, 3] - gt[-1, :3, 3]) < 0.3  # the loop closed
+    assert pos_err(poses, batch_poses(graph)) < 0.1  # online iSAM2 ~ batch optimum
+    assert decisions[loops[0]].status == "pending"  # waits for PCM support, then joins
+    assert decisions[loops[-1]].accepted
+
+
+def test_wrong_loop_against_a_corrected_estimate_fails_the_chi2_gate():
+    gt, steps = circle()
+    loops = [(k, k - 314) for k in range(315, 331, 3)]
+    graph, _ = build(gt, steps, loops)
+    wrong = true_loop(gt, 330, 16) @ exp_se3([0, 0, 0, 4.0, 0, 0])
+    decision = graph.add_loop(330, 160, wrong, LOOP_COV)
+    assert not decision.accepted and decision.reason.startswith("chi2 gate")
+    assert decision.chi2 > 1e3
+
+
+def test_remove_loop_takes_the_factor_out_of_isam2():
+    gt, steps = circle()
+    loops = [(k, k - 314) for k in range(315, 331, 3)]
+    graph, _ = build(gt, steps, loops, GraphConfig(outliers=OutlierConfig(pcm=False)))
+    with_loops = graph.poses()
+    for rec in graph.loops():
+        slot = rec.factor_index
+        graph.remove_loop(rec.loop_id)
+        assert rec.status == "rejected" and rec.factor_index is None
+    graph.iterate(10)
+    assert graph._isam.getFactorsUnsafe().exists(slot) is False
+    assert pos_err(graph.poses(), compose_steps(steps)) < 0.05  # back to dead reckoning
+    assert np.linalg.norm(with_loops[-1, :3, 3] - gt[-1, :3, 3]) < 0.3
+
+
+@pytest.mark.parametrize("kind", ["cauchy", "huber", "geman-mcclure", "dcs"])
+def test_every_robust_kernel_corrects_the_loop(kind):
+    gt, steps = circle()
+    loops = [(k, k - 314) for k in range(315, 331, 3)]
+    cfg = GraphConfig(loop_kernel=kind, loop_iterations=5)
+    graph, _ = build(gt, steps, loops, cfg)
+    model = robust_model(kind, 3.0, gtsam.noiseModel.Gaussian.Covariance(LOOP_COV))
+    assert isinstance(model, gtsam.noiseModel.Robust)
+    poses = graph.poses()
+    assert np.linalg.norm(poses[-1, :3, 3] - gt[-1, :3, 3]) < 0.3
+    assert rmse(poses, gt) < rmse(compose_steps(steps), gt) / 2.5
+
+
+def test_exports_g2o_poses_and_loop_list(tmp_path):
+    gt, steps = circle()
+    loops = [(k, k - 314) for k in range(315, 331, 3)]
+    graph, _ = build(gt, steps, loops)
+    g2o = graph.write_g2o(tmp_path / "graph.g2o")
+    read, values = gtsam.readG2o(str(g2o), True)
+    n_loops = sum(r.status == "accepted" for r in graph.loops())
+    assert values.size() == len(gt)
+    assert sum(1 for k in range(read.size()) if read.at(k).keys()[1] != read.at(k).keys()[0] + 1) \
+        == n_loops
+    np.testing.assert_allclose(values.atPose3(200).matrix(), graph.poses()[200], atol=1e-3)
+    kitti = read_kitti_poses(graph.write_poses(tmp_path / "p.txt"))
+    _, tum = read_tum_poses(graph.write_poses(tmp_path / "p_tum.txt", fmt="tum"))
+    np.testing.assert_allclose(kitti, graph.poses(), atol=1e-9)
+    np.testing.assert_allclose(tum, graph.poses(), atol=1e-9)
+    rows = json.loads(graph.write_loops(tmp_path / "loops.json").read_text())
+    assert [r["status"] for r in rows] == [r.status for r in graph.loops()]
+    csv_text = graph.write_loops(tmp_path / "loops.csv").read_text().splitlines()
+    assert csv_text[0].startswith("loop_id,query_index,match_index,status")
+    assert len(csv_text) == 1 + len(rows)
+
+
+def test_bad_input_names_the_problem():
+    graph = PoseGraph()
+    graph.add_odometry(0, np.eye(4), ODO_COV)
+    bad_pose = np.eye(4)
+    bad_pose[0, 3] = np.nan
+    with pytest.raises(ValueError, match="frame 1"):
+        graph.add_odometry(1, bad_pose, ODO_COV)
+    with pytest.raises(ValueError, match="not a rotation"):
+        graph.add_odometry(1, np.diag([2.0, 1, 1, 1]), ODO_COV)
+    with pytest.raises(ValueError, match="already in the graph"):
+        graph.add_odometry(0, np.eye(4), ODO_COV)
+    with pytest.raises(ValueError, match="frame 7 is not in the graph"):
+        graph.add_loop(7, 0, np.eye(4), LOOP_COV)
+    with pytest.raises(FileNotFoundError, match="nope.g2o"):
+        load_g2o("nope.g2o", True)
+
+
+def reference_lm_cost(path, is3D):
+    """GTSAM batch LM from gtsam.readG2o (+ the same prior as PoseGraph on pose 0)."""
+    graph, values = gtsam.readG2o(str(path), is3D)
+    cfg = GraphConfig()
+    if is3D:
+        sig = [cfg.prior_rot_sigma] * 3 + [cfg.prior_trans_sigma] * 3
+        graph.add(gtsam.PriorFactorPose3(0, values.atPose3(0),
+                                         gtsam.noiseModel.Diagonal.Sigmas(np.array(sig))))
+    else:
+        sig = [cfg.prior_trans_sigma] * 2 + [cfg.prior_rot_sigma]
+        graph.add(gtsam.PriorFactorPose2(0, values.atPose2(0),
+                                         gtsam.noiseModel.Diagonal.Sigmas(np.array(sig))))
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
+    return graph.error(result)
+
+
+@pytest.mark.parametrize(
+    ("name", "is3D", "online"),
+    [("parking-garage.g2o", True, False), ("sphere2500.g2o", True, False),
+     ("kitti_00.g2o", False, False)],
+)
+def test_g2o_benchmark_graphs_reach_the_batch_lm_cost(name, is3D, online):
+    path = shared_path("pose_graphs", name)
+    graph = load_g2o(path, is3D, online=online)
+    _, cost = graph.optimize()
+    ref = reference_lm_cost(path, is3D)
+    assert cost == pytest.approx(ref, rel=1e-3)
+    if online:  # the incremental iSAM2 estimate itself is already at that cost
+        assert graph.error() == pytest.approx(ref, rel=1e-3)

@@ -1,0 +1,143 @@
+"""Monocular VO: essential matrix + recoverPose with a user-named scale, against known truth."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from test_stereo_vo import corridor_sequence, end_drift, load_kitti_snippet
+
+from odometry.config import MonoVOConfig
+from odometry.geometry import se3_exp, se3_inverse, se3_log, so3_log, transform_points
+from odometry.mono import MonoOdometry, mono_covariance, refine_mono, sampson_residuals
+
+
+@pytest.fixture(scope="module")
+def corridor():
+    return corridor_sequence()
+
+
+def run_mono(vo: MonoOdometry, images, gt, scales=True):
+    poses, steps = [np.eye(4)], []
+    for i, img in enumerate(images):
+        d = float(np.linalg.norm(gt[i][:3, 3] - gt[i - 1][:3, 3])) if i and scales else None
+        s = vo.step(img, i, d)
+        steps.append(s)
+        if i:
+            poses.append(poses[-1] @ s.T_prev_curr)
+    return np.array(poses), steps
+
+
+def direction_errors_deg(steps, gt):
+    out = []
+    for i in range(1, len(steps)):
+        if not steps[i].ok:
+            continue
+        g = (se3_inverse(gt[i - 1]) @ gt[i])[:3, 3]
+        t = steps[i].T_prev_curr[:3, 3]
+        c = g @ t / np.linalg.norm(g) / np.linalg.norm(t)
+        out.append(np.degrees(np.arccos(np.clip(c, -1, 1))))
+    return np.array(out)
+
+
+def gt_speed() -> MonoVOConfig:
+    return MonoVOConfig(scale_source="gt_speed")
+
+
+def test_mono_gt_speed_on_raycast_corridor(corridor):
+    K, _, gt, lefts, _ = corridor
+    est, steps = run_mono(MonoOdometry(K, gt_speed()), lefts, gt)
+    assert all(s.ok for s in steps), [s.reason for s in steps if not s.ok]
+    assert all(s.reason.startswith("scale: gt_speed") for s in steps[1:])
+    t_err, r_err = end_drift(est, gt)
+    assert r_err < 0.5 and t_err < 0.02, (t_err, r_err)
+    assert np.median(direction_errors_deg(steps, gt)) < 1.0
+
+
+def test_mono_unit_scale_leaves_scale_free(corridor):
+    K, _, gt, lefts, _ = corridor
+    _, steps = run_mono(MonoOdometry(K, MonoVOConfig(scale_source="unit")), lefts[:5], gt,
+                        scales=True)  # given scales are ignored under "unit"
+    for s in steps[1:]:
+        assert s.ok and s.reason.startswith("scale: unit")
+        t = s.T_prev_curr[:3, 3]
+        assert abs(np.linalg.norm(t) - 1.0) < 1e-9
+        u = s.T_prev_curr[:3, :3].T @ t  # translation direction in the body (tangent) frame
+        var_along = u @ s.covariance[3:, 3:] @ u
+        w = np.cross(u, [0.0, 1.0, 0.0])
+        w /= np.linalg.norm(w)
+        assert var_along > 1e5 * (w @ s.covariance[3:, 3:] @ w)
+        assert var_along == pytest.approx(1e6, rel=0.05)  # (scale_sigma_rel 1e3 * |t| 1)^2
+
+
+def test_mono_missing_scale_uses_previous_and_says_so(corridor):
+    K, _, _, lefts, _ = corridor
+    vo = MonoOdometry(K, gt_speed())
+    vo.step(lefts[0], 0)
+    s1 = vo.step(lefts[1], 1, 1.0)
+    s2 = vo.step(lefts[2], 2, None)
+    assert s1.reason == "scale: gt_speed"
+    assert s2.ok and "previous" in s2.reason
+    assert np.linalg.norm(s2.T_prev_curr[:3, 3]) == pytest.approx(1.0)
+
+
+def test_mono_covariance_matches_monte_carlo_rotation():
+    """Spread of E + recoverPose + Sampson refinement vs the predicted covariance."""
+    K = np.array([[700.0, 0, 600], [0, 700.0, 180], [0, 0, 1]])
+    T_true = se3_exp(np.array([0.01, 0.04, 0.0, 0.1, 0.0, 1.0]))  # T_prev_curr, |t| ~ 1 m
+    rng = np.random.default_rng(7)
+    errs, covs = [], []
+    for k in range(80):
+        X = np.c_[rng.uniform(-10, 10, 300), rng.uniform(-3, 2, 300), rng.uniform(4, 40, 300)]
+        Y = transform_points(se3_inverse(T_true), X)
+        p0 = X[:, :2] / X[:, 2:] * 700 + [600, 180] + rng.normal(0, 0.5, (300, 2))
+        p1 = Y[:, :2] / Y[:, 2:] * 700 + [600, 180] + rng.normal(0, 0.5, (300, 2))
+        cv2.setRNGSeed(k)
+        E, mask = cv2.findEssentialMat(p0, p1, K, method=cv2.RANSAC, prob=0.999, threshold=1.5)
+        _, R, t, mask = cv2.recoverPose(E, p0, p1, K, mask=mask)
+        T_cp = np.eye(4)
+        T_cp[:3, :3], T_cp[:3, 3] = R, t.ravel() * np.linalg.norm(T_true[:3, 3])
+        inl = mask.ravel() > 0
+        T = refine_mono(se3_inverse(T_cp), p0[inl], p1[inl], K)
+        assert np.abs(sampson_residuals(T_true, p0, p1, K)).mean() < 1.0
+        covs.append(mono_covariance(T, p0[inl], p1[inl], K, 0.01, 0.05))
+        errs.append(se3_log(se3_inverse(T) @ T_true))
+    errs = np.array(errs)
+    robust_sd = 1.4826 * np.median(np.abs(errs - np.median(errs, axis=0)), axis=0)
+    ratio = robust_sd / np.sqrt(np.diag(np.mean(covs, axis=0)))
+    # Linearised two-view covariances are optimistic under the rotation/translation
+    # (bas-relief) ambiguity; within a factor ~2 in sigma, and the scale axis (last) is
+    # governed by the 1 % prior, far wider than the fixed-length estimate's spread.
+    assert np.all((ratio[:5] > 0.5) & (ratio[:5] < 2.2)), ratio
+    assert ratio[5] < 0.5, ratio
+
+
+def test_mono_bad_frames_flagged_and_recovered(corridor):
+    K, _, gt, lefts, _ = corridor
+    images = list(lefts)
+    nan_img = images[4].astype(np.float64)
+    nan_img[0, 0] = np.nan
+    bad = {2: np.zeros_like(images[2]), 4: nan_img, 6: np.full_like(images[6], 77),
+           8: images[8][:, :300]}
+    for i, img in bad.items():
+        images[i] = img
+    est, steps = run_mono(MonoOdometry(K, gt_speed()), images, gt)
+    for i in bad:
+        assert not steps[i].ok and steps[i].reason, i
+        assert steps[i + 1].ok and "recovered" in steps[i + 1].reason, steps[i + 1].reason
+    good = [i for i in range(len(steps)) if i not in bad]
+    _, r_err = end_drift(est[good], gt[good])
+    assert r_err < 0.5
+
+
+@pytest.mark.parametrize("name", ["seq1", "seq2"])
+def test_mono_kitti_with_gt_speed(name):
+    K, _, gt, lefts, _ = load_kitti_snippet(name)
+    est, steps = run_mono(MonoOdometry(K, gt_speed()), lefts, gt)
+    assert all(s.ok for s in steps)
+    rot = se3_inverse(gt[-1]) @ est[-1]
+    assert np.degrees(np.linalg.norm(so3_log(rot[:3, :3]))) <= 2.0
+    dirs = direction_errors_deg(steps, gt)
+    assert np.median(dirs) <= 2.0 and dirs.max() <= 10.0, dirs
+    t_err, _ = end_drift(est, gt)
+    assert t_err <= 0.03

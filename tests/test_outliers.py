@@ -1,0 +1,166 @@
+"""Outlier layers: SE(3) helpers against GTSAM, chain covariance against iSAM2 marginals,
+pairwise consistency and the GNC re-check on graphs with known wrong loops."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from slam.backend_sim import compose_steps, exp_se3
+from slam.graph import GraphConfig, PoseGraph
+from slam.outliers import (
+    ConsistencySet,
+    OdometryChain,
+    OutlierConfig,
+    adjoint,
+    chi2_bound,
+    cycle_error,
+    inverse,
+    log_se3,
+)
+
+ODO_COV = np.diag([1e-3**2] * 3 + [0.02**2] * 3)
+LOOP_COV = np.diag([0.005**2] * 3 + [0.05**2] * 3)
+ODO_SIG = np.array([1e-3] * 3 + [0.02] * 3)
+LOOP_SIG = np.array([0.005] * 3 + [0.05] * 3)
+
+
+def random_poses(rng, n, scale=3.0):
+    return np.stack([exp_se3(rng.normal(size=6) * [1, 1, 1, scale, scale, scale]) for _ in range(n)])
+
+
+def test_log_adjoint_inverse_match_gtsam():
+    rng = np.random.default_rng(0)
+    T = random_poses(rng, 20)
+    logs = log_se3(T)
+    for k in range(len(T)):
+        p = gtsam.Pose3(T[k])
+        np.testing.assert_allclose(logs[k], gtsam.Pose3.Logmap(p), atol=1e-9)
+        np.testing.assert_allclose(adjoint(T[k]), p.AdjointMap(), atol=1e-12)
+        np.testing.assert_allclose(inverse(T[k]), p.inverse().matrix(), atol=1e-12)
+
+
+def circle_steps(n, radius=40.0):
+    """Steps of a planar circle in the camera's x-z plane (yaw about y), 1 m apart."""
+    dth = 1.0 / radius
+    step = exp_se3([0, dth, 0, 0, 0, 1.0])
+    return np.repeat(step[None], n, axis=0)
+
+
+def test_chain_covariance_equals_isam2_relative_marginal():
+    """Chain-only graph: prefix-sum relative covariance == iSAM2 joint marginal, propagated."""
+    steps = circle_steps(120)
+    chain = OdometryChain(capacity=4)  # also exercises growth
+    graph = PoseGraph(GraphConfig(outliers=OutlierConfig(pcm=False)))
+    graph.add_odometry(0, np.eye(4), ODO_COV)
+    chain.append(None, None)
+    for k, s in enumerate(steps, start=1):
+        graph.add_odometry(k, s, ODO_COV)
+        chain.append(s, ODO_COV)
+    graph.update(force=True)
+    est = graph.estimate()
+    for i, j in [(3, 40), (10, 110), (90, 20)]:
+        T_rel, cov = chain.relative(np.array([i]), np.array([j]))
+        jm = graph._isam.jointMarginalCovariance([i, j])
+        T_ij = est.atPose3(i).between(est.atPose3(j)).matrix()
+        J = -adjoint(inverse(T_ij))
+        rel = (J @ jm.at(i, i) @ J.T + J @ jm.at(i, j) + jm.at(i, j).T @ J.T + jm.at(j, j))
+        np.testing.assert_allclose(T_rel[0], T_ij, atol=1e-6)
+        np.testing.assert_allclose(cov[0], rel, rtol=2e-3, atol=1e-9)
+
+
+def make_loop(gt, q, m, rng, wrong_offset=None):
+    Z = np.linalg.inv(gt[m]) @ gt[q] @ exp_se3(rng.normal(size=6) * LOOP_SIG)
+    if wrong_offset is not None:
+        Z = Z @ exp_se3([0, 0, 0, wrong_offset, 0, 0])
+    return Z
+
+
+def test_cycle_error_separates_true_and_wrong_pairs():
+    rng = np.random.default_rng(1)
+    steps = circle_steps(300, radius=50.0)  # circumference 314 m: frames ~0 and ~314 meet
+    gt = compose_steps(steps)
+    chain = OdometryChain()
+    chain.append(None, None)
+    for s in steps:
+        chain.append(s @ exp_se3(rng.normal(size=6) * ODO_SIG), ODO_COV)
+    bound = chi2_bound(0.999)
+    Za = make_loop(gt, 250, 10, rng)
+    good = make_loop(gt, 260, 20, rng)
+    bad = make_loop(gt, 260, 20, rng, wrong_offset=8.0)
+    for Zb, expect_ok in [(good, True), (bad, False)]:
+        O1, S1 = chain.relative(np.array([10]), np.array([20]))
+        O2, S2 = chain.relative(np.array([260]), np.array([250]))
+        d2 = cycle_error(Za, LOOP_COV, O1, S1, Zb[None], LOOP_COV[None], O2, S2)[0]
+        assert (d2 <= bound) == expect_ok, d2
+
+
+def test_consistency_set_keeps_supported_group_and_drops_wrong():
+    """Six true loops of one revisit + one wrong loop among them + one isolated wrong."""
+    rng = np.random.default_rng(2)
+    steps = circle_steps(700, radius=50.0)
+    gt = compose_steps(steps)
+    chain = OdometryChain()
+    chain.append(None, None)
+    for s in steps:
+        chain.append(s @ exp_se3(rng.normal(size=6) * ODO_SIG), ODO_COV)
+    cs = ConsistencySet(OutlierConfig(pcm_min_support=2))
+    true_ids = []
+    for k, (q, m) in enumerate([(320, 6), (325, 11), (330, 16), (335, 21), (340, 26), (345, 31)]):
+        cs.add(k, q, m, make_loop(gt, q, m, rng), LOOP_COV, chain)
+        true_ids.append(k)
+        if k == 2:  # a wrong loop inside the group: right place, translation off by 6 m
+            cs.add(100, 331, 17, make_loop(gt, 331, 17, rng, wrong_offset=6.0), LOOP_COV, chain)
+    cs.add(101, 650, 400, make_loop(gt, 330, 16, rng), LOOP_COV, chain)  # isolated, far
+    keep, excluded = cs.accepted()
+    assert keep == set(true_ids)
+    assert 100 in excluded and 101 not in keep
+    cs.remove(100)
+    assert 100 not in cs.ids and all(100 not in v for v in cs.inconsistent.values())
+
+
+def gnc_scene(with_wrong: bool) -> tuple[PoseGraph, np.ndarray]:
+    """A 330 m circle closed by four true loops (+ one wrong loop), no online defence."""
+    rng = np.random.default_rng(3)
+    steps = circle_steps(330, radius=50.0)
+    gt = compose_steps(steps)
+    cfg = GraphConfig(loop_kernel="none", outliers=OutlierConfig(gate=False, pcm=False))
+    graph = PoseGraph(cfg)
+    graph.add_odometry(0, np.eye(4), ODO_COV)
+    for k, s in enumerate(steps, start=1):
+        graph.add_odometry(k, s @ exp_se3(rng.normal(size=6) * ODO_SIG), ODO_COV)
+        if k in (315, 320, 325, 330):
+            graph.add_loop(k, k - 314, make_loop(gt, k, k - 314, rng), LOOP_COV)
+        if k == 200 and with_wrong:
+            wrong = make_loop(gt, 330, 16, np.random.default_rng(4))
+            graph.add_loop(200, 50, wrong, LOOP_COV)
+        graph.update()
+    return graph, gt
+
+
+def test_gnc_recheck_removes_a_wrong_loop_admitted_without_defence():
+    graph, _ = gnc_scene(with_wrong=True)
+    clean, _ = gnc_scene(with_wrong=False)
+    wrong_id = next(r.loop_id for r in graph.loops() if r.query_index == 200)
+    assert graph.loops()[wrong_id].status == "accepted"
+    err_before = np.abs(graph.poses()[:, :3, 3] - clean.poses()[:, :3, 3]).max()
+    removed = graph.recheck_gnc()
+    assert removed == [wrong_id]
+    rec = graph.loops()[wrong_id]
+    assert rec.status == "rejected" and rec.reason.startswith("GNC")
+    assert all(r.status == "accepted" for r in graph.loops() if r.loop_id != wrong_id)
+    assert clean.recheck_gnc() == []
+    best, _ = clean.optimize()
+    best = np.stack([best.atPose3(i).matrix() for i in clean.indices])
+    err_after = np.abs(graph.poses()[:, :3, 3] - best[:, :3, 3]).max()
+    assert err_before > 5.0 and err_after < 0.02, (err_before, err_after)
+
+
+@pytest.mark.parametrize("bad", [np.full((6, 6), np.nan), -np.eye(6), np.eye(5)])
+def test_bad_loop_covariance_is_rejected_with_a_clear_error(bad):
+    graph = PoseGraph()
+    graph.add_odometry(0, np.eye(4), ODO_COV)
+    graph.add_odometry(1, exp_se3([0, 0, 0, 0, 0, 1.0]), ODO_COV)
+    with pytest.raises(ValueError, match="loop 1->0"):
+        graph.add_loop(1, 0, np.eye(4), bad)

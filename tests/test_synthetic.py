@@ -1,0 +1,255 @@
+"""Synthetic revisit world: determinism, KITTI round trip, loop truth, stereo/LiDAR exactness."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from conftest import shared_path
+
+from slam.datasets.base import DatasetError
+from slam.datasets.factory import load_sequence
+from slam.datasets.synthetic import SyntheticConfig, make_sequence
+from slam.datasets.synthetic.render import GROUND, SKY, WALL, render_camera
+from slam.datasets.synthetic.trajectory import (
+    PHASE_CIRCUIT,
+    PHASE_OPPOSITE,
+    PHASE_SAME,
+    PHASE_UTURN,
+)
+from slam.trajectory import read_kitti_poses
+
+SMALL = {"n_frames": 360, "revisit_after_s": 20.0, "loop_min_gap_s": 15.0, "width": 640,
+         "height": 192, "lidar_azimuth_steps": 900}
+
+
+@pytest.fixture(scope="module")
+def small():
+    return make_sequence(seed=0, **SMALL)
+
+
+def _yaw_of(poses):
+    z = poses[:, :3, 2]
+    return np.arctan2(z[:, 0], z[:, 2])
+
+
+def test_route_policy_default_revisits_same_and_opposite():
+    seq = make_sequence(n_frames=600, seed=0)  # no rendering: poses and loops only
+    ph, gt, loops = seq.phases, seq.gt_poses, seq.loop_matrix
+    circuit = seq.drive.circuit_frames
+    assert 400 < circuit < 480
+    assert (ph[:circuit] == PHASE_CIRCUIT).all()
+    assert (ph == PHASE_SAME).sum() >= 100 and (ph == PHASE_OPPOSITE).sum() >= 30
+    assert (ph == PHASE_UTURN).sum() > 0
+    step = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)
+    assert step.max() <= 0.9 + 1e-6 and step.min() > 0.2  # 2..9 m/s at 10 Hz
+    assert np.abs(gt[:, 1, 3]).max() < 1e-9  # level road: camera height constant
+    assert np.abs(np.diff(np.unwrap(_yaw_of(gt)))).max() < np.radians(7)  # smooth yaw
+    # every same-direction revisit frame lies on the first lap's path (same lane, same heading)
+    pos, yaw = gt[:, :3, 3], np.unwrap(_yaw_of(gt))
+    for i in np.nonzero(ph == PHASE_SAME)[0]:
+        d = np.linalg.norm(pos[:circuit] - pos[i], axis=1)
+        j = int(np.argmin(d))
+        assert d[j] < 0.5 and i - j >= 400
+        assert abs(np.angle(np.exp(1j * (yaw[i] - yaw[j])))) < np.radians(3)
+        assert loops[i, j] == 1
+    assert not loops[ph == PHASE_OPPOSITE].any()  # opposite direction: no loop
+    assert not loops[:400].any()  # nothing inside the 40 s non-search window
+    assert np.array_equal(loops, np.tril(loops, -400))
+
+
+def test_loop_matrix_matches_an_independent_definition():
+    seq = make_sequence(**SMALL, seed=2)
+    gt, loops = seq.gt_poses, seq.loop_matrix
+    c = seq.config
+    pos, z = gt[:, :3, 3], gt[:, :3, 2]
+    dist = np.linalg.norm(pos[:, None] - pos[None], axis=2)
+    ang = np.degrees(np.arccos(np.clip(z @ z.T, -1, 1)))
+    gap = np.subtract.outer(np.arange(len(gt)), np.arange(len(gt)))
+    want = (dist <= c.loop_max_distance_m) & (ang <= c.loop_max_angle_deg) & \
+        (gap >= c.loop_min_gap_s * c.fps)
+    assert np.array_equal(loops.astype(bool), want)
+    assert want.any(axis=1).sum() >= 50
+
+
+def test_determinism_per_seed(small):
+    again = make_sequence(seed=0, **SMALL)
+    other = make_sequence(seed=1, **SMALL)
+    for i in (0, 150, 330):
+        a, b = small[i], again[i]
+        assert np.array_equal(a.left, b.left) and np.array_equal(a.right, b.right)
+        assert np.array_equal(a.lidar, b.lidar)
+        assert np.abs(a.left.astype(int) - other[i].left.astype(int)).mean() > 10
+    assert np.array_equal(small.gt_poses, again.gt_poses)
+    assert not np.allclose(small.gt_poses, other.gt_poses)
+
+
+def test_stereo_images_agree_with_true_disparity(small):
+    fx, b = small.calibration.fx, small.calibration.baseline_m
+    for i in (20, 200, 340):
+        (left, right), (dl, dr) = small.render_views(i)
+        h, w = left.shape
+        v, u = np.mgrid[0:h, 0:w]
+        ok = np.isfinite(dl) & (dl > 3) & (dl < 60)
+        ur = u - fx * b / np.where(ok, dl, 1.0)  # where the left pixel's point is in the right
+        ok &= (ur > 1) & (ur < w - 2)
+        # smooth-depth pixels only (not at an occlusion edge)
+        dfin = np.where(np.isfinite(dl), dl, 1e6)
+        grad = np.maximum(np.abs(np.diff(dfin, axis=1, append=1e6)),
+                          np.abs(np.diff(dfin, axis=0, append=1e6)))
+        ok &= grad < 0.05 * dfin
+        map_x, map_y = ur.astype(np.float32), v.astype(np.float32)
+        dr_at = cv2.remap(np.where(np.isfinite(dr), dr, 1e6).astype(np.float32), map_x, map_y,
+                          cv2.INTER_LINEAR)
+        assert np.isinf(dl).any()  # some sky
+        same = ok & (np.abs(dr_at - dl) < 0.02 * dl)  # visible in both views
+        assert same.sum() > 0.5 * ok.sum() > 10000
+        err = np.abs(cv2.remap(right, map_x, map_y, cv2.INTER_LINEAR) - left)[same]
+        assert np.median(err) < 1.5 and np.percentile(err, 90) < 6.0
+
+
+def test_depth_is_exact_on_known_geometry(small):
+    """Ground pixels: Z = h * fy / (v - cy) exactly; walls: the hit point lies on a box face."""
+    K = small.calibration.K
+    xy, yaw = small.drive.xy[100], float(small.drive.yaw[100])
+    _, depth = render_camera(small.world, xy, yaw, small.config.camera_height_m, K, (640, 192))
+    from slam.datasets.synthetic.render import cast
+
+    fwd, right = np.array([np.cos(yaw), np.sin(yaw)]), np.array([np.sin(yaw), -np.cos(yaw)])
+    dirs = fwd[None] + ((np.arange(640) - K[0, 2]) / K[0, 0])[:, None] * right[None]
+    c = cast(small.world, xy, small.config.camera_height_m, dirs,
+             (np.arange(192) - K[1, 2]) / K[1, 1], 400.0, K[0, 0], K[1, 1])
+    v = np.arange(192)[:, None].repeat(640, 1)
+    g = c.surface == GROUND
+    assert g.sum() > 10000 and (c.surface == WALL).sum() > 10000
+    assert np.array_equal(np.isinf(depth), c.surface == SKY)
+    expect = small.config.camera_height_m * K[1, 1] / (v[g] - K[1, 2])
+    assert np.allclose(depth[g], expect, rtol=1e-9)
+    w = c.surface == WALL
+    p, bx = c.xyz[w], small.world.boxes[c.box[w]]
+    to_face = np.min(np.abs(np.stack([p[:, 0] - bx[:, 0], p[:, 0] - bx[:, 2], p[:, 1] - bx[:, 1],
+                                      p[:, 1] - bx[:, 3]], 1)), axis=1)
+    assert to_face.max() < 1e-6
+    assert ((p[:, 2] >= bx[:, 4] - 1e-6) & (p[:, 2] <= bx[:, 5] + 1e-6)).all()
+
+
+def _box_distance(p, boxes):
+    """Unsigned distance from points (P,3) to the surface of boxes (B,6) and the ground."""
+    lo, hi = boxes[None, :, [0, 1, 4]], boxes[None, :, [2, 3, 5]]
+    q = p[:, None, :]
+    out = np.linalg.norm(np.maximum(np.maximum(lo - q, q - hi), 0), axis=2)
+    inside = np.min(np.minimum(q - lo, hi - q), axis=2)
+    d = np.where(out > 0, out, np.abs(inside))
+    return np.minimum(d.min(axis=1), np.abs(p[:, 2]))
+
+
+def _first_hit_free(origin, p, boxes):
+    """True where the segment origin -> 0.98 p (3-D) meets no box and stays above ground."""
+    d = (p - origin) * 0.98
+    lo, hi = boxes[None, :, [0, 1, 4]], boxes[None, :, [2, 3, 5]]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / np.where(np.abs(d) < 1e-12, 1e-12, d)[:, None, :]
+        t0, t1 = (lo - origin) * inv, (hi - origin) * inv
+    tin = np.minimum(t0, t1).max(axis=2)
+    tout = np.maximum(t0, t1).min(axis=2)
+    blocked = (tin < tout) & (tout > 0) & (tin < 1)
+    return ~blocked.any(axis=1) & (origin[2] + d[:, 2] > 0)
+
+
+def test_lidar_points_lie_on_first_surfaces(small):
+    T_cl = small.calibration.T_cam_lidar
+    for i in (10, 250):
+        pts = small.render_scan(i)
+        assert pts.dtype == np.float32 and pts.shape[1] == 4 and len(pts) > 30000
+        assert np.linalg.norm(pts[:, :3], axis=1).max() <= 80.0 + 1e-3
+        assert (pts[:, 3] >= 0).all() and (pts[:, 3] <= 1).all()
+        T_map_lidar = small.T_map_world @ small.gt_poses[i] @ T_cl
+        sub = pts[np.random.default_rng(0).choice(len(pts), 3000, replace=False), :3]
+        pm = sub.astype(np.float64) @ T_map_lidar[:3, :3].T + T_map_lidar[:3, 3]
+        assert _box_distance(pm, small.world.boxes).max() < 0.01
+        origin = T_map_lidar[:3, 3]
+        assert _first_hit_free(origin, pm, small.world.boxes).mean() > 0.995
+
+
+def test_lidar_projects_onto_camera_depth(small):
+    K, T_cl = small.calibration.K, small.calibration.T_cam_lidar
+    i = 120
+    pts = small.render_scan(i)[:, :3].astype(np.float64)
+    pc = pts @ T_cl[:3, :3].T + T_cl[:3, 3]
+    pc = pc[pc[:, 2] > 2.0]
+    uv = pc @ K.T
+    u, v = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
+    inside = (u > 1) & (u < 638) & (v > 1) & (v < 190)
+    _, (depth, _) = small.render_views(i)
+    d = cv2.remap(np.where(np.isfinite(depth), depth, 1e6).astype(np.float32),
+                  u[inside].astype(np.float32)[:, None], v[inside].astype(np.float32)[:, None],
+                  cv2.INTER_LINEAR)[:, 0]
+    rel = np.abs(d - pc[inside, 2]) / pc[inside, 2]
+    assert inside.sum() > 5000
+    assert np.median(rel) < 1e-3 and np.mean(rel < 0.01) > 0.9
+
+
+def test_texture_has_corner_structure(small):
+    fast = cv2.FastFeatureDetector_create(threshold=20)
+    orb = cv2.ORB_create(nfeatures=2000)
+    for i in range(0, len(small), 60):
+        img = small[i].left
+        assert len(fast.detect(img)) >= 300
+        assert len(orb.detect(img)) >= 300
+        assert 60 < img.mean() < 200 and img.std() > 25
+
+
+def test_kitti_layout_round_trip(synthetic_kitti):
+    seq = load_sequence("kitti", synthetic_kitti, sequence="00")
+    from slam.datasets.synthetic import load_synthetic
+    import json
+
+    meta = json.loads((synthetic_kitti / "sequences/00/synthetic.json").read_text())
+    orig = load_synthetic(".", **{k: v for k, v in meta["config"].items()})
+    assert len(seq) == len(orig)
+    assert np.allclose(seq.gt_poses, orig.gt_poses, atol=1e-12)
+    assert np.allclose(read_kitti_poses(synthetic_kitti / "poses/00.txt"), orig.gt_poses,
+                       atol=1e-12)
+    cal = seq.calibration
+    assert np.allclose(cal.K, orig.calibration.K) and cal.image_size == (640, 192)
+    assert abs(cal.baseline_m - 0.54) < 1e-9
+    assert np.allclose(cal.T_cam_lidar, orig.calibration.T_cam_lidar, atol=1e-12)
+    assert seq.fps == pytest.approx(10.0)
+    loops = np.load(synthetic_kitti / "loops/00.npy")
+    assert loops.dtype == np.uint8 and np.array_equal(loops, orig.loop_matrix)
+    for i in (0, len(seq) - 1):
+        a, b = seq[i], orig[i]
+        assert np.array_equal(a.left, b.left) and np.array_equal(a.right, b.right)
+        assert np.array_equal(a.lidar, b.lidar)
+    text = (synthetic_kitti / "sequences/00/calib.txt").read_text().splitlines()
+    assert [ln.split(":")[0] for ln in text] == ["P0", "P1", "P2", "P3", "Tr"]
+
+
+def test_photo_dir_posters():
+    photos = shared_path("vpr_corridor", "ref")
+    plain = make_sequence(seed=4, **SMALL)
+    with_photos = make_sequence(seed=4, photo_dir=photos, **SMALL)
+    assert np.array_equal(plain.gt_poses, with_photos.gt_poses)
+    # the photo crops change facades somewhere along the route
+    diffs = [np.abs(plain[i].left.astype(int) - with_photos[i].left.astype(int)).max()
+             for i in range(0, 360, 45)]
+    assert max(diffs) > 50
+
+
+def test_bad_input_is_named(tmp_path):
+    with pytest.raises(ValueError, match="loop_min_gap_s"):
+        SyntheticConfig(revisit_after_s=20.0, loop_min_gap_s=30.0)
+    with pytest.raises(DatasetError, match="photo_dir"):
+        make_sequence(n_frames=10, photo_dir=tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match="no images"):
+        make_sequence(n_frames=10, photo_dir=tmp_path / "empty")
+    with pytest.raises(DatasetError, match="synthetic"):
+        load_sequence("synthetic", tmp_path / "nope.yaml")
+    cfg = tmp_path / "s.yaml"
+    cfg.write_text("n_frames: 20\nbogus: 1\n")
+    with pytest.raises(DatasetError, match="bogus"):
+        load_sequence("synthetic", cfg)
+    cfg.write_text("n_frames: 20\nseed: 3\n")
+    seq = load_sequence("synthetic", cfg, lidar=False)
+    assert len(seq) == 20 and seq.config.seed == 3 and seq[0].lidar is None
