@@ -73,7 +73,7 @@ def synthetic_frames(n: int) -> list[np.ndarray] | None:
 
 def pipeline_table(backbone: str, frames: list[np.ndarray], window: int) -> dict:
     """Per-stage timings of LoopDetector.process over `frames` (fps 10, window frames)."""
-    feats = {"backbone": backbone, "num_threads": 2}
+    feats = {"backbone": backbone, "num_threads": torch.get_num_threads()}
     if backbone == "resnet50":
         feats["allow_random_weights"] = True
     cfg = DetectorConfig.model_validate({"features": feats, "psi_s": window / 10.0})
@@ -238,21 +238,50 @@ def print_stage_table(rows: list[dict]) -> None:
     print("(ms, mean/p95 per query; add/search/match/ransac over queries with a non-empty DB)")
 
 
+def _load_previous() -> dict:
+    """Results of earlier runs (rows of other backbones / datasets are kept)."""
+    if RESULTS.is_file():
+        try:
+            return json.loads(RESULTS.read_text())
+        except json.JSONDecodeError:
+            print(f"{RESULTS} unreadable, starting afresh")
+    return {}
+
+
+def _save(out: dict) -> None:
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(out, indent=2, default=str))
+
+
+def print_scaling(sc: dict) -> None:
+    print(f"\n{'stage':14s} {'mean ms':>9s} {'p95 ms':>9s}   ({sc['n_frames']} frames)")
+    for k in ("add_ms", "search_ms", "match_ms_n5", "ransac_ms_n5"):
+        print(f"{k:14s} {sc[k]['mean']:9.3f} {sc[k]['p95']:9.3f}")
+    print(f"bytes/frame: {sc['bytes_per_frame']}")
+    for k, v in sc["targets_met"].items():
+        print(f"  target {k}: {'met' if v else 'MISSED'}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=52480)
     ap.add_argument("--pipeline-frames", type=int, default=20, help="per KITTI snippet")
+    ap.add_argument("--synthetic-frames", type=int, default=40)
     ap.add_argument("--window", type=int, default=10, help="shortened window for snippets")
     ap.add_argument("--verify-every", type=int, default=25)
     ap.add_argument("--backbones", nargs="+", default=["efficientnet-lite0", "resnet50"])
+    ap.add_argument("--no-scaling", action="store_true")
+    ap.add_argument("--threads", type=int, default=1, choices=(1, 2),
+                    help="torch threads (1 measured faster on the shared 2-core machine)")
     args = ap.parse_args()
-    torch.set_num_threads(2)
-    out = {"machine": {"platform": platform.platform(), "python": sys.version.split()[0],
-                       "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
-                       "load_avg_start": os.getloadavg()},
-           "pipeline": [], "scaling": None}
+    torch.set_num_threads(args.threads)
+    out = _load_previous()
+    out.setdefault("pipeline", [])
+    out["machine"] = {"platform": platform.platform(), "python": sys.version.split()[0],
+                      "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
+                      "load_avg_start": os.getloadavg()}
     frames = kitti_frames(args.pipeline_frames)
-    synth = synthetic_frames(2 * args.pipeline_frames)
+    synth = synthetic_frames(args.synthetic_frames)
     globals_real, locals_real = None, None
     for backbone in args.backbones:
         for name, fr in (("kitti_snippets", frames), ("synthetic", synth)):
@@ -263,29 +292,27 @@ def main() -> None:
             row, det = pipeline_table(backbone, fr, args.window)
             row["dataset"] = name
             row["label"] = f"{name}/{backbone}" + (" (random)" if backbone == "resnet50" else "")
-            out["pipeline"].append(row)
+            row["load_avg"] = os.getloadavg()
+            out["pipeline"] = [r for r in out["pipeline"] if r["label"] != row["label"]] + [row]
+            _save(out)
             if backbone == "efficientnet-lite0" and name == "kitti_snippets":
                 globals_real = np.stack(det.extractor.globals)
                 locals_real = [det.database.local(i) for i in range(len(fr))]
     print_stage_table(out["pipeline"])
-    if globals_real is not None:
+    if globals_real is not None and not args.no_scaling:
         print(f"\n[scaling] {args.frames} frames, dim {globals_real.shape[1]} ...", flush=True)
         out["scaling"] = sc = scaling_run(globals_real, locals_real, args.frames,
                                           args.verify_every)
-        tgt = {"add+search <= 2.3 ms": sc["add_plus_search_ms_mean"] <= 2.3,
-               "match+ransac <= 2.8 ms (n=5)": sc["match_plus_ransac_ms_mean"] <= 2.8,
-               "<= 64 KiB per frame (local store)": sc["bytes_per_frame"]["local_store"] <= 65536,
-               "<= 64 KiB per frame (store + HNSW)": sc["bytes_per_frame"]["total"] <= 65536}
-        sc["targets_met"] = tgt
-        print(f"\n{'stage':14s} {'mean ms':>9s} {'p95 ms':>9s}")
-        for k in ("add_ms", "search_ms", "match_ms_n5", "ransac_ms_n5"):
-            print(f"{k:14s} {sc[k]['mean']:9.3f} {sc[k]['p95']:9.3f}")
-        print(f"bytes/frame: {sc['bytes_per_frame']}")
-        for k, v in tgt.items():
-            print(f"  target {k}: {'met' if v else 'MISSED'}")
+        sc["targets_met"] = {
+            "add+search <= 2.3 ms": sc["add_plus_search_ms_mean"] <= 2.3,
+            "match+ransac <= 2.8 ms (n=5)": sc["match_plus_ransac_ms_mean"] <= 2.8,
+            "<= 64 KiB per frame (local store)": sc["bytes_per_frame"]["local_store"] <= 65536,
+            "<= 64 KiB per frame (store + HNSW)": sc["bytes_per_frame"]["total"] <= 65536,
+        }
+        sc["load_avg_end"] = os.getloadavg()
+        print_scaling(sc)
     out["machine"]["load_avg_end"] = os.getloadavg()
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(out, indent=2, default=str))
+    _save(out)
     print(f"\nwrote {RESULTS}")
 
 

@@ -13,6 +13,11 @@ Stable API (also used by `odometry.loop_pose`):
   `T_true = T @ se3_exp(xi)`: GTSAM tangent order, in the observing camera's frame. This is
   exactly what a `BetweenFactorPose3(ref, cam, T, noise(covariance))` expects.
   Raises `PnPError` (a `ValueError`) when no trustworthy pose can be found.
+- `pnp_ransac(points3d, points2d, K, ...) -> (T_ref_cam, inlier_mask)`: the RANSAC stage only.
+- `refine_pose(T_ref_cam, points3d, points2d, K, ...) -> (T, covariance, rmse, per-point err)`:
+  the Gauss-Newton stage only.
+- `refine_stereo_two_view(T_prev_curr, X_prev, obs_prev, obs_curr, K, baseline_m, ...)`: pose
+  and points over two rectified stereo frames, covariance with the points marginalised.
 
 Covariance: `sigma^2 (J^T W J)^-1` at the refined pose, with J the Jacobian of the (left and,
 when given, right-image) reprojections w.r.t. `xi`, W the final robust (Huber) weights and

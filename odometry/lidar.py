@@ -49,10 +49,15 @@ class LidarOdometryConfig(BaseModel):
     max_num_threads: int = Field(0, ge=0)  # 0: kiss-icp picks
     min_points: int = Field(100, ge=1)  # fewer valid points: no registration, fallback
     min_correspondences: int = Field(50, ge=6)  # fewer: the step is flagged not ok
-    degenerate_sigma_m: float = Field(0.5, gt=0)  # larger translation std: flagged not ok
+    # Degenerate geometry (flagged not ok): translation std above degenerate_sigma_m, or
+    # surface normals spanning a translation direction less than min_conditioning (see
+    # ICPCovariance.conditioning; an open corridor scores ~1e-6, KAIST03 streets ~1e-2).
+    degenerate_sigma_m: float = Field(0.5, gt=0)
+    min_conditioning: float = Field(1e-3, ge=0)
     # Neighbouring LiDAR residuals are strongly correlated, so the independent-residual
     # Hessian is over-confident; its covariance is multiplied by this factor (variance).
-    covariance_inflation: float = Field(4.0, gt=0)
+    # Calibrated on KAIST03: predicted per-axis std ~1.5x the observed RMS step error.
+    covariance_inflation: float = Field(16.0, gt=0)
     # Lower bound for the residual variance used in the covariance (m), and the per-axis
     # standard deviations of a failed (fallback) step (rad, m), also the covariance's prior.
     min_residual_sigma: float = Field(0.02, gt=0)
@@ -85,13 +90,35 @@ def adjoint(T: np.ndarray) -> np.ndarray:
     return ad
 
 
-def plane_normals(points: np.ndarray, tree: cKDTree, k: int) -> np.ndarray:
-    """Unit surface normals (N, 3) of points from the PCA of their k nearest neighbours."""
+def plane_normals(points: np.ndarray, tree: cKDTree, k: int,
+                  max_flatness: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Unit surface normals (N, 3) from the PCA of each point's k nearest neighbours.
+
+    Also returns a mask of planar neighbourhoods (smallest eigenvalue below max_flatness
+    times the middle one); corners and edges have no well-defined normal.
+    """
     _, nn = tree.query(points, k=k)
     nb = tree.data[nn]  # (N, k, 3)
     c = nb - nb.mean(axis=1, keepdims=True)
-    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", c, c))
-    return vecs[:, :, 0]  # eigenvector of the smallest eigenvalue
+    vals, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", c, c))
+    return vecs[:, :, 0], vals[:, 0] < max_flatness * vals[:, 1]
+
+
+@dataclass
+class ICPCovariance:
+    """`icp_covariance` result: 6x6 covariance (right perturbation, source frame, GTSAM
+    order), inlier correspondences, their point-to-plane RMSE (m), and `conditioning`: the
+    smallest over the largest eigenvalue of the translational information sum(n n^T)
+    (near 0 when the surfaces leave a translation direction unconstrained)."""
+
+    covariance: np.ndarray
+    n_correspondences: int
+    rmse: float
+    conditioning: float
+
+    @property
+    def valid(self) -> bool:
+        return bool(np.all(np.isfinite(self.covariance)))
 
 
 def icp_covariance(
@@ -103,37 +130,44 @@ def icp_covariance(
     inflation: float,
     k_normals: int = 10,
     prior_sigma: tuple[float, float] = (0.1, 1.0),
-) -> tuple[np.ndarray, int, float]:
+) -> ICPCovariance:
     """Covariance of a registered scan pair from its point-to-plane Gauss-Newton Hessian.
 
     Correspondences: nearest target point of each source point within max_distance after
-    applying T_prev_curr; the residual is its distance to the target's local plane (normal
-    from k_normals neighbours), r = n^T (T Exp(xi) p - q), with Jacobian n^T R [-[p]x, I]
-    for a right perturbation xi (GTSAM order, source frame). Covariance = inflation *
-    s^2 * inv(H), s^2 the mean squared residual (at least min_sigma^2), H = sum J^T J: it
-    grows with misalignment, with few correspondences and along directions the geometry
-    does not constrain (a corridor's axis), unlike a point-to-point Hessian. A weak prior
-    of prior_sigma (rad, m) per axis bounds it where the scans constrain nothing (a scan of
-    only the ground plane leaves the in-plane motion at the prior's 1 m).
-    Returns (6x6 covariance, n_correspondences, rmse_m).
+    applying T_prev_curr, kept where the target's k_normals neighbours are planar and the
+    point-to-plane residual r = n^T (T Exp(xi) p - q) is within 3 robust sigmas (1.4826 x
+    median |r|). Jacobian n^T R [-[p]x, I] for a right perturbation xi. Covariance =
+    inv(H / (inflation s^2) + prior), s^2 the inliers' mean squared residual (at least
+    min_sigma^2), H = sum J^T J: it grows with misalignment, with few correspondences and
+    along directions the geometry does not constrain (a corridor's axis), which a
+    point-to-point Hessian would hide. The weak prior of prior_sigma (rad, m) per axis
+    bounds it where the scans constrain nothing.
     """
+    bad = ICPCovariance(np.full((6, 6), np.nan), 0, float("nan"), 0.0)
     R = T_prev_curr[:3, :3]
     moved = source_curr @ R.T + T_prev_curr[:3, 3]
+    if len(target_prev) < k_normals or len(moved) < 6:
+        return bad
     tree = cKDTree(target_prev)
     dist, idx = tree.query(moved, distance_upper_bound=max_distance)
-    inl = np.isfinite(dist)
-    n = int(inl.sum())
-    if n < 6 or len(target_prev) < k_normals:
-        return np.full((6, 6), np.nan), n, float("nan")
-    normals = plane_normals(target_prev[idx[inl]], tree, k_normals)
-    r = np.einsum("ni,ni->n", normals, moved[inl] - target_prev[idx[inl]])
+    sel = np.flatnonzero(np.isfinite(dist))
+    if len(sel) < 6:
+        return bad
+    normals, planar = plane_normals(target_prev[idx[sel]], tree, k_normals)
+    sel, normals = sel[planar], normals[planar]
+    r = np.einsum("ni,ni->n", normals, moved[sel] - target_prev[idx[sel]])
+    keep = np.abs(r) <= 3.0 * 1.4826 * np.median(np.abs(r)) + 1e-9
+    sel, normals, r = sel[keep], normals[keep], r[keep]
+    if len(sel) < 6:
+        return bad
     rmse = float(np.sqrt(np.mean(r**2)))
     nR = normals @ R  # n^T R
-    J = np.concatenate([np.cross(source_curr[inl], nR), nR], axis=1)  # n^T R [-[p]x, I]
+    J = np.concatenate([np.cross(source_curr[sel], nR), nR], axis=1)  # n^T R [-[p]x, I]
     info = J.T @ J / (inflation * max(rmse, min_sigma) ** 2)
     info += np.diag([prior_sigma[0] ** -2] * 3 + [prior_sigma[1] ** -2] * 3)
     cov = np.linalg.inv(info)
-    return 0.5 * (cov + cov.T), n, rmse
+    ev = np.linalg.eigvalsh(normals.T @ normals)
+    return ICPCovariance(0.5 * (cov + cov.T), len(sel), rmse, float(ev[0] / max(ev[-1], 1e-12)))
 
 
 @dataclass
@@ -167,9 +201,10 @@ def align_scans(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, *, v
         o3d.pipelines.registration.TransformationEstimationPointToPlane(),
         o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations))
     T = np.array(reg.transformation)
-    cov, n, _ = icp_covariance(np.asarray(src.points), np.asarray(tgt.points), T, max_distance,
-                               0.02, inflation)
-    return ScanAlignment(T, cov, float(reg.fitness), float(reg.inlier_rmse), n)
+    ic = icp_covariance(np.asarray(src.points), np.asarray(tgt.points), T, max_distance, 0.02,
+                        inflation)
+    return ScanAlignment(T, ic.covariance, float(reg.fitness), float(reg.inlier_rmse),
+                         ic.n_correspondences)
 
 
 def _cloud(scan: np.ndarray, name: str, voxel: float) -> o3d.geometry.PointCloud:
@@ -270,17 +305,18 @@ class LidarOdometry:
         T_l = np.linalg.inv(prev_pose) @ pose
         gate = 3.0 * self._kiss.adaptive_threshold.get_threshold()
         c = self.config
-        cov_l, n_corr, _ = icp_covariance(np.asarray(source), prev_scan, T_l, gate,
-                                          c.min_residual_sigma, c.covariance_inflation,
-                                          prior_sigma=(c.fallback_sigma_rot,
-                                                       c.fallback_sigma_trans))
-        ok = n_corr >= self.config.min_correspondences and bool(np.all(np.isfinite(cov_l)))
+        ic = icp_covariance(np.asarray(source), prev_scan, T_l, gate, c.min_residual_sigma,
+                            c.covariance_inflation,
+                            prior_sigma=(c.fallback_sigma_rot, c.fallback_sigma_trans))
+        n_corr = ic.n_correspondences
+        ok = n_corr >= c.min_correspondences and ic.valid
         if ok:
-            cov = self._ad @ cov_l @ self._ad.T
-            worst = float(np.sqrt(np.linalg.eigvalsh(cov_l[3:, 3:]).max()))
-            if worst > c.degenerate_sigma_m:
+            cov = self._ad @ ic.covariance @ self._ad.T
+            worst = float(np.sqrt(np.linalg.eigvalsh(ic.covariance[3:, 3:]).max()))
+            if worst > c.degenerate_sigma_m or ic.conditioning < c.min_conditioning:
                 ok = False
-                reasons.append(f"degenerate scan geometry: translation std {worst:.2f} m")
+                reasons.append(f"degenerate scan geometry: translation std {worst:.2f} m, "
+                               f"surface-normal conditioning {ic.conditioning:.1e}")
                 log.warning("LiDAR scan %d: %s", index, reasons[-1])
         else:
             reasons.append(f"only {n_corr} ICP correspondences")

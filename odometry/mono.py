@@ -139,11 +139,16 @@ class MonoOdometry:
         self._gap_scale = 0.0  # metres travelled (as given) since the reference frame
         self._gap = 0
         self._started = False
+        self._warned_unit = False
 
     def _step_scale(self, scale: float | None) -> tuple[float, str]:
         """Step length in metres and the reason text naming its source."""
         src = self.config.scale_source
         if src == "unit":
+            if scale is not None and not self._warned_unit:
+                log.warning("mono VO: scale_source is 'unit'; the given scale (%s) is ignored "
+                            "(set MonoVOConfig.scale_source to 'gt_speed' or 'external')", scale)
+                self._warned_unit = True
             return 1.0, "scale: unit"
         if scale is not None and np.isfinite(scale) and scale >= 0:
             return float(scale), f"scale: {src}"

@@ -1,18 +1,22 @@
 """Frame-to-frame stereo visual odometry for rectified stereo pairs (KITTI-style).
 
 Per frame: KLT-track the previous frame's features (initialised by a constant-velocity
-prediction, forward-backward checked), find each feature's disparity by KLT left->right
-along the row (row-consistency and disparity-range checks), estimate the pose of the current
-camera against the previous frame's stereo 3-D points with PnP RANSAC, refine it by
-Gauss-Newton on left+right reprojection error (`odometry.geometry`), and re-detect bucketed
-FAST corners when fewer than `redetect_below` survive.
+prediction; on failure retried once from the global image shift), find each feature's
+disparity by KLT left->right along the row (row-consistency and disparity-range checks),
+find the pose against the previous frame's stereo 3-D points with PnP RANSAC, refine pose and
+points by a two-view stereo bundle adjustment (`odometry.geometry.refine_stereo_two_view`,
+left+right residuals in both frames, points marginalised), and re-detect bucketed FAST
+corners when fewer than `redetect_below` survive.
 
-Covariance of a good step: `covariance_scale * sigma^2 (J^T W J)^-1` from the refinement, in
-GTSAM Pose3 tangent order (rx, ry, rz, tx, ty, tz), as a right perturbation
-`T_true = T_prev_curr @ Exp(xi)`, i.e. in the current camera's frame. A failed step (blank,
-textureless, non-finite or wrong-shape frame, too few inliers, implausible motion) has
-`ok=False`, a `reason`, the constant-velocity guess and a diagonal fallback covariance; the
-next good frame is then matched against the last good one, so the chain of steps recovers.
+Covariance of a good step: `covariance_scale * sigma^2 S^-1`, S the Schur complement (pose
+block) of the BA information and sigma^2 the fitted residual variance, in GTSAM Pose3 tangent
+order (rx, ry, rz, tx, ty, tz) as a right perturbation `T_true = T_prev_curr @ Exp(xi)`, i.e.
+in the current camera's frame. `covariance_scale` (default 50) accounts for correlated errors
+the fit cannot see; it was set so normalised per-step errors on KITTI have unit spread.
+A failed step (blank, textureless, non-finite or wrong-shape frame, too few inliers,
+implausible motion) has `ok=False`, a `reason`, the constant-velocity guess and a diagonal
+fallback covariance; the next good frame is then matched against the last good one, so the
+chain of steps recovers (its step is `inv(guess chain) @ measured`).
 """
 
 from __future__ import annotations

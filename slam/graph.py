@@ -44,7 +44,9 @@ class GraphConfig(BaseModel):
 
     prior_rot_sigma: float = Field(1e-4, gt=0)
     prior_trans_sigma: float = Field(1e-4, gt=0)
-    relinearize_threshold: float = Field(0.1, gt=0)
+    relinearize_threshold: float = Field(0.1, gt=0, description="rotation delta, rad")
+    relinearize_threshold_trans: float | None = Field(
+        0.5, gt=0, description="translation delta, m (None: relinearize_threshold)")
     relinearize_skip: int = Field(10, ge=1)
     factorization: Literal["QR", "CHOLESKY"] = Field(
         "QR", description="QR: stable on long loop-free chains, where Cholesky can fail")
@@ -96,6 +98,25 @@ def robust_model(kind: Kernel, param: float, base: gtsam.noiseModel.Base):
     return gtsam.noiseModel.Robust.Create(makers[kind].Create(param), base)
 
 
+_I3 = np.eye(3)
+
+
+def _det3(a: list[list[float]]) -> float:
+    return (a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
+            - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+            + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0]))
+
+
+def relinearize_thresholds(cfg: GraphConfig):
+    """iSAM2 threshold: one float, or per tangent dimension for the integer (char 0) keys."""
+    if cfg.relinearize_threshold_trans is None:
+        return cfg.relinearize_threshold
+    thresholds = gtsam.ISAM2ThresholdMap()
+    thresholds.insert(("\x00", np.array([cfg.relinearize_threshold] * 3
+                                         + [cfg.relinearize_threshold_trans] * 3)))
+    return thresholds
+
+
 def check_covariance(cov: np.ndarray, name: str) -> np.ndarray:
     """6x6 symmetric positive-definite float64 covariance, or ValueError naming it."""
     cov = np.asarray(cov, dtype=np.float64)
@@ -114,7 +135,7 @@ def check_pose(T: np.ndarray, name: str) -> np.ndarray:
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise ValueError(f"{name}: expected a finite 4x4 pose, got shape {T.shape}")
     R = T[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+    if np.abs(R.T @ R - _I3).max() > 1e-6 or _det3(R.tolist()) < 0:
         raise ValueError(f"{name}: rotation block is not a rotation matrix")
     return T
 
@@ -125,7 +146,7 @@ class PoseGraph:
     def __init__(self, config: GraphConfig | None = None) -> None:
         self.config = config or GraphConfig()
         params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(self.config.relinearize_threshold)
+        params.setRelinearizeThreshold(relinearize_thresholds(self.config))
         params.relinearizeSkip = self.config.relinearize_skip
         params.setFactorization(self.config.factorization)
         self._isam = gtsam.ISAM2(params)
@@ -144,6 +165,11 @@ class PoseGraph:
         self._frames_since_update = 0
         self._frames_since_loops = 0
         self._warm: set[int] = set()  # loops inserted Gaussian, robust model still to come
+        self._latest = gtsam.Pose3()  # estimate of the newest pose (refreshed after loops)
+        self._snapshot = gtsam.Values()  # full estimate as of the last loop update
+        self._last_odo_model: tuple | None = None
+        self._pcm_keep: set[int] = set()
+        self._pcm_excluded: set[int] = set()
 
     # ----- building -------------------------------------------------------------------
     def add_odometry(self, index: int, T_prev_curr: np.ndarray, covariance: np.ndarray) -> None:
@@ -161,15 +187,16 @@ class PoseGraph:
                 index, gtsam.Pose3(T), gtsam.noiseModel.Diagonal.Sigmas(np.array(sig))
             )
             self._pending.append((prior, prior, None))
-            self._new_values.insert(index, gtsam.Pose3(T))
+            self._latest = gtsam.Pose3(T)
+            self._new_values.insert(index, self._latest)
             self._chain.append(None, None)
         else:
-            cov = check_covariance(covariance, f"odometry covariance of frame {index}")
+            cov, model = self._odometry_model(covariance, index)
             prev = self._indices[-1]
-            model = gtsam.noiseModel.Gaussian.Covariance(cov)
             factor = gtsam.BetweenFactorPose3(prev, index, gtsam.Pose3(T), model)
             self._pending.append((factor, factor, None))
-            self._new_values.insert(index, self._pose3(prev).compose(gtsam.Pose3(T)))
+            self._latest = self._latest.compose(gtsam.Pose3(T))
+            self._new_values.insert(index, self._latest)
             self._chain.append(T, cov)
         self._pos[index] = len(self._indices)
         self._indices.append(index)
@@ -195,7 +222,8 @@ class PoseGraph:
         S = check_covariance(covariance, f"loop {q}->{m}")
         rec = LoopRecord(len(self._records), q, m, Z, S, source)
         self._records.append(rec)
-        if self._new_values.exists(q) or self._new_values.exists(m):
+        marginals = self.config.outliers.gate_covariance == "isam2"
+        if marginals and (self._new_values.exists(q) or self._new_values.exists(m)):
             self._push(with_loops=False)
         out = self.config.outliers
         if out.gate:
@@ -207,7 +235,7 @@ class PoseGraph:
                 return self._decision(rec)
         if out.pcm:
             self._pcm.add(rec.loop_id, self._pos[q], self._pos[m], Z, S, self._chain)
-            self._resolve_pcm()
+            self._resolve_pcm(rec.loop_id)
         else:
             self._accept(rec, "no consistency check")
         return self._decision(rec)
@@ -244,6 +272,9 @@ class PoseGraph:
         for _ in range(n):
             self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(),
                               force_relinearize=force)
+        if self._indices:  # loops moved the estimate: new poses start from the moved one
+            self._snapshot = self._isam.calculateEstimate()
+            self._latest = self._snapshot.atPose3(self._indices[-1])
 
     # ----- results --------------------------------------------------------------------
     def poses(self) -> np.ndarray:
@@ -376,9 +407,24 @@ class PoseGraph:
             self._loop_queue, self._remove = {}, []
             self._frames_since_loops = 0
 
+    def _odometry_model(self, covariance: np.ndarray, index: int):
+        """Checked covariance and its noise model; reused while the covariance repeats."""
+        last = self._last_odo_model
+        if last is not None and np.array_equal(covariance, last[0]):
+            return last[1], last[2]
+        cov = check_covariance(covariance, f"odometry covariance of frame {index}")
+        model = gtsam.noiseModel.Gaussian.Covariance(cov)
+        self._last_odo_model = (np.array(covariance, dtype=np.float64, copy=True), cov, model)
+        return cov, model
+
     def _pose3(self, index: int) -> gtsam.Pose3:
+        """Current estimate of one pose; the newest comes from the cache (no back-substitution)."""
+        if index == self._indices[-1]:
+            return self._latest
         if self._new_values.exists(index):
             return self._new_values.atPose3(index)
+        if self._snapshot.exists(index):
+            return self._snapshot.atPose3(index)
         return self._isam.calculateEstimatePose3(index)
 
     def _gate_chi2(self, rec: LoopRecord) -> float:
@@ -397,9 +443,15 @@ class PoseGraph:
         cov = transport(inverse(E), rec.covariance) + rel
         return float(mahalanobis2(log_se3(E), cov))
 
-    def _resolve_pcm(self) -> None:
+    def _resolve_pcm(self, new_id: int | None = None) -> None:
+        """Apply the consistent set: only loops whose membership changed (and the new one)."""
         keep, excluded = self._pcm.accepted()
-        for rec in self._records:
+        changed = (keep ^ self._pcm_keep) | (excluded ^ self._pcm_excluded)
+        if new_id is not None:
+            changed.add(new_id)
+        self._pcm_keep, self._pcm_excluded = keep, set(excluded)
+        for lid in sorted(changed):
+            rec = self._records[lid]
             if rec.loop_id not in self._pcm.consistent:
                 continue
             if rec.loop_id in keep:

@@ -20,6 +20,7 @@ perturbations T * Exp(xi), the convention of BetweenFactorPose3 and iSAM2 margin
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import gtsam
 import numpy as np
@@ -38,11 +39,13 @@ class OutlierConfig(BaseModel):
     pcm_probability: float = Field(0.999, gt=0, lt=1)
     pcm_max_cycle_frames: int = Field(300, ge=1, description="longest tested odometry leg")
     pcm_min_support: int = Field(2, ge=0, description="consistent partners needed to join")
+    pcm_max_tests: int = Field(40, ge=1, description="partners tested per loop (shortest)")
     gnc_weight_threshold: float = Field(0.5, gt=0, lt=1)
     gnc_probability: float = Field(0.99, gt=0, lt=1, description="GNC inlier cost bound")
     gnc_iterations: int = Field(10, ge=0, description="iSAM2 iterations after GNC removals")
 
 
+@lru_cache(maxsize=64)
 def chi2_bound(probability: float, dof: int = 6) -> float:
     return float(chi2.ppf(probability, dof))
 
@@ -64,6 +67,12 @@ def hat(v: np.ndarray) -> np.ndarray:
 def adjoint(T: np.ndarray) -> np.ndarray:
     """Batched 6x6 adjoint [[R, 0], [t^ R, R]] of (..., 4, 4) poses (GTSAM order)."""
     R, t = T[..., :3, :3], T[..., :3, 3]
+    if T.ndim == 2:  # one pose: skip the batched skew construction (per-frame hot path)
+        ad = np.zeros((6, 6))
+        ad[:3, :3] = ad[3:, 3:] = R
+        x, y, z = t
+        ad[3:, :3] = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]]) @ R
+        return ad
     ad = np.zeros(T.shape[:-2] + (6, 6))
     ad[..., :3, :3] = R
     ad[..., 3:, 3:] = R
@@ -81,12 +90,27 @@ def inverse(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def rotation_log(R: np.ndarray) -> np.ndarray:
+    """(n, 3) rotation vectors of (n, 3, 3) rotations; scipy only near theta = pi."""
+    cos = np.clip((np.einsum("nii->n", R) - 1.0) / 2.0, -1.0, 1.0)
+    th = np.arccos(cos)
+    vee = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
+    sin = np.sin(th)
+    small = th < 1e-4
+    scale = np.where(small, 0.5 + th**2 / 12.0, th / (2.0 * np.where(small, 1.0, sin)))
+    w = vee * scale[:, None]
+    near_pi = th > np.pi - 1e-3
+    if near_pi.any():
+        w[near_pi] = Rotation.from_matrix(R[near_pi]).as_rotvec()
+    return w
+
+
 def log_se3(T: np.ndarray) -> np.ndarray:
     """Batched Pose3 logarithm (..., 6) = (omega, V^-1 t), as gtsam.Pose3.Logmap."""
     shape = T.shape[:-2]
     R = T[..., :3, :3].reshape(-1, 3, 3)
     t = T[..., :3, 3].reshape(-1, 3)
-    w = Rotation.from_matrix(R).as_rotvec()
+    w = rotation_log(R)
     th = np.linalg.norm(w, axis=1)
     W = hat(w)
     small = th < 1e-6
@@ -174,12 +198,13 @@ class ConsistencySet:
 
     config: OutlierConfig
     ids: list[int] = field(default_factory=list)
-    q: list[int] = field(default_factory=list)
-    m: list[int] = field(default_factory=list)
-    Z: list[np.ndarray] = field(default_factory=list)
-    S: list[np.ndarray] = field(default_factory=list)
+    q: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    m: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    Z: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    S: np.ndarray = field(default_factory=lambda: np.zeros((0, 6, 6)))
     consistent: dict[int, set[int]] = field(default_factory=dict)
     inconsistent: dict[int, set[int]] = field(default_factory=dict)
+    _excluded: set[int] | None = None
 
     def add(
         self, loop_id: int, q: int, m: int, Z: np.ndarray, S: np.ndarray, chain: OdometryChain
@@ -188,41 +213,53 @@ class ConsistencySet:
         self.consistent[loop_id] = set()
         self.inconsistent[loop_id] = set()
         if self.ids:
-            qs, ms = np.asarray(self.q), np.asarray(self.m)
+            qs, ms = self.q, self.m
+            legs = np.abs(qs - q) + np.abs(ms - m)
             near = np.flatnonzero(
                 (np.abs(qs - q) <= self.config.pcm_max_cycle_frames)
                 & (np.abs(ms - m) <= self.config.pcm_max_cycle_frames)
             )
+            if near.size > self.config.pcm_max_tests:  # the shortest cycles are the tightest
+                near = near[np.argsort(legs[near], kind="stable")[: self.config.pcm_max_tests]]
             if near.size:
                 O1, S1 = chain.relative(np.full(near.size, m), ms[near])
                 O2, S2 = chain.relative(qs[near], np.full(near.size, q))
-                Zb, Sb = np.stack([self.Z[k] for k in near]), np.stack([self.S[k] for k in near])
-                d2 = cycle_error(Z, S, O1, S1, Zb, Sb, O2, S2)
+                d2 = cycle_error(Z, S, O1, S1, self.Z[near], self.S[near], O2, S2)
                 bound = chi2_bound(self.config.pcm_probability)
                 for k, value in zip(near, d2, strict=True):
                     other = self.ids[k]
                     side = self.consistent if value <= bound else self.inconsistent
                     side[loop_id].add(other)
                     side[other].add(loop_id)
+                if self.inconsistent[loop_id]:
+                    self._excluded = None
         self.ids.append(loop_id)
-        self.q.append(q)
-        self.m.append(m)
-        self.Z.append(Z)
-        self.S.append(S)
+        self.q = np.append(self.q, q)
+        self.m = np.append(self.m, m)
+        self.Z = np.concatenate([self.Z, Z[None]])
+        self.S = np.concatenate([self.S, S[None]])
         return len(self.consistent[loop_id]), len(self.inconsistent[loop_id])
 
     def remove(self, loop_id: int) -> None:
         """Forget a loop (e.g. rejected by another layer)."""
         k = self.ids.index(loop_id)
-        for lst in (self.ids, self.q, self.m, self.Z, self.S):
-            del lst[k]
+        del self.ids[k]
+        self.q, self.m = np.delete(self.q, k), np.delete(self.m, k)
+        self.Z, self.S = np.delete(self.Z, k, axis=0), np.delete(self.S, k, axis=0)
         for side in (self.consistent, self.inconsistent):
             for other in side.pop(loop_id, set()):
                 side[other].discard(loop_id)
+        self._excluded = None
 
     def excluded(self) -> set[int]:
         """Greedy vertex cover of the inconsistency graph: drop the most-conflicting loop
-        (ties: fewer consistent partners, then newer) until no conflict remains."""
+        (ties: fewer consistent partners, then newer) until no conflict remains. Cached
+        until the inconsistency graph changes."""
+        if self._excluded is None:
+            self._excluded = self._cover()
+        return self._excluded
+
+    def _cover(self) -> set[int]:
         bad = {k: set(v) for k, v in self.inconsistent.items() if v}
         out: set[int] = set()
         while bad:
@@ -238,12 +275,13 @@ class ConsistencySet:
     def accepted(self) -> tuple[set[int], set[int]]:
         """(loops in the consistent set with enough support, loops excluded by conflicts)."""
         excluded = self.excluded()
+        need = self.config.pcm_min_support
         keep = set()
         for k in self.ids:
-            if k in excluded:
+            partners = self.consistent[k]
+            if k in excluded or len(partners) < need:
                 continue
-            support = len(self.consistent[k] - excluded)
-            if support >= self.config.pcm_min_support:
+            if len(partners) - len(excluded) >= need or len(partners - excluded) >= need:
                 keep.add(k)
         return keep, excluded
 

@@ -27,10 +27,11 @@ def shared_data() -> Path:
 
 
 # --- synthetic revisit world (slam.datasets.synthetic) -----------------------------------
-SYNTHETIC_KITTI_OPTIONS = {"n_frames": 600, "seed": 0}
-"""The session world `synthetic_kitti`: the `make demo` default (600 frames, 640x192 stereo,
-64-beam LiDAR, one ~42 s lap, >= 100 same-direction revisit frames > 400 frames later, then
-a U-turn and an opposite-direction stretch with no loops)."""
+SYNTHETIC_KITTI_OPTIONS = {"n_frames": 520, "seed": 0, "lidar_azimuth_steps": 900}
+"""The session world `synthetic_kitti`: the default world (640x192 stereo, 64-beam LiDAR, a
+~42 s first lap of 420 frames) cut to 520 frames with half the LiDAR azimuth steps to keep
+the test session short: ~40 same-direction revisit frames > 400 frames after their first
+visit, a U-turn, then ~20 opposite-direction frames with no loops. `make demo` uses 600."""
 
 SYNTHETIC_SMALL_OPTIONS = {"n_frames": 360, "seed": 0, "lidar": False, "revisit_after_s": 20.0,
                            "loop_min_gap_s": 15.0, "same_fraction": 1.0}

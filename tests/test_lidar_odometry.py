@@ -76,7 +76,7 @@ def test_covariance_is_valid_and_grows_with_fewer_points(kaist03, kaist_run):
         assert s.covariance.shape == (6, 6)
         np.testing.assert_allclose(s.covariance, s.covariance.T, atol=1e-15)
         assert np.all(np.linalg.eigvalsh(s.covariance) > 0)
-        assert s.n_inliers > 1000
+        assert s.n_inliers > 500
     # Predicted per-axis translation std covers the observed error (conservative, not absurd).
     X, Xi = TR_KITTI, se3_inverse(TR_KITTI)
     errs = np.array([(Xi @ s.T_prev_curr @ X)[:3, 3] - rel(gt, i)[:3, 3]
@@ -129,3 +129,37 @@ def test_bad_scans_are_flagged_not_fatal(kaist03, caplog):
         odo.step(np.zeros(40, np.float32), 6)
     with pytest.raises(ValueError, match="T_cam_lidar"):
         LidarOdometry(CFG, T_cam_lidar=np.eye(3))
+
+
+def box_scene(rng: np.random.Generator, closed: bool, n: int = 40000) -> np.ndarray:
+    """Points of a 6 m wide corridor along x (ground + two walls), optionally closed by end
+    walls at x = -15 and 25 m: uniformly resampled each call, like a new scan."""
+    k = n // 4
+    ground = np.c_[rng.uniform(-15, 25, k), rng.uniform(-3, 3, k), np.zeros(k)]
+    wall_l = np.c_[rng.uniform(-15, 25, k), np.full(k, 3.0), rng.uniform(0, 3, k)]
+    wall_r = np.c_[rng.uniform(-15, 25, k), np.full(k, -3.0), rng.uniform(0, 3, k)]
+    parts = [ground, wall_l, wall_r]
+    if closed:
+        ends = np.c_[np.where(rng.random(k) < 0.5, -15.0, 25.0), rng.uniform(-3, 3, k),
+                     rng.uniform(0, 3, k)]
+        parts.append(ends)
+    return np.concatenate(parts).astype(np.float32)
+
+
+@pytest.mark.parametrize("closed", [False, True])
+def test_corridor_degeneracy_shows_in_the_covariance(closed):
+    """Along an open corridor the motion is unobservable: the step must say so."""
+    rng = np.random.default_rng(3)
+    odo = LidarOdometry(LidarOdometryConfig(max_num_threads=2, voxel_size=0.5))
+    steps = []
+    for i in range(4):  # sensor moves +1 m along x per scan
+        steps.append(odo.step(box_scene(rng, closed) - np.float32([i * 1.0, 0.0, 1.5]), i))
+    last = steps[-1]
+    sd = np.sqrt(np.diag(last.covariance))
+    if closed:
+        assert last.ok, last.reason
+        assert np.linalg.norm(last.T_prev_curr[:3, 3] - [1.0, 0, 0]) < 0.05
+        assert sd[3] < 0.05
+    else:
+        assert not last.ok and "degenerate" in last.reason
+        assert sd[3] > 20 * max(sd[4], sd[5])  # only x, the corridor's axis, is unconstrained

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import cv2
 import numpy as np
 import pytest
@@ -9,8 +11,13 @@ from conftest import shared_path
 
 from slam.datasets.base import DatasetError
 from slam.datasets.factory import load_sequence
-from slam.datasets.synthetic import SyntheticConfig, make_sequence
-from slam.datasets.synthetic.render import GROUND, SKY, WALL, render_camera
+from slam.datasets.synthetic import (
+    SyntheticConfig,
+    load_synthetic,
+    make_sequence,
+    synth_command,
+)
+from slam.datasets.synthetic.render import GROUND, SKY, WALL, cast, render_camera
 from slam.datasets.synthetic.trajectory import (
     PHASE_CIRCUIT,
     PHASE_OPPOSITE,
@@ -113,8 +120,6 @@ def test_depth_is_exact_on_known_geometry(small):
     K = small.calibration.K
     xy, yaw = small.drive.xy[100], float(small.drive.yaw[100])
     _, depth = render_camera(small.world, xy, yaw, small.config.camera_height_m, K, (640, 192))
-    from slam.datasets.synthetic.render import cast
-
     fwd, right = np.array([np.cos(yaw), np.sin(yaw)]), np.array([np.sin(yaw), -np.cos(yaw)])
     dirs = fwd[None] + ((np.arange(640) - K[0, 2]) / K[0, 0])[:, None] * right[None]
     c = cast(small.world, xy, small.config.camera_height_m, dirs,
@@ -201,8 +206,7 @@ def test_texture_has_corner_structure(small):
 
 def test_kitti_layout_round_trip(synthetic_kitti):
     seq = load_sequence("kitti", synthetic_kitti, sequence="00")
-    from slam.datasets.synthetic import load_synthetic
-    import json
+
 
     meta = json.loads((synthetic_kitti / "sequences/00/synthetic.json").read_text())
     orig = load_synthetic(".", **{k: v for k, v in meta["config"].items()})
@@ -250,6 +254,15 @@ def test_bad_input_is_named(tmp_path):
     cfg.write_text("n_frames: 20\nbogus: 1\n")
     with pytest.raises(DatasetError, match="bogus"):
         load_sequence("synthetic", cfg)
-    cfg.write_text("n_frames: 20\nseed: 3\n")
+    cfg.write_text("n_frames: 20\nseed: 3\nrevisit_after_s: 20\nloop_min_gap_s: 15\n")
     seq = load_sequence("synthetic", cfg, lidar=False)
     assert len(seq) == 20 and seq.config.seed == 3 and seq[0].lidar is None
+
+
+def test_synth_command_writes_and_summarises(tmp_path, capsys):
+    out = synth_command(tmp_path / "w", frames=12, seed=5, width=160, height=64, lidar=False)
+    text = capsys.readouterr().out
+    assert "12 frames" in text and "loop query frames" in text
+    seq = load_sequence("kitti", out, sequence="00")
+    assert len(seq) == 12 and seq[11].left.shape == (64, 160) and seq[0].lidar is None
+    assert not (out / "sequences/00/velodyne").exists()

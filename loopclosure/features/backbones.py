@@ -83,7 +83,8 @@ def build_backbone(cfg: FeatureConfig) -> Backbone:
     path = Path(cfg.checkpoint) if cfg.checkpoint is not None else package_weights_path()
     module = load_efficientnet_lite0(path)
     weights = str(path)
-    # TF-ported Lite weights expect (x - 127) / 128: the stem BatchNorm statistics match that
-    # input range, not ImageNet mean/std (tests/test_features.py checks it).
-    return Backbone("efficientnet-lite0", module, dict(TAP_CHANNELS), (127.0,) * 3, (128.0,) * 3,
+    # ImageNet mean/std. The stem BatchNorm statistics fit (x - 127) / 128 (TF Lite's input
+    # range) more closely, but ImageNet normalisation (2.2x that contrast) retrieves better:
+    # vpr_corridor recall@1 0.739 vs 0.640 (head, GeM, scale 2.0; benchmarks/features.py).
+    return Backbone("efficientnet-lite0", module, dict(TAP_CHANNELS), IMAGENET_MEAN, IMAGENET_STD,
                     weights)

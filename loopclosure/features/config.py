@@ -15,7 +15,11 @@ class FeatureConfig(BaseModel):
     features, PCA to 40-d. `score_threshold=None` means "the value stored with the heads"
     (for the shipped EfficientNet-Lite0 head it was set by measurement, see
     loopclosure/features/fit.py); a number overrides it. global_layer / local_layer None
-    mean the backbone's measured defaults (see extractor.DEFAULT_LAYERS).
+    mean the backbone's measured defaults (backbones.DEFAULT_LAYERS).
+
+    pooling: the paper uses GAP; the default is GeM (p=3) because it measured better with the
+    shipped EfficientNet-Lite0 (vpr_corridor recall@1 0.739 GeM vs 0.640 GAP, head layer,
+    scale 2.0). Set pooling="gap" for the paper's pooling.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -27,7 +31,7 @@ class FeatureConfig(BaseModel):
     local_scale: float = Field(1.4, gt=0.0, le=4.0)
     global_layer: str | None = None
     local_layer: str | None = None
-    pooling: Literal["gap", "gem"] = "gap"
+    pooling: Literal["gap", "gem"] = "gem"
     gem_p: float = Field(3.0, ge=1.0)
     local_method: Literal["attention", "sift", "xfeat"] = "attention"
     score_threshold: float | None = Field(None, ge=0.0)

@@ -5,8 +5,7 @@
 Architecture (Tan & Le 2019, Lite variant): 3x3 stride-2 stem (32 ch), 16 MBConv blocks without
 squeeze-excitation, ReLU6 everywhere, 1x1 head conv to 1280 ch; BatchNorm eps 1e-3. The weights
 come from TensorFlow, so convolutions use TF "SAME" padding (computed per input size, extra pixel
-on the right/bottom); the stem's BatchNorm statistics match inputs normalised with the ImageNet
-mean/std (checked in tests/test_features.py).
+on the right/bottom). Input normalisation: see loopclosure/features/backbones.py.
 
 Taps (`forward(x, taps)` returns these feature maps):
   "stage4" : 80 ch, stride 16  (output of block 7)

@@ -35,7 +35,8 @@ DELF_THRESHOLD = 15.0  # the paper's delta, for DELF-trained attention scores
 def validate_image(image: np.ndarray) -> np.ndarray:
     """Check an image and return it as contiguous grey uint8 (H, W); colour is taken as BGR."""
     if not isinstance(image, np.ndarray):
-        raise ValueError(f"image must be a numpy array, got {type(image).__name__}")
+        raise ValueError(  # noqa: TRY004 - the API contract: bad images raise ValueError
+            f"image must be a numpy array, got {type(image).__name__}")
     if image.ndim == 3 and image.shape[2] == 1:
         image = image[..., 0]
     if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
@@ -215,7 +216,7 @@ class FeatureExtractor:
 
 
 def _load_attention(state: dict, channels: int, source: str) -> AttentionHead:
-    hidden = int(state["conv1.weight"].shape[0]) if "conv1.weight" in state else 512
+    hidden = int(state["conv1.weight"].shape[0]) if "conv1.weight" in state else 256
     head = AttentionHead(channels, hidden)
     try:
         head.load_state_dict(state, strict=True)

@@ -69,16 +69,19 @@ def build_place_folder(data: Path, out: Path, chunk: int) -> dict:
 
 
 def pca_images(data: Path) -> tuple[list[np.ndarray], str]:
+    """Every 2nd KITTI snippet left image and all vpr_corridor reference images."""
     kitti = [read_grey(f) for s in ("seq1", "seq2")
-             for f in sorted((data / "kitti_stereo_snippets" / s / "image_l").glob("*.png"))]
+             for f in sorted((data / "kitti_stereo_snippets" / s / "image_l").glob("*.png"))[::2]]
     vpr = [read_grey(f) for f in sorted((data / "vpr_corridor" / "ref").glob("*.jpg"))]
-    return kitti + vpr, f"kitti_stereo_snippets seq1+seq2 image_l ({len(kitti)}), " \
-                        f"vpr_corridor ref ({len(vpr)})"
+    desc = (f"kitti_stereo_snippets seq1+seq2 image_l every 2nd ({len(kitti)}), "
+            f"vpr_corridor ref ({len(vpr)})")
+    return kitti + vpr, desc
 
 
 def calibrate_threshold(extractor: FeatureExtractor, images: list[np.ndarray],
                         quantile: float) -> float:
-    """Score threshold = `quantile` of all attention scores on `images` (all cells)."""
+    """Score threshold = `quantile` of all attention scores on `images` (all cells), so the
+    shipped head keeps the better-scored (1 - quantile) of the cells, then the top-N cap."""
     scores = []
     with torch.inference_mode():
         for img in images:
@@ -100,7 +103,7 @@ def fit_heads(data: Path, cfg: FeatureConfig, epochs: int, lr: float, seed: int,
 
     ext.attention = _load_attention(state, ext.backbone.channels[ext.local_layer], "training")
     images, desc = pca_images(data)
-    threshold = calibrate_threshold(ext, images, quantile)
+    threshold = calibrate_threshold(ext, images[::3], quantile)
     ext.score_threshold = threshold
     pca = fit_pca(ext, images, dim=cfg.pca_dim, whiten=whiten)
     meta = {

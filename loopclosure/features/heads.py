@@ -17,7 +17,7 @@ HEADS_FORMAT = "fildslam-heads-v1"
 class AttentionHead(nn.Module):
     """Score map alpha(f) = softplus(conv2(relu(conv1(f)))), one non-negative score per cell."""
 
-    def __init__(self, in_channels: int, hidden: int = 512) -> None:
+    def __init__(self, in_channels: int, hidden: int = 256) -> None:
         super().__init__()
         self.conv1 = nn.Conv2d(in_channels, hidden, 1)
         self.conv2 = nn.Conv2d(hidden, 1, 1)

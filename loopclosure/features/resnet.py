@@ -8,6 +8,7 @@ No ResNet50 weights ship with fildslam (none are available offline): the user gi
 from __future__ import annotations
 
 from pathlib import Path
+from typing import ClassVar
 
 import torch
 import torch.nn.functional as F
@@ -61,7 +62,7 @@ class ResNet50Conv4(nn.Module):
 
     channels = 1024
     # (kernel, stride, padding) of every strided layer on the path, for receptive-field centres.
-    strided = [(7, 2, 3), (3, 2, 1), (3, 2, 1), (3, 2, 1)]
+    strided: ClassVar[list[tuple[int, int, int]]] = [(7, 2, 3), (3, 2, 1), (3, 2, 1), (3, 2, 1)]
 
     def __init__(self) -> None:
         super().__init__()

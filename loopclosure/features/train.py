@@ -4,7 +4,8 @@ linear classifier, cross-entropy loss, SGD (lr 0.01 halved every 10 epochs, 20 e
 
 Dataset: an image folder `root/class_name/*.jpg|png`, one class per place. Backbone features
 are computed once (frozen backbone); each step trains on a random crop of the cached feature
-map (augmentation), so training is cheap and deterministic for a seed.
+map (augmentation, 50-100 % per side), so training is cheap and deterministic for a seed.
+The hidden width is 256 (DELF: 512) to keep CPU training short; SGD momentum 0.9, batch 16.
 """
 
 from __future__ import annotations
@@ -55,13 +56,15 @@ def cache_features(backbone: Backbone, paths: list[Path], layer: str, scale: flo
                    ) -> list[torch.Tensor]:
     """Frozen backbone features (C, h, w) of each image at `scale`."""
     out = []
-    for p in paths:
+    for k, p in enumerate(paths):
         x = backbone.normalise(resize(read_grey(p), scale))
         out.append(backbone.run(x, (layer,))[layer][0].clone())
+        if (k + 1) % 50 == 0:
+            log.info("cached backbone features of %d / %d images", k + 1, len(paths))
     return out
 
 
-def _random_crop(f: torch.Tensor, gen: torch.Generator, min_frac: float = 0.7) -> torch.Tensor:
+def _random_crop(f: torch.Tensor, gen: torch.Generator, min_frac: float = 0.5) -> torch.Tensor:
     _, h, w = f.shape
     ch = max(1, int(h * (min_frac + (1 - min_frac) * torch.rand(1, generator=gen).item())))
     cw = max(1, int(w * (min_frac + (1 - min_frac) * torch.rand(1, generator=gen).item())))
@@ -80,7 +83,7 @@ def attention_logits(head: AttentionHead, fc: nn.Linear, f: torch.Tensor) -> tor
 
 def train_attention(backbone: Backbone, dataset_dir: str | Path, epochs: int = 20,
                     lr: float = 0.01, seed: int = 0, layer: str = "stage5",
-                    scale: float = 1.0, batch_size: int = 16, hidden: int = 512
+                    scale: float = 1.0, batch_size: int = 16, hidden: int = 256
                     ) -> dict[str, torch.Tensor]:
     """Train an attention head on frozen `backbone` features; return its state dict.
 

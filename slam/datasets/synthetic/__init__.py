@@ -108,7 +108,7 @@ class SyntheticSequence(Sequence):
         self._gt = np.linalg.inv(self._T_map_cam[0]) @ self._T_map_cam
         self.loop_matrix = loops_from_poses(
             self._gt, config.loop_max_distance_m, config.loop_max_angle_deg,
-            max(int(round(config.loop_min_gap_s * config.fps)), 1))
+            max(round(config.loop_min_gap_s * config.fps), 1))
 
     @property
     def world(self):
@@ -226,7 +226,13 @@ def load_synthetic(path: str | Path, **options) -> SyntheticSequence:
 
 register_loader("synthetic", load_synthetic)
 
-from slam.datasets.synthetic.write import synth_command, write_kitti_layout  # noqa: E402
+from slam.datasets.synthetic.write import synth_command, write_kitti_layout
 
-__all__ = ["SyntheticConfig", "SyntheticSequence", "make_sequence", "load_synthetic",
-           "write_kitti_layout", "synth_command"]
+__all__ = [
+    "SyntheticConfig",
+    "SyntheticSequence",
+    "load_synthetic",
+    "make_sequence",
+    "synth_command",
+    "write_kitti_layout",
+]

@@ -32,12 +32,12 @@ def _bank(k: int) -> np.ndarray:
     """Tileable value-noise table (fixed seed, like Perlin's permutation table) for cell k."""
     if k not in _banks:
         cell = _BANK_CELLS[k]
-        n = max(int(round(_BANK / cell)), 2)
+        n = max(round(_BANK / cell), 2)
         coarse = np.random.default_rng(1000 + k).uniform(-1, 1, (n, n)).astype(np.float32)
         pad = np.pad(coarse, 3, mode="wrap")
-        size = int(round((n + 6) * _BANK / n))
+        size = round((n + 6) * _BANK / n)
         big = cv2.resize(pad, (size, size), interpolation=cv2.INTER_CUBIC)
-        o = int(round(3 * _BANK / n))
+        o = round(3 * _BANK / n)
         _banks[k] = np.ascontiguousarray(big[o:o + _BANK, o:o + _BANK])
     return _banks[k]
 
@@ -217,7 +217,7 @@ def _graffiti(rng, img, x0: int, x1: int):
 
 
 def _ground_floor(rng, img, style: FacadeStyle, w_m: float, photos):
-    h, w = img.shape
+    h = img.shape[0]
     gz = style.ground_m
     x = 0.0
     while x < w_m - 1.0:

@@ -197,7 +197,7 @@ def circuit_rectangle(rng: np.random.Generator, revisit_after_s: float, p: Drive
     for _ in range(8):
         h = max(perim / (2 * (1 + aspect)), min_side_m)
         rect = Rectangle(0.0, 0.0, aspect * h, h)
-        xy, hd, ka = round_corners(offset_right(_loop_centreline(rect, 1), p.lane_offset_m),
+        xy, _, ka = round_corners(offset_right(_loop_centreline(rect, 1), p.lane_offset_m),
                                    p.turn_radius_m)
         ds = np.linalg.norm(np.diff(xy, axis=0), axis=1)
         v = speed_profile(ka, ds, p)
@@ -222,9 +222,10 @@ def plan_drive(rng: np.random.Generator, n_frames: int, revisit_after_s: float,
     _, _, _, sf, s, t = _sample(xy, hd, ka, p, n_frames)
     circuit = int(np.searchsorted(sf, lap_len))
     phase = np.where(np.arange(n_frames) < circuit, PHASE_CIRCUIT, PHASE_SAME)
-    n_same = int(round(same_fraction * max(n_frames - circuit - _UTURN_S * p.fps, 0)))
+    n_same = round(same_fraction * max(n_frames - circuit - _UTURN_S * p.fps, 0))
     if circuit < n_frames and circuit + n_same < n_frames and same_fraction < 1.0:
-        s_turn = float(np.interp((circuit + n_same) / p.fps, t, s))
+        s_turn = _clear_of_corners(centre, float(np.interp((circuit + n_same) / p.fps, t, s)),
+                                   p.turn_radius_m + 2 * p.lane_offset_m + 2.0)
         fwd = _cut_polyline(centre, s_turn + p.lane_offset_m)  # lane ~ centre arc length
         path = np.vstack([fwd, fwd[::-1][1:]])
         xy, hd, ka = round_corners(offset_right(path, p.lane_offset_m), p.turn_radius_m)
@@ -239,6 +240,17 @@ def plan_drive(rng: np.random.Generator, n_frames: int, revisit_after_s: float,
         xyf, yaw, speed, *_ = _sample(xy, hd, ka, p, n_frames)
     return Drive(xy=xyf, yaw=yaw, speed=speed, phase=phase.astype(np.int8),
                  circuit_frames=min(circuit, n_frames), rectangle=rect)
+
+
+def _clear_of_corners(centre: np.ndarray, s_turn: float, clearance: float) -> float:
+    """Move a U-turn point forward until it is `clearance` m past any corner of the centre
+    line (a U-turn inside a corner would need a tiny radius)."""
+    seg = np.diff(centre, axis=0)
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(seg, axis=1))])
+    cross = seg[:-1, 0] * seg[1:, 1] - seg[:-1, 1] * seg[1:, 0]
+    corners = cum[1:-1][np.abs(cross) > 1e-9]
+    near = corners[np.abs(corners - s_turn) < clearance]
+    return float(near.max() + clearance) if near.size else s_turn
 
 
 def _lap_length(xy: np.ndarray, rect: Rectangle, p: DriveParams) -> float:

@@ -8,6 +8,7 @@ Streets are `STREET_HALF` m either side of their centre lines plus `SIDEWALK` m 
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import cv2
@@ -56,7 +57,7 @@ def _split(rng, a: float, b: float, lo: float, hi: float) -> list[float]:
 def street_lines(rng, rect: Rectangle) -> tuple[np.ndarray, np.ndarray, tuple]:
     """Street centre lines: the circuit's sides, interior streets (~50 m blocks), one outer ring."""
     def axis(a, b):
-        n = max(int(round((b - a) / 50.0)), 1)
+        n = max(round((b - a) / 50.0), 1)
         inner = np.linspace(a, b, n + 1)
         jitter = rng.uniform(-4, 4, n + 1) * (np.arange(n + 1) % n != 0)
         lines = list(inner + jitter)
@@ -101,7 +102,7 @@ def _lots(rng, blk, closure: bool):
         if hi - lo < 3:
             continue
         cuts = _split(rng, lo, hi, 7.0, 20.0)
-        for c0, c1 in zip(cuts[:-1], cuts[1:], strict=True):
+        for c0, c1 in itertools.pairwise(cuts):
             gap = rng.uniform(1.5, 3.0) if (not closure and rng.random() < 0.15) else 0.0
             lot = [c0, b0, c1 - gap, b1] if axis == 0 else [a0, c0, a1, c1 - gap]
             if not closure and rng.random() < 0.25:  # setback from the pavement
@@ -176,7 +177,7 @@ def _ground(rng, xs, ys, bounds) -> tuple[np.ndarray, tuple[float, float]]:
     w = int((bounds[2] + CLOSURE - gx0) * d) + 1
     h = int((bounds[3] + CLOSURE - gy0) * d) + 1
     def px(v, o):
-        return int(round((v - o) * d))
+        return round((v - o) * d)
     img = np.full((h, w), 150.0, np.float32)
     rows, cols = np.arange(h)[:, None], np.arange(w)[None, :]
     slab = 1.2 * d

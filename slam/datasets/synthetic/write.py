@@ -72,7 +72,7 @@ def write_kitti_layout(sequence, out_dir: str | Path, sequence_id: str = "00",
             "phase_names": ["circuit", "same_direction", "u_turn", "opposite"],
             "circuit_frames": int(sequence.drive.circuit_frames)}
     (seq_dir / "synthetic.json").write_text(json.dumps(meta))
-    sequence.world  # build the town before forking: the workers share it
+    _ = sequence.world  # build the town before forking: the workers share it
     _SEQ, _DIRS = sequence, dirs
     try:
         n = len(sequence)

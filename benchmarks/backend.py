@@ -1,0 +1,84 @@
+"""Back-end speed on a KITTI 00-size run: iSAM2 ms per frame with the outlier defence on.
+
+4541 poses from the KITTI 00 ground truth with ~1 % synthetic drift, one loop per labelled
+query frame (groundTruthKITTI00.mat, closest match within 10 m, loop_every=1) plus 20 %
+wrong loops; every frame is one add_odometry + its add_loop calls + update(). Prints a
+table and writes benchmarks/results/backend.json.
+
+    .venv/bin/python benchmarks/backend.py [--loop-every 1] [--wrong 0.2] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+from pathlib import Path
+
+import numpy as np
+
+from slam.backend_sim import SimConfig, run_online, simulate
+from slam.datasets.loop_truth import load_loop_matrix
+from slam.graph import GraphConfig
+from slam.metrics import ate
+from slam.trajectory import read_kitti_poses
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = Path(os.environ.get("FILDSLAM_SHARED_DATA", ROOT.parent / "shared" / "data"))
+TARGET_MEAN_MS = 2.0
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--loop-every", type=int, default=1)
+    parser.add_argument("--wrong", type=float, default=0.2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "backend.json")
+    args = parser.parse_args(argv)
+    gt = read_kitti_poses(DATA / "kitti00_trajectories" / "KITTI_00_gt.txt")
+    matrix = load_loop_matrix(DATA / "loop_ground_truth" / "groundTruthKITTI00.mat", len(gt))
+    sim = simulate(gt, matrix, SimConfig(seed=args.seed, loop_every=args.loop_every,
+                                         wrong_fraction=args.wrong))
+    config = GraphConfig()
+    result = run_online(sim, config)
+    ms = result.frame_ms
+    loop_frames = np.zeros(len(ms), bool)
+    loop_frames[[lp.query for lp in sim.loops]] = True
+    s = result.summary()
+    report = {
+        "frames": len(ms), "loops_offered": len(sim.loops), **s,
+        "ms_per_frame_median": float(np.median(ms)),
+        "ms_per_loop_frame_mean": float(ms[loop_frames].mean()),
+        "ms_per_other_frame_mean": float(ms[~loop_frames].mean()),
+        "total_s": float(ms.sum() / 1e3),
+        "target_mean_ms": TARGET_MEAN_MS, "meets_target": bool(ms.mean() <= TARGET_MEAN_MS),
+        "ate_odometry_m": ate(sim.dead_reckoning, gt).rmse,
+        "ate_backend_m": ate(result.poses, gt).rmse,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "load_average_1min": os.getloadavg()[0], "cpu_count": os.cpu_count(),
+        "machine": platform.processor() or platform.machine(),
+        "args": vars(args) | {"out": str(args.out)}, "graph_config": config.model_dump(),
+    }
+    rows = [("frames", f"{len(ms)}"), ("loops offered (true/wrong)",
+                                        f"{s['loops_true']}/{s['loops_wrong']}"),
+            ("kept true / wrong", f"{s['kept_true']}/{s['kept_wrong']}"),
+            ("mean ms/frame", f"{s['ms_per_frame_mean']:.2f} (target {TARGET_MEAN_MS})"),
+            ("median ms/frame", f"{report['ms_per_frame_median']:.2f}"),
+            ("p95 ms/frame", f"{s['ms_per_frame_p95']:.2f}"),
+            ("max ms/frame", f"{s['ms_per_frame_max']:.1f}"),
+            ("mean ms, loop frames", f"{report['ms_per_loop_frame_mean']:.2f}"),
+            ("ATE odometry -> back end (m)",
+             f"{report['ate_odometry_m']:.2f} -> {report['ate_backend_m']:.3f}"),
+            ("load average (1 min)", f"{report['load_average_1min']:.1f}")]
+    width = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"{k:<{width}}  {v}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=2))
+    return report
+
+
+if __name__ == "__main__":
+    main()
