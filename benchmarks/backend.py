@@ -6,6 +6,7 @@ wrong loops; every frame is one add_odometry + its add_loop calls + update(). Pr
 table and writes benchmarks/results/backend.json.
 
     .venv/bin/python benchmarks/backend.py [--loop-every 1] [--wrong 0.2] [--seed 0]
+        [--partial-relinearization] [--out benchmarks/results/backend.json]
 """
 
 from __future__ import annotations
@@ -35,13 +36,15 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--loop-every", type=int, default=1)
     parser.add_argument("--wrong", type=float, default=0.2)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--partial-relinearization", action="store_true",
+                        help="iSAM2 partial relinearization check (faster, converges less)")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "backend.json")
     args = parser.parse_args(argv)
     gt = read_kitti_poses(DATA / "kitti00_trajectories" / "KITTI_00_gt.txt")
     matrix = load_loop_matrix(DATA / "loop_ground_truth" / "groundTruthKITTI00.mat", len(gt))
     sim = simulate(gt, matrix, SimConfig(seed=args.seed, loop_every=args.loop_every,
                                          wrong_fraction=args.wrong))
-    config = GraphConfig()
+    config = GraphConfig(partial_relinearization_check=args.partial_relinearization)
     result = run_online(sim, config)
     ms = result.frame_ms
     loop_frames = np.zeros(len(ms), bool)
@@ -54,6 +57,7 @@ def main(argv: list[str] | None = None) -> dict:
         "ms_per_other_frame_mean": float(ms[~loop_frames].mean()),
         "total_s": float(ms.sum() / 1e3),
         "target_mean_ms": TARGET_MEAN_MS, "meets_target": bool(ms.mean() <= TARGET_MEAN_MS),
+        "meets_target_cpu": bool(s["cpu_ms_per_frame_mean"] <= TARGET_MEAN_MS),
         "ate_odometry_m": ate(sim.dead_reckoning, gt).rmse,
         "ate_backend_m": ate(result.poses, gt).rmse,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -67,6 +71,8 @@ def main(argv: list[str] | None = None) -> dict:
             ("mean ms/frame", f"{s['ms_per_frame_mean']:.2f} (target {TARGET_MEAN_MS})"),
             ("median ms/frame", f"{report['ms_per_frame_median']:.2f}"),
             ("p95 ms/frame", f"{s['ms_per_frame_p95']:.2f}"),
+            ("CPU ms/frame mean / p95",
+             f"{s['cpu_ms_per_frame_mean']:.2f} / {s['cpu_ms_per_frame_p95']:.2f}"),
             ("max ms/frame", f"{s['ms_per_frame_max']:.1f}"),
             ("mean ms, loop frames", f"{report['ms_per_loop_frame_mean']:.2f}"),
             ("ATE odometry -> back end (m)",

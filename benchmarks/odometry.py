@@ -4,10 +4,10 @@ Measures (frames preloaded, so disk I/O is excluded):
 - stereo VO ms per frame at KITTI resolution (kitti_stereo_snippets seq1 + seq2);
 - kiss-icp frames per second on MulRan KAIST03 keyframes and the two KITTI HDL-64 scans
   (the adapter's covariance included: `total` vs `register` columns);
-- loop-pose ms per loop on the EuRoC pairs and, when given, a synthetic KITTI-layout world
-  (`--synthetic ROOT` with image_0/1, velodyne, calib.txt, poses/00.txt, loops/00.npy).
+- loop-pose ms per loop on the EuRoC pairs and, with `--synthetic`, on 20 ground-truth loops
+  of the synthetic town (visual only, and with ICP on the two LiDAR scans).
 
-Usage: .venv/bin/python benchmarks/odometry.py [--threads 2] [--synthetic ROOT]
+Usage: .venv/bin/python benchmarks/odometry.py [--threads 2] [--synthetic]
 Prints a table and writes benchmarks/results/odometry.json.
 """
 
@@ -113,13 +113,26 @@ def orb_pairs(query: np.ndarray, match: np.ndarray):
     return pq[mask.ravel() > 0], pm[mask.ravel() > 0], F
 
 
+class CachedFrames:
+    """Frames rendered once and kept (rendering stays outside the timed calls)."""
+
+    def __init__(self, seq):
+        self.seq, self.calibration, self._frames = seq, seq.calibration, {}
+
+    def __getitem__(self, i: int):
+        if i not in self._frames:
+            self._frames[i] = self.seq[i]
+        return self._frames[i]
+
+
 def loop_errors(lp, gt: np.ndarray) -> tuple[float, float]:
     dR = lp.T_match_query[:3, :3].T @ gt[:3, :3]
     rot = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
     return rot, float(np.linalg.norm(lp.T_match_query[:3, 3] - gt[:3, 3]))
 
 
-def bench_loops(seq, pairs: list[tuple[int, int]], name: str, extra: bool) -> dict:
+def bench_loops(seq, pairs: list[tuple[int, int]], name: str, extra: bool,
+                use_scans: bool = False) -> dict:
     cal = seq.calibration
     cfg = LoopPoseConfig()
     ms, rows = [], []
@@ -127,7 +140,7 @@ def bench_loops(seq, pairs: list[tuple[int, int]], name: str, extra: bool) -> di
         fq, fm = seq[q], seq[m]
         kq, km, F = orb_pairs(fq.left, fm.left)
         kw = {"query_left": fq.left} if extra else {}
-        if fq.lidar is not None and fm.lidar is not None:
+        if use_scans and fq.lidar is not None and fm.lidar is not None:
             kw.update(query_scan=fq.lidar, match_scan=fm.lidar, T_cam_lidar=cal.T_cam_lidar)
         with Clock() as c:
             lp = estimate_loop_pose(q, m, kq, km, cal.K, baseline_m=cal.baseline_m,
@@ -144,21 +157,20 @@ def bench_loops(seq, pairs: list[tuple[int, int]], name: str, extra: bool) -> di
     return {f"loop_pose_{name}": {**stats(ms), "loops": rows}}
 
 
-def synthetic_pairs(root: Path, n: int, seed: int = 0) -> list[tuple[int, int]]:
-    """Up to n (query, match) ground-truth loop pairs from loops/00.npy."""
-    loops = np.load(root / "loops" / "00.npy", allow_pickle=False)
-    if loops.ndim == 2 and loops.shape[0] == loops.shape[1]:
-        loops = np.argwhere(np.tril(loops, -1) > 0)
-    loops = np.asarray(loops, dtype=np.int64).reshape(-1, 2)
+def synthetic_pairs(loop_matrix: np.ndarray, n: int, seed: int = 0) -> list[tuple[int, int]]:
+    """Up to n (query, match) pairs of an N x N [later, earlier] loop matrix (seeded)."""
+    loops = np.argwhere(np.tril(loop_matrix, -1) > 0)
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(loops), size=min(n, len(loops)), replace=False)
-    return [(int(max(a, b)), int(min(a, b))) for a, b in loops[np.sort(pick)]]
+    return [(int(a), int(b)) for a, b in loops[np.sort(pick)]]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--synthetic", type=Path, default=None)
+    ap.add_argument("--synthetic", action="store_true",
+                    help="also time loop poses on 20 loops of the synthetic town (rendered "
+                         "lazily: 600 frames, seed 0, the synthetic_kitti test world)")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "odometry.json")
     args = ap.parse_args()
     cv2.setNumThreads(args.threads)
@@ -168,10 +180,13 @@ def main() -> None:
     euroc = load_sequence("euroc", DATA / "euroc_loop_pairs")
     results.update(bench_loops(euroc, [(0, 1), (2, 3), (0, 2)], "euroc", extra=False))
     results.update(bench_loops(euroc, [(0, 1), (2, 3), (0, 2)], "euroc_extra_orb", extra=True))
-    if args.synthetic is not None:
-        syn = load_sequence("kitti", args.synthetic)
-        results.update(bench_loops(syn, synthetic_pairs(args.synthetic, 20), "synthetic",
-                                   extra=False))
+    if args.synthetic:
+        from slam.datasets.synthetic import make_sequence
+
+        syn = CachedFrames(make_sequence(n_frames=600, seed=0))
+        pairs = synthetic_pairs(syn.seq.loop_matrix, 20)
+        results.update(bench_loops(syn, pairs, "synthetic", extra=False))
+        results.update(bench_loops(syn, pairs, "synthetic_icp", extra=False, use_scans=True))
     results["_meta"] = {"threads": args.threads, "load_avg_1min": os.getloadavg()[0],
                         "cpu_count": os.cpu_count(), "machine": platform.processor() or
                         platform.machine(), "peak_rss_mb":

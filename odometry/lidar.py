@@ -51,9 +51,10 @@ class LidarOdometryConfig(BaseModel):
     min_correspondences: int = Field(50, ge=6)  # fewer: the step is flagged not ok
     # Degenerate geometry (flagged not ok): translation std above degenerate_sigma_m, or
     # surface normals spanning a translation direction less than min_conditioning (see
-    # ICPCovariance.conditioning; an open corridor scores ~1e-6, KAIST03 streets ~1e-2).
+    # ICPCovariance.conditioning; an open corridor scores < 1e-4, KAIST03 streets 1e-2 to
+    # 1e-1, the synthetic town's facade-lined streets 1e-4 to 1e-2).
     degenerate_sigma_m: float = Field(0.5, gt=0)
-    min_conditioning: float = Field(1e-3, ge=0)
+    min_conditioning: float = Field(1e-4, ge=0)
     # Neighbouring LiDAR residuals are strongly correlated, so the independent-residual
     # Hessian is over-confident; its covariance is multiplied by this factor (variance).
     # Calibrated on KAIST03: predicted per-axis std ~1.5x the observed RMS step error.

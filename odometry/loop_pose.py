@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, Field
 
-from odometry.geometry import PnPError, pnp_ransac_refine, se3_exp, se3_inverse, skew, so3_log
+from odometry.geometry import PnPError, pnp_ransac_refine, se3_exp, se3_inverse, skew
 from odometry.lidar import adjoint, align_scans
 from odometry.types import LoopPose
 
@@ -263,10 +263,6 @@ def degeneracy(points: np.ndarray, kq: np.ndarray, K: np.ndarray,
     if spread.min() < cfg.min_image_spread:
         return f"degenerate geometry: keypoints spread over only {spread.min():.3f} of the image"
     return ""
-
-
-def rotation_angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.linalg.norm(so3_log(R))))
 
 
 def essential_pose(kq: np.ndarray, km: np.ndarray, K: np.ndarray, F: np.ndarray | None,

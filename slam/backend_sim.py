@@ -176,13 +176,15 @@ def simulate(gt: np.ndarray, loop_matrix: np.ndarray, cfg: SimConfig) -> SimRun:
 
 @dataclass
 class OnlineResult:
-    """What an online back-end run over a SimRun produced (frame_ms: graph time per frame)."""
+    """What an online back-end run over a SimRun produced: graph wall time per frame
+    (frame_ms) and process CPU time per frame (frame_cpu_ms, robust to a shared machine)."""
 
     poses: np.ndarray
     loops: list  # slam.graph.LoopRecord, indexed by loop_id
     truth: list[bool]
     frame_ms: np.ndarray
     graph: PoseGraph
+    frame_cpu_ms: np.ndarray | None = None
 
     def count(self, true: bool, status: str) -> int:
         return sum(t == true and r.status == status for r, t in zip(self.loops, self.truth,
@@ -199,6 +201,8 @@ class OnlineResult:
             "ms_per_frame_mean": float(self.frame_ms.mean()),
             "ms_per_frame_p95": float(np.percentile(self.frame_ms, 95)),
             "ms_per_frame_max": float(self.frame_ms.max()),
+            "cpu_ms_per_frame_mean": float(np.mean(self.frame_cpu_ms)),
+            "cpu_ms_per_frame_p95": float(np.percentile(self.frame_cpu_ms, 95)),
         }
 
 
@@ -208,8 +212,9 @@ def run_online(sim: SimRun, config: GraphConfig | None = None) -> OnlineResult:
     arrivals = sim.loops_at()
     truth: list[bool] = []
     frame_ms = np.empty(len(sim.gt))
+    frame_cpu = np.empty(len(sim.gt))
     for i in range(len(sim.gt)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         graph.add_odometry(i, np.eye(4) if i == 0 else sim.steps[i - 1], sim.odo_covariance)
         for loop in arrivals.get(i, []):
             graph.add_loop(loop.query, loop.match, loop.T_match_query, loop.covariance,
@@ -217,4 +222,5 @@ def run_online(sim: SimRun, config: GraphConfig | None = None) -> OnlineResult:
             truth.append(loop.true)
         graph.update()
         frame_ms[i] = 1e3 * (time.perf_counter() - t0)
-    return OnlineResult(graph.poses(), graph.loops(), truth, frame_ms, graph)
+        frame_cpu[i] = 1e3 * (time.process_time() - c0)
+    return OnlineResult(graph.poses(), graph.loops(), truth, frame_ms, graph, frame_cpu)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -16,7 +16,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 KindArg = Annotated[str, typer.Argument(help="dataset kind: kitti, folder, euroc, scans")]
 PathArg = Annotated[Path, typer.Argument(help="dataset root")]
 OutOpt = Annotated[Path, typer.Option("--out", "-o", help="output folder")]
-ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="YAML config")]
+ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="YAML config")]
 
 
 def _setup_logging(verbose: bool) -> None:
@@ -44,12 +44,12 @@ def demo(out: OutOpt = Path("runs/demo"),
 @app.command()
 def run(kind: KindArg, path: PathArg, out: OutOpt,
         sequence: Annotated[str, typer.Option(help="KITTI sequence id")] = "00",
-        odometry: Annotated[Optional[str], typer.Option(
+        odometry: Annotated[str | None, typer.Option(
             help="stereo | mono | lidar | gt-noisy (default: from the config)")] = None,
         config: ConfigOpt = None,
-        gt_loops: Annotated[Optional[Path], typer.Option(
+        gt_loops: Annotated[Path | None, typer.Option(
             "--gt-loops", help="loop ground truth (.mat/.npy/.txt) for recall figures")] = None,
-        max_frames: Annotated[Optional[int], typer.Option(help="stop after N frames")] = None,
+        max_frames: Annotated[int | None, typer.Option(help="stop after N frames")] = None,
         verbose: bool = False) -> None:
     """Run the online pipeline over a sequence and write poses, loops, graph, summary, plots."""
     _setup_logging(verbose)
@@ -70,10 +70,10 @@ def run(kind: KindArg, path: PathArg, out: OutOpt,
 @app.command("loops")
 def loops_command(kind: KindArg, path: PathArg, out: OutOpt,
                   sequence: Annotated[str, typer.Option(help="KITTI sequence id")] = "00",
-                  gt: Annotated[Optional[Path], typer.Option(
+                  gt: Annotated[Path | None, typer.Option(
                       help="loop ground truth (.mat/.npy/.txt)")] = None,
                   config: ConfigOpt = None,
-                  max_frames: Annotated[Optional[int], typer.Option()] = None,
+                  max_frames: Annotated[int | None, typer.Option()] = None,
                   verbose: bool = False) -> None:
     """Run the FILD++ detector alone; write loops.csv, summary.json and a PR curve."""
     _setup_logging(verbose)
@@ -96,7 +96,7 @@ def synth(out: Annotated[Path, typer.Argument(help="output root (KITTI layout)")
           seed: Annotated[int, typer.Option(help="world seed")] = 0,
           width: int = 640, height: int = 192,
           lidar: Annotated[bool, typer.Option(help="render 64-beam LiDAR scans")] = True,
-          photo_dir: Annotated[Optional[Path], typer.Option(
+          photo_dir: Annotated[Path | None, typer.Option(
               help="folder of real photos pasted on facades")] = None) -> None:
     """Render the synthetic revisit town in the KITTI odometry layout (+ loops/00.npy)."""
     from slam.datasets.synthetic import synth_command
@@ -109,7 +109,7 @@ def synth(out: Annotated[Path, typer.Argument(help="output root (KITTI layout)")
 def eval_command(est: Annotated[Path, typer.Argument(help="estimated poses (KITTI or TUM)")],
                  gt: Annotated[Path, typer.Argument(help="ground-truth poses (KITTI or TUM)")],
                  align: Annotated[str, typer.Option(help="se3 | sim3 | none")] = "se3",
-                 json_out: Annotated[Optional[Path], typer.Option("--json")] = None) -> None:
+                 json_out: Annotated[Path | None, typer.Option("--json")] = None) -> None:
     """ATE (SE3/Sim3), RPE and KITTI segment errors of a trajectory against ground truth."""
     from slam.datasets.base import DatasetError
     from slam.evaluate import evaluate_trajectory, format_table
@@ -124,7 +124,7 @@ def eval_command(est: Annotated[Path, typer.Argument(help="estimated poses (KITT
 
 
 @app.command("dump-config")
-def dump_config(preset: Annotated[Optional[str], typer.Option(
+def dump_config(preset: Annotated[str | None, typer.Option(
         help="detector preset name (see loopclosure.presets)")] = None) -> None:
     """Print the full default configuration as YAML (edit it and pass it with --config)."""
     from slam.config import SlamConfig

@@ -43,7 +43,9 @@ class SlamConfig(BaseModel):
     run: RunConfig = Field(default_factory=RunConfig)
     detector: DetectorConfig = Field(default_factory=DetectorConfig)
     stereo_vo: StereoVOConfig = Field(default_factory=StereoVOConfig)
-    mono_vo: MonoVOConfig = Field(default_factory=MonoVOConfig)
+    mono_vo: MonoVOConfig = Field(
+        default_factory=lambda: MonoVOConfig(scale_source="gt_speed"),
+        description="monocular VO; its metric scale from the GT speed by default")
     lidar: LidarOdometryConfig = Field(default_factory=LidarOdometryConfig)
     gt_noise: SimConfig = Field(default_factory=SimConfig)
     loop_pose: LoopPoseConfig = Field(default_factory=LoopPoseConfig)

@@ -5,6 +5,13 @@ BetweenFactorPose3 per odometry step and per accepted loop (robust kernel on loo
 iSAM2 receives only new factors and values each update; rejected loops leave through
 `removeFactorIndices`. Every loop passes the layers of `slam.outliers` first (chi-square
 gate, pairwise consistency), and `recheck_gnc()` runs the batch GNC re-check on demand.
+
+Speed: odometry goes in every frame, loop insertions/removals in batches every
+`loop_batch_frames` frames; a loop that closes a large drift is inserted with its Gaussian
+model first and swapped to the robust one once its residual is small (warm start), since a
+redescending kernel would otherwise null it. The estimate of the newest pose and a full
+snapshot after each loop batch are cached so that no per-frame back-substitution is needed.
+`load_g2o` feeds the standard g2o benchmark graphs through the same API.
 """
 
 from __future__ import annotations
@@ -48,6 +55,8 @@ class GraphConfig(BaseModel):
     relinearize_threshold_trans: float | None = Field(
         0.5, gt=0, description="translation delta, m (None: relinearize_threshold)")
     relinearize_skip: int = Field(10, ge=1)
+    partial_relinearization_check: bool = Field(
+        False, description="iSAM2: check deltas only where the tree was touched (faster)")
     factorization: Literal["QR", "CHOLESKY"] = Field(
         "QR", description="QR: stable on long loop-free chains, where Cholesky can fail")
     loop_kernel: Kernel = "cauchy"
@@ -56,7 +65,7 @@ class GraphConfig(BaseModel):
     loop_warm_start: float = Field(
         3.0, ge=0, description="insert Gaussian while whitened residual > this x kernel param")
     optimize_every: int = Field(1, ge=1, description="frames between iSAM2 updates")
-    loop_batch_frames: int = Field(10, ge=1, description="frames between loop insertions")
+    loop_batch_frames: int = Field(20, ge=1, description="frames between loop insertions")
     outliers: OutlierConfig = Field(default_factory=OutlierConfig)
 
 
@@ -149,6 +158,7 @@ class PoseGraph:
         params.setRelinearizeThreshold(relinearize_thresholds(self.config))
         params.relinearizeSkip = self.config.relinearize_skip
         params.setFactorization(self.config.factorization)
+        params.enablePartialRelinearizationCheck = self.config.partial_relinearization_check
         self._isam = gtsam.ISAM2(params)
         self._indices: list[int] = []
         self._pos: dict[int, int] = {}
@@ -232,6 +242,7 @@ class PoseGraph:
             if rec.chi2 > bound:
                 rec.status = "rejected"
                 rec.reason = f"chi2 gate: {rec.chi2:.1f} > {bound:.1f}"
+                log.debug("loop %d->%d rejected: %s", q, m, rec.reason)
                 return self._decision(rec)
         if out.pcm:
             self._pcm.add(rec.loop_id, self._pos[q], self._pos[m], Z, S, self._chain)
@@ -460,6 +471,8 @@ class PoseGraph:
                 continue
             if rec.status == "accepted":
                 self._unaccept(rec)
+                log.info("loop %d->%d taken out of the graph by PCM", rec.query_index,
+                         rec.match_index)
             n_bad = len(self._pcm.inconsistent[rec.loop_id])
             n_ok = len(self._pcm.consistent[rec.loop_id] - excluded)
             if rec.loop_id in excluded:

@@ -41,20 +41,29 @@ class StereoSource:
 
 
 class MonoSource:
-    """Monocular VO; the metric scale comes from the ground-truth speed when poses exist."""
+    """Monocular VO; with `scale_source="gt_speed"` each step's length is the GT speed.
+
+    The scale source used is named in every step's `reason` ("scale: gt_speed", ...).
+    """
 
     kind = "mono"
 
     def __init__(self, sequence: Sequence, config=None):
+        from odometry.config import MonoVOConfig
         from odometry.mono import MonoOdometry
 
-        self._vo = MonoOdometry(sequence.calibration.K, config)
+        self.config = config or MonoVOConfig(scale_source="gt_speed")
         self._gt = sequence.gt_poses
+        if self.config.scale_source == "gt_speed" and self._gt is None:
+            raise ValueError(f"{sequence.name}: mono VO with scale_source 'gt_speed' needs "
+                             "ground-truth poses; set mono_vo.scale_source to 'unit' instead")
+        self._vo = MonoOdometry(sequence.calibration.K, self.config)
 
     def step(self, frame: Frame) -> OdometryStep:
         scale = None
-        if self._gt is not None and frame.index > 0:
-            scale = float(np.linalg.norm(self._gt[frame.index, :3, 3] - self._gt[frame.index - 1, :3, 3]))
+        if self.config.scale_source == "gt_speed" and frame.index > 0:
+            gt = self._gt
+            scale = float(np.linalg.norm(gt[frame.index, :3, 3] - gt[frame.index - 1, :3, 3]))
         return self._vo.step(frame.left, frame.index, scale=scale)
 
 

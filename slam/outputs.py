@@ -85,7 +85,7 @@ def write_run_outputs(result: PipelineResult, out: str | Path, graph, config_dum
               for lp in accepted]
     summary: dict = {
         "sequence": result.sequence_name,
-        "n_frames": int(len(result.odometry_poses)),
+        "n_frames": len(result.odometry_poses),
         "n_loops_detected": len(result.loops),
         "n_loops_accepted": len(accepted),
         "n_loops_rejected": len(result.rejected_loops),

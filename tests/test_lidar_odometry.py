@@ -163,3 +163,28 @@ def test_corridor_degeneracy_shows_in_the_covariance(closed):
     else:
         assert not last.ok and "degenerate" in last.reason
         assert sd[3] > 20 * max(sd[4], sd[5])  # only x, the corridor's axis, is unconstrained
+
+
+def test_synthetic_drift_below_one_percent(synthetic_kitti):
+    """kiss-icp over 200 frames (~130 m) of the synthetic town, 64-beam noise-free LiDAR.
+
+    kiss-icp starts with a zero-velocity model, and in this street (facades parallel to the
+    road) its first registrations fall short of the 0.9 m steps (2 m of error over the first
+    six frames; the adapter flags them as degenerate). Drift is measured after that warm-up (frame WARMUP on), as the largest
+    position error of the trajectory relative to that frame over the path length since.
+    """
+    from slam.datasets.factory import load_sequence
+
+    seq = load_sequence("kitti", synthetic_kitti, sequence="00")
+    n, warmup = 200, 10
+    odo = LidarOdometry(CFG, T_cam_lidar=seq.calibration.T_cam_lidar)
+    steps = [odo.step(seq[i].lidar, i) for i in range(n)]
+    gt = seq.gt_poses[:n]
+    P = odo.poses
+    rel_est = se3_inverse(P[warmup]) @ P[warmup:]
+    rel_gt = se3_inverse(gt[warmup]) @ gt[warmup:]
+    path = np.sum(np.linalg.norm(np.diff(rel_gt[:, :3, 3], axis=0), axis=1))
+    drift = np.linalg.norm(rel_est[:, :3, 3] - rel_gt[:, :3, 3], axis=1).max() / path
+    assert path > 100 and drift <= 0.01, (path, drift)
+    assert max(rot_deg(a[:3, :3].T @ b[:3, :3]) for a, b in zip(rel_est, rel_gt)) < 1.0
+    assert sum(s.ok for s in steps[warmup:]) >= 0.8 * (n - warmup)

@@ -178,3 +178,33 @@ def test_icp_refines_a_visual_estimate_on_real_scans(kaist_pair):
     far = LoopPose(10, 6, gt @ se3_exp([0, 0, 0, 10.0, 0, 0]), np.eye(6), True, "stereo")
     bad = refine_with_icp(far, q_scan, m_scan, config=LoopPoseConfig(icp_max_distance_m=0.5))
     assert not bad.ok and "ICP fitness" in bad.reason
+
+
+def test_synthetic_loops_within_1deg_5pct(synthetic_kitti):
+    """20 ground-truth loops of the synthetic town (loops/00.npy), ORB+F keypoints; every 4th
+    also refined by ICP on the two LiDAR scans. Translation tolerance: 5 % of the loop's
+    length, at least 5 cm (some loops are only centimetres long)."""
+    from slam.datasets.factory import load_sequence
+
+    seq = load_sequence("kitti", synthetic_kitti, sequence="00")
+    cal = seq.calibration
+    loops = np.argwhere(np.load(synthetic_kitti / "loops" / "00.npy") > 0)
+    rng = np.random.default_rng(0)
+    pairs = loops[np.sort(rng.choice(len(loops), 20, replace=False))]
+    gt = seq.gt_poses
+    good = 0
+    for k, (q, m) in enumerate(pairs):
+        fq, fm = seq[int(q)], seq[int(m)]
+        kq, km, F = orb_pairs(fq.left, fm.left)
+        kw = {}
+        if k % 4 == 0:
+            kw = {"query_scan": fq.lidar, "match_scan": fm.lidar, "T_cam_lidar": cal.T_cam_lidar}
+        lp = estimate_loop_pose(int(q), int(m), kq, km, cal.K, baseline_m=cal.baseline_m,
+                                match_left=fm.left, match_right=fm.right, F=F, **kw)
+        assert lp.ok, (q, m, lp.reason)
+        assert lp.method == ("stereo+icp" if kw else "stereo")
+        T = se3_inverse(gt[m]) @ gt[q]
+        assert rot_deg(lp.T_match_query[:3, :3].T @ T[:3, :3]) < 1.0, (q, m)
+        tol = max(0.05 * np.linalg.norm(T[:3, 3]), 0.05)
+        good += np.linalg.norm(lp.T_match_query[:3, 3] - T[:3, 3]) < tol
+    assert good >= 18, good

@@ -164,3 +164,23 @@ def test_bad_loop_covariance_is_rejected_with_a_clear_error(bad):
     graph.add_odometry(1, exp_se3([0, 0, 0, 0, 0, 1.0]), ODO_COV)
     with pytest.raises(ValueError, match="loop 1->0"):
         graph.add_loop(1, 0, np.eye(4), bad)
+
+
+def test_isam2_marginal_gate_matches_the_odometry_chain_gate_before_any_loop():
+    """With no loop in the graph the relative marginal is the chain covariance, so both gate
+    variants give the same Mahalanobis distance (the cheap one is exact here)."""
+    steps = circle_steps(320, radius=50.0)
+    gt = compose_steps(steps)
+    rng = np.random.default_rng(5)
+    noisy = [s @ exp_se3(rng.normal(size=6) * ODO_SIG) for s in steps]
+    wrong = make_loop(gt, 320, 6, rng) @ exp_se3([0, 0, 0, 3.0, 0, 0])
+    chi2 = {}
+    for kind in ("isam2", "odometry"):
+        graph = PoseGraph(GraphConfig(outliers=OutlierConfig(gate_covariance=kind, pcm=False)))
+        graph.add_odometry(0, np.eye(4), ODO_COV)
+        for k, s in enumerate(noisy, start=1):
+            graph.add_odometry(k, s, ODO_COV)
+            graph.update()
+        chi2[kind] = graph.add_loop(320, 6, wrong, LOOP_COV).chi2
+    assert chi2["isam2"] == pytest.approx(chi2["odometry"], rel=2e-2)
+    assert chi2["odometry"] > 0

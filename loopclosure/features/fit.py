@@ -5,8 +5,8 @@ score threshold, and save everything with metadata.
         --out loopclosure/weights/efficientnet_lite0_heads.pt
 
 Training set (built in a temporary folder from the shared data, never copied into the repo):
-one class per place = chunks of `--chunk` consecutive frames of KITTI snippets seq1/seq2 (left and
-right images), and vpr_corridor places (reference + query images of `--chunk` consecutive
+one class per place = chunks of `--chunk` consecutive frames of KITTI snippets seq1/seq2 (left
+images), and vpr_corridor places (reference + query images of `--chunk` consecutive
 reference indices). PCA images: the same KITTI + vpr_corridor reference images. EuRoC pairs
 are left out for evaluation.
 """
@@ -42,7 +42,7 @@ def build_place_folder(data: Path, out: Path, chunk: int) -> dict:
     """Symlink a class-per-place image folder under `out`; returns a description of it."""
     n = 0
     for seq in ("seq1", "seq2"):
-        for side in ("image_l", "image_r"):
+        for side in ("image_l",):
             files = sorted((data / "kitti_stereo_snippets" / seq / side).glob("*.png"))
             for i, f in enumerate(files):
                 d = out / f"kitti_{seq}_{i // chunk:03d}"
@@ -65,7 +65,7 @@ def build_place_folder(data: Path, out: Path, chunk: int) -> dict:
         n += 1
     classes = sorted(p.name for p in out.iterdir())
     return {"classes": len(classes), "images": n, "chunk": chunk,
-            "sources": "kitti_stereo_snippets seq1+seq2 (left+right), vpr_corridor ref+query"}
+            "sources": "kitti_stereo_snippets seq1+seq2 (left), vpr_corridor ref+query"}
 
 
 def pca_images(data: Path) -> tuple[list[np.ndarray], str]:

@@ -51,7 +51,7 @@ def read_grey(path: Path) -> np.ndarray:
     return img
 
 
-@torch.inference_mode()
+@torch.no_grad()  # not inference_mode: the cached tensors feed autograd later
 def cache_features(backbone: Backbone, paths: list[Path], layer: str, scale: float
                    ) -> list[torch.Tensor]:
     """Frozen backbone features (C, h, w) of each image at `scale`."""
@@ -111,7 +111,7 @@ def train_attention(backbone: Backbone, dataset_dir: str | Path, epochs: int = 2
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += float(loss) * len(idx)
+            total += loss.item() * len(idx)
             correct += int((logits.argmax(1) == y[idx]).sum())
         sched.step()
         log.info("attention epoch %d: loss %.4f, train accuracy %.3f", epoch + 1,

@@ -225,7 +225,7 @@ def plan_drive(rng: np.random.Generator, n_frames: int, revisit_after_s: float,
     n_same = round(same_fraction * max(n_frames - circuit - _UTURN_S * p.fps, 0))
     if circuit < n_frames and circuit + n_same < n_frames and same_fraction < 1.0:
         s_turn = _clear_of_corners(centre, float(np.interp((circuit + n_same) / p.fps, t, s)),
-                                   p.turn_radius_m + 2 * p.lane_offset_m + 2.0)
+                                   p.turn_radius_m + 2 * p.lane_offset_m + 2.0, lap_len + 5.0)
         fwd = _cut_polyline(centre, s_turn + p.lane_offset_m)  # lane ~ centre arc length
         path = np.vstack([fwd, fwd[::-1][1:]])
         xy, hd, ka = round_corners(offset_right(path, p.lane_offset_m), p.turn_radius_m)
@@ -242,15 +242,18 @@ def plan_drive(rng: np.random.Generator, n_frames: int, revisit_after_s: float,
                  circuit_frames=min(circuit, n_frames), rectangle=rect)
 
 
-def _clear_of_corners(centre: np.ndarray, s_turn: float, clearance: float) -> float:
-    """Move a U-turn point forward until it is `clearance` m past any corner of the centre
-    line (a U-turn inside a corner would need a tiny radius)."""
+def _clear_of_corners(centre: np.ndarray, s_turn: float, clearance: float,
+                      s_min: float) -> float:
+    """Move a U-turn point to the nearest place (after s_min) that is `clearance` m away from
+    every corner of the centre line (a U-turn inside a corner would need a tiny radius)."""
     seg = np.diff(centre, axis=0)
     cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(seg, axis=1))])
     cross = seg[:-1, 0] * seg[1:, 1] - seg[:-1, 1] * seg[1:, 0]
     corners = cum[1:-1][np.abs(cross) > 1e-9]
-    near = corners[np.abs(corners - s_turn) < clearance]
-    return float(near.max() + clearance) if near.size else s_turn
+    cand = np.concatenate([[s_turn], corners - clearance, corners + clearance])
+    ok = (cand > s_min) & (np.abs(cand[:, None] - corners[None]).min(axis=1) >= clearance - 1e-6)
+    cand = cand[ok]
+    return float(cand[np.argmin(np.abs(cand - s_turn))]) if cand.size else s_turn
 
 
 def _lap_length(xy: np.ndarray, rect: Rectangle, p: DriveParams) -> float:
