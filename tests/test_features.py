@@ -13,7 +13,7 @@ from loopclosure.features import FeatureConfig, build_extractor
 from loopclosure.features.backbones import IMAGENET_MEAN, IMAGENET_STD, Backbone
 from loopclosure.features.efficientnet import EfficientNetLite0, load_efficientnet_lite0
 from loopclosure.features.fit import fit_pca
-from loopclosure.features.heads import fit_pca_array, load_heads, save_heads
+from loopclosure.features.heads import AttentionHead, fit_pca_array, load_heads, save_heads
 from loopclosure.features.resnet import NO_WEIGHTS_MESSAGE, ResNet50Conv4
 from loopclosure.types import LocalFeatures
 
@@ -236,3 +236,27 @@ def test_fit_pca_on_extractor_features_and_heads_round_trip(ext, tmp_path):
     assert again.meta == heads.meta
     for k, v in heads.attention.items():
         assert torch.equal(again.attention[k], v)
+
+
+def test_train_attention_is_deterministic_and_learns(ext, tmp_path):
+    from loopclosure.features.train import train_attention
+
+    refs = sorted(shared_path("vpr_corridor", "ref").glob("*.jpg"))
+    for c, start in enumerate((0, 60)):
+        (tmp_path / f"place{c}").mkdir()
+        for f in refs[start:start + 3]:
+            (tmp_path / f"place{c}" / f.name).symlink_to(f)
+    kw = {"epochs": 3, "lr": 0.01, "seed": 1, "layer": "stage5", "scale": 1.0, "hidden": 32}
+    a = train_attention(ext.backbone, tmp_path, **kw)
+    b = train_attention(ext.backbone, tmp_path, **kw)
+    assert set(a) == {"conv1.weight", "conv1.bias", "conv2.weight", "conv2.bias"}
+    assert a["conv1.weight"].shape == (32, 112, 1, 1)
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    torch.manual_seed(1)
+    init = AttentionHead(112, 32).state_dict()
+    assert not torch.equal(init["conv2.weight"], a["conv2.weight"])  # SGD moved the weights
+    for f in (tmp_path / "place1").iterdir():
+        f.unlink()
+    with pytest.raises(ValueError, match="need >= 2 class folders"):
+        train_attention(ext.backbone, tmp_path, **kw)

@@ -11,6 +11,7 @@ from slam.backend_sim import SimConfig, run_online, simulate
 from slam.datasets.loop_truth import load_loop_matrix
 from slam.graph import GraphConfig
 from slam.metrics import ate, kitti_segment_errors
+from slam.outliers import OutlierConfig
 from slam.trajectory import read_kitti_poses
 
 ORB_SLAM2_ATE_M = 1.30
@@ -80,3 +81,16 @@ def test_thirty_percent_wrong_loops_within_five_percent_of_clean(runs):
     _, result, ate_m = runs[0.3]
     assert result.summary()["kept_wrong"] == 0
     assert abs(ate_m - runs[0.0][2]) <= 0.05 * runs[0.0][2]
+
+
+def test_pcm_alone_keeps_no_wrong_loop(kitti00, runs):
+    """Second layer on its own: with the chi2 gate off, pairwise consistency still keeps none
+    of the 30 % wrong loops (conflicting ones excluded, isolated ones never supported)."""
+    gt, _ = kitti00
+    sim = runs[0.3][0]
+    result = run_online(sim, GraphConfig(outliers=OutlierConfig(gate=False)))
+    s = result.summary()
+    assert s["kept_wrong"] == 0
+    assert s["true_lost"] <= 0.05 * s["loops_true"]
+    assert any(r.reason.startswith("PCM: inconsistent") for r in result.loops)
+    assert ate(result.poses, gt).rmse <= ORB_SLAM2_ATE_M

@@ -32,12 +32,15 @@ def list_image_folder(root: str | Path) -> tuple[list[Path], list[int], list[str
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"dataset folder not found: {root}")
-    classes = sorted(p.name for p in root.iterdir() if p.is_dir())
-    paths, labels = [], []
-    for ci, name in enumerate(classes):
-        files = sorted(p for p in (root / name).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    classes, paths, labels = [], [], []
+    for folder in sorted(p for p in root.iterdir() if p.is_dir()):
+        files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            log.warning("%s: class folder without images, skipped", folder)
+            continue
         paths += files
-        labels += [ci] * len(files)
+        labels += [len(classes)] * len(files)
+        classes.append(folder.name)
     if len(classes) < 2 or not paths:
         raise ValueError(f"{root}: need >= 2 class folders with images (root/class/*.png|jpg), "
                          f"found {len(classes)} classes, {len(paths)} images")
