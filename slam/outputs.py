@@ -34,7 +34,12 @@ def drift_summary(result: PipelineResult) -> dict:
         return {}
     out: dict = {}
     for name, poses in (("odometry", result.odometry_poses), ("corrected", result.corrected_poses)):
-        out[f"ate_{name}_m"] = ate(poses, gt, align="se3").rmse
+        try:
+            out[f"ate_{name}_m"] = ate(poses, gt, align="se3").rmse
+        except ValueError as exc:  # e.g. a straight path: the alignment is undetermined
+            log.warning("no SE(3)-aligned ATE: %s; reporting it unaligned", exc)
+            out[f"ate_{name}_m"] = ate(poses, gt, align="none").rmse
+            out["ate_alignment"] = "none"
         if path_distances(gt)[-1] >= 100.0:
             seg = kitti_segment_errors(poses, gt)
             out[f"t_rel_{name}_percent"] = seg.t_rel_percent
@@ -108,13 +113,21 @@ def _write_plots(out: Path, result: PipelineResult) -> None:
                             odometry=result.odometry_poses, corrected=result.corrected_poses,
                             loops=edges, title=f"{result.sequence_name}: top view")
     if result.gt_poses is not None:
-        errors = {name: ate(p, result.gt_poses, align="se3").errors
+        align = "none" if len(result.gt_poses) < 3 else "se3"
+        errors = {name: _ate_errors(p, result.gt_poses, align)
                   for name, p in (("odometry", result.odometry_poses),
                                   ("corrected", result.corrected_poses))}
         plots.plot_ate_along_path(out / "ate_along_path.png", errors,
                                   path_distances(result.gt_poses))
     plots.plot_timing(out / "timing.png", {k: v for k, v in result.timings_ms.items()
                                            if k in STAGES and k != "total"})
+
+
+def _ate_errors(poses: np.ndarray, gt: np.ndarray, align: str) -> np.ndarray:
+    try:
+        return ate(poses, gt, align=align).errors
+    except ValueError:
+        return ate(poses, gt, align="none").errors
 
 
 def _json_default(obj):

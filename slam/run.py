@@ -16,7 +16,7 @@ from slam.datasets.base import Sequence
 from slam.graph import PoseGraph
 from slam.odometry_sources import make_odometry_source
 from slam.outputs import write_run_outputs
-from slam.pipeline import Pipeline, PipelineResult
+from slam.pipeline import Pipeline
 
 log = logging.getLogger(__name__)
 
@@ -32,19 +32,6 @@ def build_pipeline(sequence: Sequence, config: SlamConfig) -> Pipeline:
     return Pipeline(sequence, odometry, detector, PoseGraph(config.graph),
                     loop_pose_config=config.loop_pose, max_frames=config.run.max_frames,
                     progress=config.run.progress)
-
-
-def detection_metrics(result: PipelineResult, gt_loops: np.ndarray,
-                      tolerance_frames: int) -> dict:
-    """recall at 100 % precision of the detector's decisions (inlier-threshold sweep)."""
-    from loopclosure.evaluation import precision_recall_curve
-    from slam.loops import detection_arrays
-
-    q, m, s = detection_arrays(result.detector_results)
-    n = len(result.odometry_poses)
-    curve = precision_recall_curve(q, m, s, gt_loops[:n, :n], tolerance_frames=tolerance_frames)
-    return {"recall_at_100_precision": curve.recall_at_100_precision(),
-            "loop_query_frames": curve.n_positives, "pr_curve": curve.to_dict()}
 
 
 def run_sequence(kind: str, path: str | Path, out: str | Path, *,
@@ -73,12 +60,14 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     pipeline = build_pipeline(seq, config)
     result = pipeline.run()
     extra = {}
-    tolerance = config.detector.evaluation_tolerance_frames if hasattr(
-        config.detector, "evaluation_tolerance_frames") else 0
     if gt_loops is not None and pipeline.detector is not None:
-        extra = detection_metrics(result, gt_loops, tolerance)
+        from slam.loops import evaluate_results
+
+        n = len(result.odometry_poses)
+        extra = evaluate_results(result.detector_results, gt_loops[:n, :n], config.detector)
+        extra = {k: v for k, v in extra.items() if k not in ("n_queries",)}
     summary = write_run_outputs(result, out, pipeline.graph, config.model_dump(mode="json"),
-                                gt_loops=gt_loops, tolerance_frames=tolerance, extra=extra)
+                                gt_loops=gt_loops, extra=extra)
     if "pr_curve" in extra:
         from slam.plots import plot_pr_curve
 

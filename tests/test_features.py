@@ -260,3 +260,16 @@ def test_train_attention_is_deterministic_and_learns(ext, tmp_path):
         f.unlink()
     with pytest.raises(ValueError, match="need >= 2 class folders"):
         train_attention(ext.backbone, tmp_path, **kw)
+
+
+def test_fused_batchnorm_backbone_matches_the_loaded_network():
+    from loopclosure.features.efficientnet import fuse_batchnorm
+
+    ref = load_efficientnet_lite0()
+    fused = fuse_batchnorm(load_efficientnet_lite0())
+    x = torch.randn(1, 3, 96, 128)
+    with torch.inference_mode():
+        a = ref(x, ("stage5", "head"))
+        b = fused(x.contiguous(memory_format=torch.channels_last), ("stage5", "head"))
+    for k in a:
+        assert torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-4 * float(a[k].abs().max())), k

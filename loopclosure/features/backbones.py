@@ -13,6 +13,7 @@ from torch import nn
 from loopclosure.features.config import FeatureConfig
 from loopclosure.features.efficientnet import (
     TAP_CHANNELS,
+    fuse_batchnorm,
     load_efficientnet_lite0,
     package_weights_path,
     same_pad,
@@ -40,6 +41,7 @@ class Backbone:
     std: tuple[float, float, float]
     weights: str
     checkpoint_heads: dict[str, torch.Tensor] = field(default_factory=dict)
+    channels_last: bool = False  # NHWC input: faster depthwise convs on CPU
 
     def run(self, x: torch.Tensor, taps: tuple[str, ...]) -> dict[str, torch.Tensor]:
         """(B, 3, H, W) normalised input -> {tap: (B, C, h, w)}."""
@@ -52,7 +54,8 @@ class Backbone:
         x = torch.from_numpy(np.ascontiguousarray(grey)).float()[None, None].expand(1, 3, -1, -1)
         mean = torch.tensor(self.mean).view(1, 3, 1, 1)
         std = torch.tensor(self.std).view(1, 3, 1, 1)
-        return (x - mean) / std
+        x = (x - mean) / std
+        return x.contiguous(memory_format=torch.channels_last) if self.channels_last else x
 
     def centre_map(self, tap: str, size: int) -> tuple[float, float]:
         """Cell index i of `tap` -> receptive-field centre a*i + b in input pixel indices, for
@@ -81,10 +84,12 @@ def build_backbone(cfg: FeatureConfig) -> Backbone:
                         weights, heads)
     # The packaged ImageNet weights are always available: never random weights here.
     path = Path(cfg.checkpoint) if cfg.checkpoint is not None else package_weights_path()
-    module = load_efficientnet_lite0(path)
+    module = fuse_batchnorm(load_efficientnet_lite0(path))
     weights = str(path)
     # ImageNet mean/std. The stem BatchNorm statistics fit (x - 127) / 128 (TF Lite's input
     # range) more closely, but ImageNet normalisation (2.2x that contrast) retrieves better:
     # vpr_corridor recall@1 0.739 vs 0.640 (head, GeM, scale 2.0; benchmarks/features.py).
+    # BatchNorm folded + channels-last input: 6.5 s -> 4.4 s for a KITTI local pass on one
+    # loaded core (same outputs to 1e-5 relative).
     return Backbone("efficientnet-lite0", module, dict(TAP_CHANNELS), IMAGENET_MEAN, IMAGENET_STD,
-                    weights)
+                    weights, channels_last=True)
