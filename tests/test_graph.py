@@ -11,7 +11,8 @@ import pytest
 from conftest import shared_path
 
 from slam.backend_sim import compose_steps, exp_se3
-from slam.graph import GraphConfig, PoseGraph, load_g2o, robust_model
+from slam.graph import GraphConfig, PoseGraph, robust_model
+from slam.graph_io import load_g2o
 from slam.outliers import OutlierConfig
 from slam.trajectory import read_kitti_poses, read_tum_poses
 
