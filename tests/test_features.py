@@ -180,7 +180,7 @@ def test_vpr_corridor_global_recall(ext):
 
 
 VPR_SCALE = 2.0  # 160x120 images -> 320x240, the pixel count of KITTI at s_g = 0.5
-VPR_RECALL_FLOOR = 0.70  # measured 0.739 (benchmarks/features.py --layers)
+VPR_RECALL_FLOOR = 0.70  # measured 0.766 (benchmarks/features.py --accuracy)
 
 
 def _euroc_locals(extractor):

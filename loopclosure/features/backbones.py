@@ -88,7 +88,8 @@ def build_backbone(cfg: FeatureConfig) -> Backbone:
     weights = str(path)
     # ImageNet mean/std. The stem BatchNorm statistics fit (x - 127) / 128 (TF Lite's input
     # range) more closely, but ImageNet normalisation (2.2x that contrast) retrieves better:
-    # vpr_corridor recall@1 0.739 vs 0.640 (head, GeM, scale 2.0; benchmarks/features.py).
+    # vpr_corridor recall@1 0.739 vs 0.640 (head, GeM, scale 2.0, measured once while
+    # choosing; benchmarks/features.py --accuracy gives 0.766 for the final default).
     # BatchNorm folded + channels-last input: 6.5 s -> 4.4 s for a KITTI local pass on one
     # loaded core (same outputs to 1e-5 relative).
     return Backbone("efficientnet-lite0", module, dict(TAP_CHANNELS), IMAGENET_MEAN, IMAGENET_STD,

@@ -18,8 +18,8 @@ class FeatureConfig(BaseModel):
     mean the backbone's measured defaults (backbones.DEFAULT_LAYERS).
 
     pooling: the paper uses GAP; the default is GeM (p=3) because it measured better with the
-    shipped EfficientNet-Lite0 (vpr_corridor recall@1 0.739 GeM vs 0.640 GAP, head layer,
-    scale 2.0). Set pooling="gap" for the paper's pooling.
+    shipped EfficientNet-Lite0 (vpr_corridor recall@1 0.766 GeM vs 0.631 GAP, head layer,
+    scale 2.0, benchmarks/features.py --accuracy). Set pooling="gap" for the paper's pooling.
     """
 
     model_config = ConfigDict(extra="forbid")
