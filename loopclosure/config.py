@@ -111,7 +111,10 @@ class DetectorConfig(_Strict):
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> DetectorConfig:
-        """Load a YAML file; unknown keys are an error naming the file."""
+        """Load a YAML file; unknown keys are an error naming the file.
+
+        A whole-run file (from `fildslam dump-config`) is read through its `detector` section.
+        """
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"{path}: detector config file not found")
@@ -121,6 +124,8 @@ class DetectorConfig(_Strict):
             raise ValueError(f"{path}: not valid YAML ({exc})") from exc
         if not isinstance(data, dict):
             raise ValueError(f"{path}: expected a mapping at the top level")  # noqa: TRY004
+        if isinstance(data.get("detector"), dict) and "features" not in data:
+            data = data["detector"]
         try:
             return cls.model_validate(data)
         except Exception as exc:

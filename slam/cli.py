@@ -74,6 +74,8 @@ def loops_command(kind: KindArg, path: PathArg, out: OutOpt,
                       help="loop ground truth (.mat/.npy/.txt)")] = None,
                   config: ConfigOpt = None,
                   max_frames: Annotated[int | None, typer.Option()] = None,
+                  stride: Annotated[int, typer.Option(
+                      help="process every N-th frame (psi stays in seconds)")] = 1,
                   verbose: bool = False) -> None:
     """Run the FILD++ detector alone; write loops.csv, summary.json and a PR curve."""
     _setup_logging(verbose)
@@ -81,8 +83,9 @@ def loops_command(kind: KindArg, path: PathArg, out: OutOpt,
     from slam.loops import run_loops
 
     try:
-        summary = run_loops(kind, path, sequence=sequence, gt=gt, config=config, out=out,
-                            max_frames=max_frames)
+        summary = run_loops(kind, path, sequence=sequence, gt=gt,
+                            config=None if config is None else str(config), out=out,
+                            max_frames=max_frames, stride=stride)
     except (DatasetError, ValueError, FileNotFoundError) as exc:
         _fail(exc)
     keys = ("n_queries", "n_detections", "precision", "recall", "recall_at_100_precision")

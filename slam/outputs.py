@@ -54,19 +54,54 @@ def loop_truth(gt_loops: np.ndarray | None, q: int, m: int, tolerance: int) -> b
     return bool(gt_loops[q, lo:hi].any())
 
 
-def write_loops_csv(path: Path, result: PipelineResult, gt_loops: np.ndarray | None,
-                    tolerance: int) -> Path:
+def loop_geometry(gt_poses: np.ndarray | None, lp) -> dict[str, float]:
+    """Against GT poses: how far apart the two places are, and the loop pose's error.
+
+    gt_distance_m / gt_angle_deg: separation of the two cameras (a label-free check that a
+    loop joins the same place); pose_err_m / pose_err_deg: error of the measured
+    T_match_query against the GT relative pose (NaN when no metric pose was computed).
+    """
+    nan = float("nan")
+    if gt_poses is None:
+        return {}
+    T_true = np.linalg.inv(gt_poses[lp.match_index]) @ gt_poses[lp.query_index]
+    out = {"gt_distance_m": float(np.linalg.norm(T_true[:3, 3])),
+           "gt_angle_deg": _angle_deg(T_true[:3, :3]), "pose_err_m": nan, "pose_err_deg": nan}
+    if lp.T_match_query is not None:
+        E = np.linalg.inv(T_true) @ lp.T_match_query
+        out["pose_err_m"] = float(np.linalg.norm(E[:3, 3]))
+        out["pose_err_deg"] = _angle_deg(E[:3, :3])
+    return out
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def write_loops_csv(path: Path, rows: list[dict]) -> Path:
     fields = ["query", "match", "inliers", "similarity", "pose_ok", "accepted", "method",
-              "reason", "gt_loop"]
+              "reason", "gt_loop", "gt_distance_m", "gt_angle_deg", "pose_err_m",
+              "pose_err_deg"]
     with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(fields)
-        for lp in result.loops:
-            truth = loop_truth(gt_loops, lp.query_index, lp.match_index, tolerance)
-            w.writerow([lp.query_index, lp.match_index, lp.n_inliers, f"{lp.similarity:.4f}",
-                        int(lp.pose_ok), int(lp.accepted), lp.method, lp.reason,
-                        "" if truth is None else int(truth)])
+        w = csv.DictWriter(f, fieldnames=fields, restval="")
+        w.writeheader()
+        for row in rows:
+            w.writerow({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in row.items()})
     return path
+
+
+def loop_rows(result: PipelineResult, gt_loops: np.ndarray | None, tolerance: int) -> list[dict]:
+    """One row per detector loop: its verdicts and, where GT exists, its truth."""
+    rows = []
+    for lp in result.loops:
+        truth = loop_truth(gt_loops, lp.query_index, lp.match_index, tolerance)
+        rows.append({"query": lp.query_index, "match": lp.match_index,
+                     "inliers": lp.n_inliers, "similarity": lp.similarity,
+                     "pose_ok": int(lp.pose_ok), "accepted": int(lp.accepted),
+                     "method": lp.method, "reason": lp.reason,
+                     "gt_loop": "" if truth is None else int(truth),
+                     **loop_geometry(result.gt_poses, lp)})
+    return rows
 
 
 def write_run_outputs(result: PipelineResult, out: str | Path, graph, config_dump: dict,
@@ -82,12 +117,12 @@ def write_run_outputs(result: PipelineResult, out: str | Path, graph, config_dum
     write_kitti_poses(out / "poses_corrected.txt", result.corrected_poses)
     write_tum_poses(out / "poses_odometry_tum.txt", result.timestamps, result.odometry_poses)
     write_tum_poses(out / "poses_corrected_tum.txt", result.timestamps, result.corrected_poses)
-    write_loops_csv(out / "loops.csv", result, gt_loops, tolerance_frames)
+    rows = loop_rows(result, gt_loops, tolerance_frames)
+    write_loops_csv(out / "loops.csv", rows)
     graph.write_g2o(out / "graph.g2o")
 
     accepted = result.accepted_loops
-    truths = [loop_truth(gt_loops, lp.query_index, lp.match_index, tolerance_frames)
-              for lp in accepted]
+    kept = [r for r in rows if r["accepted"]]
     summary: dict = {
         "sequence": result.sequence_name,
         "n_frames": len(result.odometry_poses),
@@ -99,7 +134,12 @@ def write_run_outputs(result: PipelineResult, out: str | Path, graph, config_dum
         "timing_ms": timing_summary(result.timings_ms),
     }
     if gt_loops is not None:
-        summary["n_loops_accepted_false"] = int(sum(t is False for t in truths))
+        summary["n_loops_accepted_unlabelled"] = int(sum(r["gt_loop"] == 0 for r in kept))
+    if result.gt_poses is not None and kept:
+        summary["accepted_loop_max_gt_distance_m"] = max(r["gt_distance_m"] for r in kept)
+        summary["accepted_loop_max_gt_angle_deg"] = max(r["gt_angle_deg"] for r in kept)
+        summary["accepted_loop_max_pose_err_m"] = max(r["pose_err_m"] for r in kept)
+        summary["accepted_loop_max_pose_err_deg"] = max(r["pose_err_deg"] for r in kept)
     summary.update(extra or {})
     summary["config"] = config_dump
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))

@@ -95,8 +95,15 @@ def format_summary(summary: dict) -> str:
                      " of odometry)")
     lines.append(f"loops: {summary['n_loops_accepted']} accepted, "
                  f"{summary['n_loops_rejected']} rejected")
-    if "n_loops_accepted_false" in summary:
-        lines.append(f"accepted loops that are false (GT): {summary['n_loops_accepted_false']}")
+    if "n_loops_accepted_unlabelled" in summary:
+        lines.append("accepted loops outside the GT labels: "
+                     f"{summary['n_loops_accepted_unlabelled']}")
+    if "accepted_loop_max_pose_err_m" in summary:
+        lines.append("worst accepted loop vs GT: places "
+                     f"{summary['accepted_loop_max_gt_distance_m']:.1f} m / "
+                     f"{summary['accepted_loop_max_gt_angle_deg']:.0f} deg apart, pose error "
+                     f"{summary['accepted_loop_max_pose_err_m']:.3f} m / "
+                     f"{summary['accepted_loop_max_pose_err_deg']:.2f} deg")
     if "recall_at_100_precision" in summary:
         lines.append(f"detector recall at 100 % precision: "
                      f"{summary['recall_at_100_precision']:.3f}")

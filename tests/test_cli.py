@@ -8,6 +8,7 @@ import yaml
 from conftest import shared_path
 from typer.testing import CliRunner
 
+from loopclosure.config import DetectorConfig
 from slam.cli import app
 from slam.config import SlamConfig
 
@@ -23,6 +24,8 @@ def test_dump_config_round_trips(tmp_path):
     data = yaml.safe_load(res.output)
     assert data["detector"]["psi_s"] == 40.0
     assert data["detector"]["n_neighbours"] == 5
+    # the detector alone (`fildslam loops --config`) reads the same file's detector section
+    assert DetectorConfig.from_yaml(path) == SlamConfig().detector
 
 
 def test_bad_config_names_file_and_field(tmp_path):
