@@ -52,6 +52,16 @@ def skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """6x6 adjoint of T in (rotation, translation) tangent order: xi_a = Ad(T_a_b) xi_b."""
+    R, t = T[:3, :3], T[:3, 3]
+    ad = np.zeros((6, 6))
+    ad[:3, :3] = R
+    ad[3:, 3:] = R
+    ad[3:, :3] = skew(t) @ R
+    return ad
+
+
 def so3_exp(w: np.ndarray) -> np.ndarray:
     """Rotation matrix of a rotation vector (Rodrigues)."""
     w = np.asarray(w, dtype=np.float64).reshape(3)

@@ -23,7 +23,7 @@ from kiss_icp.kiss_icp import KissICP
 from pydantic import BaseModel, Field
 from scipy.spatial import cKDTree
 
-from odometry.geometry import skew
+from odometry.geometry import adjoint
 from odometry.types import OdometryStep
 
 log = logging.getLogger(__name__)
@@ -79,16 +79,6 @@ class LidarOdometryConfig(BaseModel):
         cfg.adaptive_threshold.initial_threshold = self.initial_threshold
         cfg.adaptive_threshold.min_motion_th = self.min_motion_th
         return cfg
-
-
-def adjoint(T: np.ndarray) -> np.ndarray:
-    """6x6 adjoint of T in (rotation, translation) tangent order: xi_a = Ad(T_a_b) xi_b."""
-    R, t = T[:3, :3], T[:3, 3]
-    ad = np.zeros((6, 6))
-    ad[:3, :3] = R
-    ad[3:, 3:] = R
-    ad[3:, :3] = skew(t) @ R
-    return ad
 
 
 def plane_normals(points: np.ndarray, tree: cKDTree, k: int,

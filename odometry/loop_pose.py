@@ -31,8 +31,15 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, Field
 
-from odometry.geometry import PnPError, pnp_ransac_refine, se3_exp, se3_inverse, skew
-from odometry.lidar import adjoint, align_scans
+from odometry.geometry import (
+    PnPError,
+    adjoint,
+    pnp_ransac_refine,
+    se3_exp,
+    se3_inverse,
+    skew,
+)
+from odometry.lidar import align_scans
 from odometry.types import LoopPose
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from slam import plots
-from slam.metrics import ate, kitti_segment_errors, path_distances
+from slam.metrics import ate, kitti_segment_errors, path_distances, rotation_angles
 from slam.pipeline import STAGES, PipelineResult
 from slam.trajectory import write_kitti_poses, write_tum_poses
 
@@ -75,7 +75,7 @@ def loop_geometry(gt_poses: np.ndarray | None, lp) -> dict[str, float]:
 
 
 def _angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+    return float(np.degrees(rotation_angles(R[None])[0]))
 
 
 def write_loops_csv(path: Path, rows: list[dict]) -> Path:
