@@ -205,9 +205,17 @@ def _vpr(extractor):
     return truth, q, r
 
 
-def test_vpr_corridor_recall_at_1_global_and_reranked(extractor):
-    """Recall@1 of the global descriptor alone and after re-ranking its top 5 by inliers."""
-    truth, q, r = _vpr(extractor)
+def test_vpr_corridor_recall_at_1_global_and_reranked():
+    """Recall@1 of the global descriptor alone and after re-ranking its top 5 by inliers.
+
+    The corridor images are 160x120: the global pass runs at scale 2.0 there (about the
+    pixel count of a KITTI frame at the paper's 0.5; at 0.5 they shrink to 80x60 and
+    recall@1 falls to ~0.37). Measured: global 0.739, re-ranked 0.757 (GeM EfficientNet-Lite0
+    baseline: 0.73).
+    """
+    from loopclosure.features import FeatureConfig, build_extractor
+
+    truth, q, r = _vpr(build_extractor(FeatureConfig(global_scale=2.0)))
     cfg = DetectorConfig()
     G_r = np.stack([g for g, _ in r])
     hit_global, hit_rerank = 0, 0
@@ -219,9 +227,8 @@ def test_vpr_corridor_recall_at_1_global_and_reranked(extractor):
         hit_rerank += int(rerank) in truth[i]
     r_global, r_rerank = hit_global / len(q), hit_rerank / len(q)
     print(f"vpr_corridor recall@1: global {r_global:.3f}, re-ranked top-5 {r_rerank:.3f}")
+    assert r_global >= 0.70
     assert r_rerank >= r_global
-    chance = np.mean([len(v) for v in truth.values()]) / len(r)  # ~0.035
-    assert r_global > 4 * chance
 
 
 def _kitti(extractor, seq, step):
