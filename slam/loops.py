@@ -47,13 +47,16 @@ def _resolve_config(config: str | Path | DetectorConfig | None) -> DetectorConfi
     return DetectorConfig.from_yaml(config)
 
 
-def _open(kind: str, path: Path, sequence: str):
+def open_sequence(kind: str, path: Path, sequence: str, **options):
+    """The dataset, passing `sequence` to loaders that take one (KITTI)."""
     accepts = inspect.signature(get_loader(kind)).parameters
-    options = {"sequence": sequence} if "sequence" in accepts else {}
+    if "sequence" in accepts:
+        options.setdefault("sequence", sequence)
     return load_sequence(kind, path, **options)
 
 
-def _find_gt(path: Path, sequence: str, gt: str | Path | None, n_frames: int):
+def find_loop_truth(path: Path, sequence: str, gt: str | Path | None, n_frames: int):
+    """Loop GT matrix and its file: `gt` if given, else PATH/loops/SEQUENCE.npy if present."""
     if gt is not None:
         return load_loop_matrix(gt, n_frames=n_frames), Path(gt)
     candidate = Path(path) / "loops" / f"{sequence}.npy"
@@ -157,8 +160,8 @@ def run_loops(
     cfg = _resolve_config(config)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    seq = _open(kind, Path(path), sequence)
-    gt_matrix, gt_path = _find_gt(Path(path), sequence, gt, len(seq))
+    seq = open_sequence(kind, Path(path), sequence)
+    gt_matrix, gt_path = find_loop_truth(Path(path), sequence, gt, len(seq))
     detector = LoopDetector(cfg, fps=seq.fps / stride)
     results = run_detector(seq, detector, max_frames, progress, stride)
     _write_csv(out / "loops.csv", results)

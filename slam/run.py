@@ -40,8 +40,7 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
                  gt_loops_path: str | Path | None = None, max_frames: int | None = None,
                  **loader_options) -> dict:
     """Load a sequence, run the pipeline, write every output into `out`; returns the summary."""
-    from slam.datasets.factory import load_sequence
-    from slam.datasets.loop_truth import load_loop_matrix
+    from slam.loops import evaluate_results, find_loop_truth, open_sequence
 
     if config is None:
         config = SlamConfig.from_yaml(config_path) if config_path else SlamConfig()
@@ -53,16 +52,12 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     if updates:
         config = config.model_copy(update={"run": config.run.model_copy(update=updates)})
         SlamConfig.model_validate(config.model_dump())  # re-check the changed fields
-    if kind == "kitti":
-        loader_options.setdefault("sequence", sequence)
-    seq = load_sequence(kind, path, **loader_options)
-    gt_loops = _find_loop_truth(Path(path), sequence, gt_loops_path, len(seq), load_loop_matrix)
+    seq = open_sequence(kind, Path(path), sequence, **loader_options)
+    gt_loops, _ = find_loop_truth(Path(path), sequence, gt_loops_path, len(seq))
     pipeline = build_pipeline(seq, config)
     result = pipeline.run()
     extra = {}
     if gt_loops is not None and pipeline.detector is not None:
-        from slam.loops import evaluate_results
-
         n = len(result.odometry_poses)
         extra = evaluate_results(result.detector_results, gt_loops[:n, :n], config.detector)
         extra = {k: v for k, v in extra.items() if k not in ("n_queries",)}
@@ -75,14 +70,6 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         plot_pr_curve(Path(out) / "pr_curve.png", np.array(pr["precision"]),
                       np.array(pr["recall"]), label="FILD++")
     return summary
-
-
-def _find_loop_truth(root: Path, sequence: str, explicit, n_frames: int, load):
-    """Explicit GT file, else the synthetic world's loops/XX.npy beside a KITTI layout."""
-    if explicit is not None:
-        return load(explicit, n_frames=n_frames)
-    candidate = root / "loops" / f"{sequence}.npy"
-    return load(candidate, n_frames=n_frames) if candidate.is_file() else None
 
 
 def format_summary(summary: dict) -> str:
