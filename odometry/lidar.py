@@ -44,6 +44,9 @@ class LidarOdometryConfig(BaseModel):
     max_points_per_voxel: int = Field(20, ge=1)
     initial_threshold: float = Field(2.0, gt=0)
     min_motion_th: float = Field(0.1, ge=0)
+    # Steps 1..bootstrap_frames are registered scan-to-scan by point-to-plane ICP, not by
+    # kiss-icp (see LidarOdometry._bootstrap); 0 leaves every step to kiss-icp.
+    bootstrap_frames: int = Field(3, ge=0)
     max_num_iterations: int = Field(500, ge=1)
     convergence_criterion: float = Field(1e-4, gt=0)
     max_num_threads: int = Field(0, ge=0)  # 0: kiss-icp picks
@@ -233,6 +236,7 @@ class LidarOdometry:
         self._kiss = KissICP(self.config.to_kiss())
         self._lidar_poses: list[np.ndarray] = []
         self._prev_scan: np.ndarray | None = None
+        self._prev_frame: np.ndarray | None = None
 
     @property
     def poses(self) -> np.ndarray:
@@ -282,12 +286,15 @@ class LidarOdometry:
 
         first = not self._lidar_poses
         prev_pose = self._kiss.last_pose.copy()
-        frame, source = self._kiss.register_frame(xyz, stamps)
+        frame, source, bootstrapped = self._register(xyz, stamps, index)
+        if bootstrapped:
+            reasons.append("bootstrap step (point-to-plane, scan to scan)")
         t_reg = time.perf_counter()
         pose = self._kiss.last_pose.copy()
         self._lidar_poses.append(pose)
         # Covariance target: the scan at map resolution (kiss-icp's voxel_size / 2 grid).
         prev_scan, self._prev_scan = self._prev_scan, np.asarray(self._kiss.voxelize(frame)[1])
+        self._prev_frame = frame
         timings = {"register": 1e3 * (t_reg - t0)}
         if first or prev_scan is None:
             reasons.append("first frame")
@@ -317,6 +324,43 @@ class LidarOdometry:
         timings.update(covariance=1e3 * (t1 - t_reg), total=1e3 * (t1 - t0))
         return OdometryStep(index, self.to_camera(T_l), cov, ok, "; ".join(reasons),
                             n_features=len(source), n_inliers=n_corr, timings_ms=timings)
+
+    def _register(self, xyz: np.ndarray, stamps: np.ndarray,
+                  index: int) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Register one scan (kiss-icp, or the bootstrap for the first steps); returns the
+        deskewed scan, the points used for registration and whether it was a bootstrap step."""
+        n_registered = len(self._lidar_poses)
+        if self._prev_frame is not None and 1 <= n_registered <= self.config.bootstrap_frames:
+            try:
+                return (*self._bootstrap(xyz, stamps), True)
+            except ValueError as err:  # too few points after voxelisation: let kiss-icp try
+                log.warning("LiDAR scan %d: bootstrap registration failed (%s)", index, err)
+        return (*self._kiss.register_frame(xyz, stamps), False)
+
+    def _bootstrap(self, xyz: np.ndarray, stamps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """First steps: point-to-plane ICP against the previous scan, then the scan enters
+        kiss-icp's map at that pose and kiss-icp's motion model takes the step as its velocity.
+
+        Why: kiss-icp starts at zero velocity against a one-scan map, and point-to-point ICP
+        against a single scan aliases on the ground's scan rings (on flat ground the rings of
+        consecutive scans nearly coincide), pulling the estimate toward zero motion: 0.13 to
+        0.48 m for 0.9 m steps in the synthetic town. Point-to-plane residuals on the ground
+        constrain only height, roll and pitch, so the ground cannot pull the step back.
+        """
+        kiss = self._kiss
+        frame = kiss.preprocessor.preprocess(xyz, stamps, kiss.last_delta)
+        source, frame_downsample = kiss.voxelize(frame)
+        voxel = 0.5 * kiss.config.mapping.voxel_size
+        fit = align_scans(frame, self._prev_frame, kiss.last_delta, voxel=voxel,
+                          max_distance=self.config.initial_threshold)
+        guess = kiss.last_pose @ kiss.last_delta
+        new_pose = kiss.last_pose @ fit.T
+        # kiss-icp's own update step (KissICP.register_frame) with the bootstrap pose.
+        kiss.adaptive_threshold.update_model_deviation(np.linalg.inv(guess) @ new_pose)
+        kiss.local_map.update(frame_downsample, new_pose)
+        kiss.last_delta = np.linalg.inv(kiss.last_pose) @ new_pose
+        kiss.last_pose = new_pose
+        return frame, source
 
     def _fallback(self, index: int, reason: str, t0: float) -> OdometryStep:
         """No registration: predict with the last motion and keep kiss-icp's state in step."""

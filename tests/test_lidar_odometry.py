@@ -166,25 +166,39 @@ def test_corridor_degeneracy_shows_in_the_covariance(closed):
 
 
 def test_synthetic_drift_below_one_percent(synthetic_kitti):
-    """kiss-icp over 200 frames (~130 m) of the synthetic town, 64-beam noise-free LiDAR.
-
-    kiss-icp starts with a zero-velocity model, and in this street (facades parallel to the
-    road) its first registrations fall short of the 0.9 m steps (2 m of error over the first
-    six frames; the adapter flags them as degenerate). Drift is measured after that warm-up (frame WARMUP on), as the largest
-    position error of the trajectory relative to that frame over the path length since.
-    """
+    """kiss-icp over 200 frames (~130 m) of the synthetic town, 64-beam noise-free LiDAR, from
+    frame 0: the largest position error over the path length, and the rotation error."""
     from slam.datasets.factory import load_sequence
 
     seq = load_sequence("kitti", synthetic_kitti, sequence="00")
-    n, warmup = 200, 10
+    n = 200
     odo = LidarOdometry(CFG, T_cam_lidar=seq.calibration.T_cam_lidar)
     steps = [odo.step(seq[i].lidar, i) for i in range(n)]
-    gt = seq.gt_poses[:n]
     P = odo.poses
-    rel_est = se3_inverse(P[warmup]) @ P[warmup:]
-    rel_gt = se3_inverse(gt[warmup]) @ gt[warmup:]
-    path = np.sum(np.linalg.norm(np.diff(rel_gt[:, :3, 3], axis=0), axis=1))
-    drift = np.linalg.norm(rel_est[:, :3, 3] - rel_gt[:, :3, 3], axis=1).max() / path
+    gt = se3_inverse(seq.gt_poses[0]) @ seq.gt_poses[:n]
+    path = np.sum(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1))
+    drift = np.linalg.norm(P[:, :3, 3] - gt[:, :3, 3], axis=1).max() / path
     assert path > 100 and drift <= 0.01, (path, drift)
-    assert max(rot_deg(a[:3, :3].T @ b[:3, :3]) for a, b in zip(rel_est, rel_gt)) < 1.0
-    assert sum(s.ok for s in steps[warmup:]) >= 0.8 * (n - warmup)
+    assert max(rot_deg(a[:3, :3].T @ b[:3, :3]) for a, b in zip(P, gt)) < 1.0
+    assert sum(s.ok for s in steps) >= 0.9 * n
+    assert all("bootstrap" in s.reason for s in steps[1:1 + CFG.bootstrap_frames])
+
+
+def test_bootstrap_fixes_the_first_steps(synthetic_kitti):
+    """From zero velocity against a one-scan map kiss-icp's point-to-point ICP aliases on the
+    flat ground's scan rings and falls short of the 0.9 m steps; the point-to-plane bootstrap
+    gets each of the first steps within 10 % of the truth."""
+    from slam.datasets.factory import load_sequence
+
+    seq = load_sequence("kitti", synthetic_kitti, sequence="00")
+    scans = [seq[i].lidar for i in range(4)]
+    gt_steps = [np.linalg.norm(rel(seq.gt_poses, i)[:3, 3]) for i in range(1, 4)]
+    errors = {}
+    for k in (0, 3):
+        odo = LidarOdometry(CFG.model_copy(update={"bootstrap_frames": k}),
+                            T_cam_lidar=seq.calibration.T_cam_lidar)
+        steps = [odo.step(s, i) for i, s in enumerate(scans)]
+        errors[k] = np.array([abs(np.linalg.norm(s.T_prev_curr[:3, 3]) - g) / g
+                              for s, g in zip(steps[1:], gt_steps)])
+    assert errors[3].max() < 0.1, errors
+    assert errors[0].max() > 2 * errors[3].max(), errors
