@@ -318,8 +318,9 @@ def test_kitti_seq1_drift_within_target(kitti_runs):
 
 
 def test_kitti_seq2_shape_and_rotation(kitti_runs):
-    """seq2's poses.txt steps are ~12 % shorter than the metric stereo motion (two
-    independent stereo pipelines agree, see the VO report); rotation agrees per frame. So the
+    """seq2's poses.txt steps are ~13 % shorter than the stereo motion, while its images and
+    calibration give the rig's true camera height (test_kitti_snippet_stereo_geometry_is_metric)
+    and rotation agrees per frame (0.02 deg mean): the file's scale is wrong, not the VO. So the
     drift is checked after scaling the path length to the truth, and rotation at 1.25 deg."""
     gt, est, steps = kitti_runs["seq2"]
     assert all(s.ok for s in steps)
@@ -331,6 +332,42 @@ def test_kitti_seq2_shape_and_rotation(kitti_runs):
     scaled[:, :3, 3] *= len_gt / len_est
     t_err, r_err = end_drift(scaled, gt)
     assert t_err <= 0.015 and r_err <= 1.25, (t_err, r_err)
+
+
+def camera_height_above_road(left: np.ndarray, right: np.ndarray, K: np.ndarray,
+                             baseline: float) -> float:
+    """Height (m) of the left camera above the road plane: SGBM disparity of the road patch in
+    front of the car, back-projected with K and the baseline, RANSAC plane (5 cm band)."""
+    sgbm = cv2.StereoSGBM_create(0, 128, 5, P1=200, P2=800, uniquenessRatio=10)
+    disp = sgbm.compute(left, right).astype(np.float64) / 16.0
+    h, w = left.shape
+    v, u = np.mgrid[int(0.8 * h):h, int(0.35 * w):int(0.65 * w)]
+    d = disp[v, u]
+    ok = d > 5.0
+    z = K[0, 0] * baseline / d[ok]
+    X = np.c_[(u[ok] - K[0, 2]) * z / K[0, 0], (v[ok] - K[1, 2]) * z / K[1, 1], z]
+    rng = np.random.default_rng(0)
+    best = (0, 0.0)
+    for _ in range(300):
+        a, b, c = X[rng.choice(len(X), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        if np.linalg.norm(n) < 1e-9:
+            continue
+        n /= np.linalg.norm(n)
+        support = int((np.abs((X - a) @ n) < 0.05).sum())
+        if support > best[0]:
+            best = (support, abs(a @ n))
+    return best[1]
+
+
+@pytest.mark.parametrize("name", ["seq1", "seq2"])
+def test_kitti_snippet_stereo_geometry_is_metric(name):
+    """Both snippets' images and calib.txt give the KITTI rig's camera height, 1.65 m above
+    the road (Geiger et al., IJRR 2013), so their stereo scale is right. seq2's poses.txt then
+    has the wrong scale: its path is ~13 % shorter than the stereo motion (see the seq2 test)."""
+    K, b, _, lefts, rights = load_kitti_snippet(name)
+    heights = [camera_height_above_road(lefts[i], rights[i], K, b) for i in range(0, 51, 10)]
+    assert abs(np.median(heights) - 1.65) < 0.05, heights
 
 
 def test_kitti_covariance_is_calibrated_against_ground_truth(kitti_runs):
