@@ -16,13 +16,17 @@ import json
 import os
 import platform
 import resource
+import sys
 from pathlib import Path
 
 import numpy as np
 
+# the repository before this folder: benchmarks/odometry.py would shadow the odometry package
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 from slam.backend_sim import SimConfig, run_online, simulate
 from slam.datasets.loop_truth import load_loop_matrix
-from slam.graph import GraphConfig
+from slam.graph_types import GraphConfig
 from slam.metrics import ate
 from slam.trajectory import read_kitti_poses
 

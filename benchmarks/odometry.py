@@ -29,7 +29,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from odometry.lidar import LidarOdometry, LidarOdometryConfig
-from odometry.loop_pose import LoopPoseConfig, estimate_loop_pose
+from odometry.loop_config import LoopPoseConfig
+from odometry.loop_matching import orb_fundamental_matches
+from odometry.loop_pose import estimate_loop_pose
 from slam.datasets.factory import load_sequence
 
 DATA = REPO.parent / "shared" / "data"
@@ -93,26 +95,6 @@ def bench_lidar(threads: int) -> dict:
     return out
 
 
-def orb_pairs(query: np.ndarray, match: np.ndarray):
-    """Detector stand-in: ORB + ratio test + RANSAC F (seeded)."""
-    orb = cv2.ORB_create(2000)
-    kq, dq = orb.detectAndCompute(query, None)
-    km, dm = orb.detectAndCompute(match, None)
-    if dq is None or dm is None:
-        return np.zeros((0, 2)), np.zeros((0, 2)), None
-    pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(dq, dm, k=2)
-    good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.8 * p[1].distance]
-    pq = np.float32([kq[g.queryIdx].pt for g in good]).reshape(-1, 2)
-    pm = np.float32([km[g.trainIdx].pt for g in good]).reshape(-1, 2)
-    if len(good) < 8:
-        return pq, pm, None
-    cv2.setRNGSeed(0)
-    F, mask = cv2.findFundamentalMat(pm, pq, cv2.FM_RANSAC, 1.5, 0.999)
-    if F is None or F.shape != (3, 3):
-        return pq, pm, None
-    return pq[mask.ravel() > 0], pm[mask.ravel() > 0], F
-
-
 class CachedFrames:
     """Frames rendered once and kept (rendering stays outside the timed calls)."""
 
@@ -138,7 +120,8 @@ def bench_loops(seq, pairs: list[tuple[int, int]], name: str, extra: bool,
     ms, rows = [], []
     for q, m in pairs:
         fq, fm = seq[q], seq[m]
-        kq, km, F = orb_pairs(fq.left, fm.left)
+        orb = orb_fundamental_matches(fq.left, fm.left)
+        kq, km, F = orb.query, orb.match, orb.F
         kw = {"query_left": fq.left} if extra else {}
         if use_scans and fq.lidar is not None and fm.lidar is not None:
             kw.update(query_scan=fq.lidar, match_scan=fm.lidar, T_cam_lidar=cal.T_cam_lidar)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from slam.backend_sim import OnlineResult, SimConfig, run_online, simulate
 from slam.datasets.loop_truth import load_loop_matrix
-from slam.graph import GraphConfig, loop_row
+from slam.graph_types import GraphConfig, loop_row
 from slam.metrics import ate
 from slam.trajectory import read_kitti_poses
 

@@ -28,15 +28,8 @@ import cv2
 import numpy as np
 
 from odometry.config import StereoVOConfig, TrackingConfig
-from odometry.geometry import (
-    PnPError,
-    pnp_ransac,
-    refine_pose,
-    refine_stereo_two_view,
-    se3_inverse,
-    transform_points,
-    triangulate_stereo,
-)
+from odometry.geometry import se3_inverse, transform_points, triangulate_stereo
+from odometry.pnp import PnPError, pnp_ransac, refine_pose, refine_stereo_two_view
 from odometry.types import OdometryStep
 
 log = logging.getLogger(__name__)

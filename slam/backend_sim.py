@@ -17,11 +17,12 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-import gtsam
 import numpy as np
 from pydantic import BaseModel, Field
 
-from slam.graph import GraphConfig, PoseGraph
+from odometry.geometry import se3_exp
+from slam.graph import PoseGraph
+from slam.graph_types import GraphConfig
 
 
 class SimConfig(BaseModel):
@@ -73,11 +74,6 @@ class SimRun:
         return out
 
 
-def exp_se3(xi: np.ndarray) -> np.ndarray:
-    """4x4 matrix of gtsam.Pose3.Expmap for one tangent vector (rx, ry, rz, tx, ty, tz)."""
-    return gtsam.Pose3.Expmap(np.asarray(xi, dtype=np.float64)).matrix()
-
-
 def compose_steps(steps: np.ndarray, T0: np.ndarray | None = None) -> np.ndarray:
     """Chain relative steps into absolute poses (N+1, 4, 4), starting at T0 (identity)."""
     poses = np.empty((len(steps) + 1, 4, 4))
@@ -104,7 +100,7 @@ def simulate_odometry(
     sig = np.array([cfg.odo_rot_sigma] * 3 + [cfg.odo_trans_sigma] * 3)
     noise = rng.standard_normal((len(steps), 6)) * sig
     noise[:, 1] += cfg.yaw_bias
-    noisy = np.stack([s @ exp_se3(n) for s, n in zip(steps, noise, strict=True)])
+    noisy = steps @ se3_exp(noise)
     k = cfg.cov_inflation
     return noisy, diag_covariance(k * cfg.odo_rot_sigma, k * cfg.odo_trans_sigma)
 
@@ -135,7 +131,7 @@ def measure_loop(
 ) -> np.ndarray:
     """Ground-truth T_match_query perturbed by the loop noise."""
     sig = np.array([cfg.loop_rot_sigma] * 3 + [cfg.loop_trans_sigma] * 3)
-    return np.linalg.inv(gt[m]) @ gt[q] @ exp_se3(rng.standard_normal(6) * sig)
+    return np.linalg.inv(gt[m]) @ gt[q] @ se3_exp(rng.standard_normal(6) * sig)
 
 
 def wrong_pairs(
@@ -180,7 +176,7 @@ class OnlineResult:
     (frame_ms) and process CPU time per frame (frame_cpu_ms, robust to a shared machine)."""
 
     poses: np.ndarray
-    loops: list  # slam.graph.LoopRecord, indexed by loop_id
+    loops: list  # slam.graph_types.LoopRecord, indexed by loop_id
     truth: list[bool]
     frame_ms: np.ndarray
     graph: PoseGraph

@@ -16,10 +16,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from loopclosure.config import DetectorConfig
 from odometry.config import MonoVOConfig, StereoVOConfig
 from odometry.lidar import LidarOdometryConfig
-from odometry.loop_pose import LoopPoseConfig
+from odometry.loop_config import LoopPoseConfig
 from slam.backend_sim import SimConfig
 from slam.datasets.base import DatasetError
-from slam.graph import GraphConfig
+from slam.graph_types import GraphConfig
 
 OdometryKind = Literal["stereo", "mono", "lidar", "gt-noisy"]
 

@@ -11,142 +11,42 @@ Speed: odometry goes in every frame, loop insertions/removals in batches every
 model first and swapped to the robust one once its residual is small (warm start), since a
 redescending kernel would otherwise null it. The estimate of the newest pose and a full
 snapshot after each loop batch are cached so that no per-frame back-substitution is needed.
+Config, records, input checks and factor builders live in `slam.graph_types`;
 `slam.graph_io.load_g2o` feeds the standard g2o benchmark graphs through the same API.
 """
 
 from __future__ import annotations
 
-import csv
-import json
 import logging
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import gtsam
 import numpy as np
-from pydantic import BaseModel, Field
 
+from odometry.geometry import se3_inverse, se3_log
+from slam.graph_types import (
+    GraphConfig,
+    LoopDecision,
+    LoopRecord,
+    check_covariance,
+    check_pose,
+    isam2_params,
+    loop_factors,
+    prior_factor,
+    write_loop_list,
+)
 from slam.outliers import (
     ConsistencySet,
     OdometryChain,
-    OutlierConfig,
-    adjoint,
     chi2_bound,
+    gate_chi2,
     gnc_loop_weights,
-    inverse,
-    log_se3,
     mahalanobis2,
-    transport,
+    relative_marginal,
 )
 from slam.trajectory import write_kitti_poses, write_tum_poses
 
 log = logging.getLogger(__name__)
-
-Kernel = Literal["cauchy", "huber", "geman-mcclure", "dcs", "none"]
-
-
-class GraphConfig(BaseModel):
-    """Back-end settings; sigmas in rad and m, kernel parameters in whitened units."""
-
-    prior_rot_sigma: float = Field(1e-4, gt=0)
-    prior_trans_sigma: float = Field(1e-4, gt=0)
-    relinearize_threshold: float = Field(0.1, gt=0, description="rotation delta, rad")
-    relinearize_threshold_trans: float | None = Field(
-        0.5, gt=0, description="translation delta, m (None: relinearize_threshold)")
-    relinearize_skip: int = Field(10, ge=1)
-    partial_relinearization_check: bool = Field(
-        False, description="iSAM2: check deltas only where the tree was touched (faster)")
-    factorization: Literal["QR", "CHOLESKY"] = Field(
-        "QR", description="QR: stable on long loop-free chains, where Cholesky can fail")
-    loop_kernel: Kernel = "cauchy"
-    loop_kernel_param: float = Field(3.0, gt=0)
-    loop_iterations: int = Field(1, ge=0, description="extra iSAM2 updates after a loop joins")
-    loop_warm_start: float = Field(
-        3.0, ge=0, description="insert Gaussian while whitened residual > this x kernel param")
-    optimize_every: int = Field(1, ge=1, description="frames between iSAM2 updates")
-    loop_batch_frames: int = Field(20, ge=1, description="frames between loop insertions")
-    outliers: OutlierConfig = Field(default_factory=OutlierConfig)
-
-
-@dataclass
-class LoopRecord:
-    """A loop the graph was given and what became of it (status: accepted/pending/rejected)."""
-
-    loop_id: int
-    query_index: int
-    match_index: int
-    T_match_query: np.ndarray
-    covariance: np.ndarray
-    source: str
-    status: str = "pending"
-    reason: str = ""
-    chi2: float = float("nan")
-    factor_index: int | None = None
-
-
-@dataclass
-class LoopDecision:
-    """The answer of `add_loop` at the time the loop arrived (it may change later)."""
-
-    loop_id: int
-    accepted: bool
-    status: str
-    reason: str
-    chi2: float
-    factor_index: int | None
-
-
-def robust_model(kind: Kernel, param: float, base: gtsam.noiseModel.Base):
-    """Base noise model wrapped in the chosen M-estimator ("none": the base itself)."""
-    est = gtsam.noiseModel.mEstimator
-    makers = {"cauchy": est.Cauchy, "huber": est.Huber, "geman-mcclure": est.GemanMcClure,
-              "dcs": est.DCS}
-    if kind == "none":
-        return base
-    return gtsam.noiseModel.Robust.Create(makers[kind].Create(param), base)
-
-
-_I3 = np.eye(3)
-
-
-def _det3(a: list[list[float]]) -> float:
-    return (a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
-            - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
-            + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0]))
-
-
-def relinearize_thresholds(cfg: GraphConfig):
-    """iSAM2 threshold: one float, or per tangent dimension for the integer (char 0) keys."""
-    if cfg.relinearize_threshold_trans is None:
-        return cfg.relinearize_threshold
-    thresholds = gtsam.ISAM2ThresholdMap()
-    thresholds.insert(("\x00", np.array([cfg.relinearize_threshold] * 3
-                                         + [cfg.relinearize_threshold_trans] * 3)))
-    return thresholds
-
-
-def check_covariance(cov: np.ndarray, name: str) -> np.ndarray:
-    """6x6 symmetric positive-definite float64 covariance, or ValueError naming it."""
-    cov = np.asarray(cov, dtype=np.float64)
-    if cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
-        raise ValueError(f"{name}: expected a finite 6x6 covariance, got shape {cov.shape}")
-    cov = 0.5 * (cov + cov.T)
-    try:
-        np.linalg.cholesky(cov)
-    except np.linalg.LinAlgError as err:
-        raise ValueError(f"{name}: covariance is not positive definite") from err
-    return cov
-
-
-def check_pose(T: np.ndarray, name: str) -> np.ndarray:
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise ValueError(f"{name}: expected a finite 4x4 pose, got shape {T.shape}")
-    R = T[:3, :3]
-    if np.abs(R.T @ R - _I3).max() > 1e-6 or _det3(R.tolist()) < 0:
-        raise ValueError(f"{name}: rotation block is not a rotation matrix")
-    return T
 
 
 class PoseGraph:
@@ -154,12 +54,7 @@ class PoseGraph:
 
     def __init__(self, config: GraphConfig | None = None) -> None:
         self.config = config or GraphConfig()
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(relinearize_thresholds(self.config))
-        params.relinearizeSkip = self.config.relinearize_skip
-        params.setFactorization(self.config.factorization)
-        params.enablePartialRelinearizationCheck = self.config.partial_relinearization_check
-        self._isam = gtsam.ISAM2(params)
+        self._isam = gtsam.ISAM2(isam2_params(self.config))
         self._indices: list[int] = []
         self._pos: dict[int, int] = {}
         self._chain = OdometryChain()
@@ -191,11 +86,7 @@ class PoseGraph:
             raise ValueError(f"frame {index} is already in the graph")
         T = check_pose(T_prev_curr, f"odometry step to frame {index}")
         if not self._indices:
-            cfg = self.config
-            sig = [cfg.prior_rot_sigma] * 3 + [cfg.prior_trans_sigma] * 3
-            prior = gtsam.PriorFactorPose3(
-                index, gtsam.Pose3(T), gtsam.noiseModel.Diagonal.Sigmas(np.array(sig))
-            )
+            prior = prior_factor(index, T, self.config)
             self._pending.append((prior, prior, None))
             self._latest = gtsam.Pose3(T)
             self._new_values.insert(index, self._latest)
@@ -373,19 +264,7 @@ class PoseGraph:
 
     def write_loops(self, path: str | Path) -> Path:
         """Loop list (every loop offered, with status and reason) as .csv or .json."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        rows = [loop_row(r) for r in self._records]
-        if path.suffix.lower() == ".json":
-            path.write_text(json.dumps(rows, indent=1))
-        elif path.suffix.lower() == ".csv":
-            with path.open("w", newline="") as fh:
-                writer = csv.DictWriter(fh, fieldnames=list(LOOP_COLUMNS))
-                writer.writeheader()
-                writer.writerows(rows)
-        else:
-            raise ValueError(f"{path}: loop list must end in .csv or .json")
-        return path
+        return write_loop_list(path, self._records)
 
     # ----- internals ------------------------------------------------------------------
     def _push(self, with_loops: bool) -> None:
@@ -439,20 +318,16 @@ class PoseGraph:
         return self._isam.calculateEstimatePose3(index)
 
     def _gate_chi2(self, rec: LoopRecord) -> float:
-        """Mahalanobis distance of the loop residual against the estimate, covariance =
-        loop covariance + relative marginal covariance of the two poses."""
+        """Gate distance of the loop against the estimate (`slam.outliers.gate_chi2`), with
+        the relative covariance of the two poses from iSAM2 or the odometry chain."""
         m, q = rec.match_index, rec.query_index
         T_mq = self._pose3(m).between(self._pose3(q)).matrix()
-        E = inverse(rec.T_match_query) @ T_mq
         if self.config.outliers.gate_covariance == "isam2":
             jm = self._isam.jointMarginalCovariance([m, q])
-            J = -adjoint(inverse(T_mq))
-            S_mm, S_mq, S_qq = jm.at(m, m), jm.at(m, q), jm.at(q, q)
-            rel = J @ S_mm @ J.T + J @ S_mq + S_mq.T @ J.T + S_qq
+            rel = relative_marginal(T_mq, jm.at(m, m), jm.at(m, q), jm.at(q, q))
         else:
             rel = self._chain.relative(np.array([self._pos[m]]), np.array([self._pos[q]]))[1][0]
-        cov = transport(inverse(E), rec.covariance) + rel
-        return float(mahalanobis2(log_se3(E), cov))
+        return gate_chi2(T_mq, rec.T_match_query, rec.covariance, rel)
 
     def _resolve_pcm(self, new_id: int | None = None) -> None:
         """Apply the consistent set: only loops whose membership changed (and the new one)."""
@@ -473,13 +348,7 @@ class PoseGraph:
                 self._unaccept(rec)
                 log.info("loop %d->%d taken out of the graph by PCM", rec.query_index,
                          rec.match_index)
-            n_bad = len(self._pcm.inconsistent[rec.loop_id])
-            n_ok = len(self._pcm.consistent[rec.loop_id] - excluded)
-            if rec.loop_id in excluded:
-                rec.status, rec.reason = "rejected", f"PCM: inconsistent with {n_bad} loops"
-            else:
-                rec.status = "pending"
-                rec.reason = f"PCM: {n_ok} of {self.config.outliers.pcm_min_support} partners"
+            rec.status, rec.reason = self._pcm.verdict(rec.loop_id, excluded)
 
     def _accept(self, rec: LoopRecord, reason: str) -> None:
         """Queue the loop factor: robust, or Gaussian first (warm start) while its whitened
@@ -488,25 +357,16 @@ class PoseGraph:
         cfg = self.config
         warm = cfg.loop_kernel != "none" and cfg.loop_warm_start > 0 and (
             self._whitened2(rec) > (cfg.loop_warm_start * cfg.loop_kernel_param) ** 2)
-        self._loop_queue[rec.loop_id] = self._loop_factors(rec, robust=not warm)
+        self._loop_queue[rec.loop_id] = loop_factors(rec, cfg, robust=not warm)
         self._warm.discard(rec.loop_id)
         if warm:
             self._warm.add(rec.loop_id)
         rec.status, rec.reason = "accepted", reason
 
-    def _loop_factors(self, rec: LoopRecord, robust: bool):
-        base = gtsam.noiseModel.Gaussian.Covariance(rec.covariance)
-        Z = gtsam.Pose3(rec.T_match_query)
-        plain = gtsam.BetweenFactorPose3(rec.match_index, rec.query_index, Z, base)
-        if not robust:
-            return plain, plain
-        model = robust_model(self.config.loop_kernel, self.config.loop_kernel_param, base)
-        return gtsam.BetweenFactorPose3(rec.match_index, rec.query_index, Z, model), plain
-
     def _whitened2(self, rec: LoopRecord) -> float:
         """Squared whitened residual of the loop alone at the current estimate."""
         T_mq = self._pose3(rec.match_index).between(self._pose3(rec.query_index)).matrix()
-        r = log_se3(inverse(rec.T_match_query) @ T_mq)
+        r = se3_log(se3_inverse(rec.T_match_query) @ T_mq)
         return float(mahalanobis2(r, rec.covariance))
 
     def _finish_warm_starts(self) -> None:
@@ -520,7 +380,7 @@ class PoseGraph:
             if self._whitened2(rec) <= bound:
                 self._remove.append(rec.factor_index)
                 rec.factor_index = None
-                self._loop_queue[lid] = self._loop_factors(rec, robust=True)
+                self._loop_queue[lid] = loop_factors(rec, cfg, robust=True)
                 self._warm.discard(lid)
 
     def _unaccept(self, rec: LoopRecord) -> None:
@@ -538,17 +398,3 @@ class PoseGraph:
     def _decision(self, rec: LoopRecord) -> LoopDecision:
         return LoopDecision(rec.loop_id, rec.status == "accepted", rec.status, rec.reason,
                             rec.chi2, rec.factor_index)
-
-
-LOOP_COLUMNS = ("loop_id", "query_index", "match_index", "status", "reason", "chi2",
-                "factor_index", "source", "tx", "ty", "tz")
-
-
-def loop_row(rec: LoopRecord) -> dict:
-    """One loop record as a flat, JSON-serialisable dict (translation of T_match_query)."""
-    t = rec.T_match_query[:3, 3]
-    return {"loop_id": rec.loop_id, "query_index": rec.query_index,
-            "match_index": rec.match_index, "status": rec.status, "reason": rec.reason,
-            "chi2": None if np.isnan(rec.chi2) else round(rec.chi2, 3),
-            "factor_index": rec.factor_index, "source": rec.source,
-            "tx": float(t[0]), "ty": float(t[1]), "tz": float(t[2])}

@@ -11,7 +11,8 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
-from slam.graph import GraphConfig, PoseGraph
+from slam.graph import PoseGraph
+from slam.graph_types import GraphConfig
 from slam.outliers import OutlierConfig
 
 

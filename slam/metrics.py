@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from odometry.geometry import se3_inverse
+
 KITTI_LENGTHS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 
 
@@ -114,16 +116,6 @@ def _check_pair(est: np.ndarray, gt: np.ndarray, min_poses: int) -> tuple[np.nda
             "associate them (e.g. by timestamp) first"
         )
     return est, gt
-
-
-def inverse_se3(T: np.ndarray) -> np.ndarray:
-    """Inverse of one (4, 4) or many (N, 4, 4) rigid transforms."""
-    R_inv = np.swapaxes(T[..., :3, :3], -1, -2)
-    out = np.zeros_like(T)
-    out[..., :3, :3] = R_inv
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", R_inv, T[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
 
 
 def path_distances(poses: np.ndarray) -> np.ndarray:
@@ -247,9 +239,9 @@ def rpe(
             f"{est.shape[0]} poses; use a smaller delta"
         )
     i, j = pairs[:, 0], pairs[:, 1]
-    gt_rel = inverse_se3(gt[i]) @ gt[j]
-    est_rel = inverse_se3(est[i]) @ est[j]
-    E = inverse_se3(gt_rel) @ est_rel
+    gt_rel = se3_inverse(gt[i]) @ gt[j]
+    est_rel = se3_inverse(est[i]) @ est[j]
+    E = se3_inverse(gt_rel) @ est_rel
     if kind == "trans":
         errors = np.linalg.norm(E[:, :3, 3], axis=1)
     else:

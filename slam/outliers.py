@@ -13,8 +13,9 @@
 3. GNC re-check (Yang et al. 2020): gtsam.GncLMOptimizer over the batch graph with the
    odometry known to be inliers; loops whose weight falls below a threshold are removed.
 
-Pose math is numpy in GTSAM's Pose3 tangent order (rx, ry, rz, tx, ty, tz) with right
-perturbations T * Exp(xi), the convention of BetweenFactorPose3 and iSAM2 marginals.
+Pose math (`odometry.geometry`, batched) is in GTSAM's Pose3 tangent order (rx, ry, rz, tx,
+ty, tz) with right perturbations T * Exp(xi), the convention of BetweenFactorPose3 and iSAM2
+marginals.
 """
 
 from __future__ import annotations
@@ -25,8 +26,9 @@ from functools import lru_cache
 import gtsam
 import numpy as np
 from pydantic import BaseModel, Field
-from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
+
+from odometry.geometry import adjoint, se3_inverse, se3_log
 
 
 class OutlierConfig(BaseModel):
@@ -50,77 +52,6 @@ def chi2_bound(probability: float, dof: int = 6) -> float:
     return float(chi2.ppf(probability, dof))
 
 
-def hat(v: np.ndarray) -> np.ndarray:
-    """Batched skew matrices of (..., 3) vectors."""
-    v = np.asarray(v)
-    z = np.zeros(v.shape[:-1])
-    return np.stack(
-        [
-            np.stack([z, -v[..., 2], v[..., 1]], -1),
-            np.stack([v[..., 2], z, -v[..., 0]], -1),
-            np.stack([-v[..., 1], v[..., 0], z], -1),
-        ],
-        -2,
-    )
-
-
-def adjoint(T: np.ndarray) -> np.ndarray:
-    """Batched 6x6 adjoint [[R, 0], [t^ R, R]] of (..., 4, 4) poses (GTSAM order)."""
-    R, t = T[..., :3, :3], T[..., :3, 3]
-    if T.ndim == 2:  # one pose: skip the batched skew construction (per-frame hot path)
-        ad = np.zeros((6, 6))
-        ad[:3, :3] = ad[3:, 3:] = R
-        x, y, z = t
-        ad[3:, :3] = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]]) @ R
-        return ad
-    ad = np.zeros(T.shape[:-2] + (6, 6))
-    ad[..., :3, :3] = R
-    ad[..., 3:, 3:] = R
-    ad[..., 3:, :3] = hat(t) @ R
-    return ad
-
-
-def inverse(T: np.ndarray) -> np.ndarray:
-    """Batched inverse of rigid transforms."""
-    out = np.zeros_like(T)
-    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -(Rt @ T[..., :3, 3:4])[..., 0]
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def rotation_log(R: np.ndarray) -> np.ndarray:
-    """(n, 3) rotation vectors of (n, 3, 3) rotations; scipy only near theta = pi."""
-    cos = np.clip((np.einsum("nii->n", R) - 1.0) / 2.0, -1.0, 1.0)
-    th = np.arccos(cos)
-    vee = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
-    sin = np.sin(th)
-    small = th < 1e-4
-    scale = np.where(small, 0.5 + th**2 / 12.0, th / (2.0 * np.where(small, 1.0, sin)))
-    w = vee * scale[:, None]
-    near_pi = th > np.pi - 1e-3
-    if near_pi.any():
-        w[near_pi] = Rotation.from_matrix(R[near_pi]).as_rotvec()
-    return w
-
-
-def log_se3(T: np.ndarray) -> np.ndarray:
-    """Batched Pose3 logarithm (..., 6) = (omega, V^-1 t), as gtsam.Pose3.Logmap."""
-    shape = T.shape[:-2]
-    R = T[..., :3, :3].reshape(-1, 3, 3)
-    t = T[..., :3, 3].reshape(-1, 3)
-    w = rotation_log(R)
-    th = np.linalg.norm(w, axis=1)
-    W = hat(w)
-    small = th < 1e-6
-    ths = np.where(small, 1.0, th)
-    c = np.where(small, 1.0 / 12.0, (1 - ths * np.sin(ths) / (2 * (1 - np.cos(ths)))) / ths**2)
-    Vinv = np.eye(3) - 0.5 * W + c[:, None, None] * (W @ W)
-    rho = (Vinv @ t[:, :, None])[:, :, 0]
-    return np.concatenate([w, rho], axis=1).reshape(shape + (6,))
-
-
 def transport(T: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Covariance of a right perturbation moved through Ad_T: Ad_T cov Ad_T^T."""
     ad = adjoint(T)
@@ -130,6 +61,23 @@ def transport(T: np.ndarray, cov: np.ndarray) -> np.ndarray:
 def mahalanobis2(r: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Batched r^T cov^-1 r."""
     return np.einsum("...i,...i->...", r, np.linalg.solve(cov, r[..., None])[..., 0])
+
+
+def relative_marginal(T_mq: np.ndarray, S_mm: np.ndarray, S_mq: np.ndarray,
+                      S_qq: np.ndarray) -> np.ndarray:
+    """Right-perturbation covariance of T_mq = T_m^-1 T_q from the joint marginal blocks of
+    the two poses (iSAM2 jointMarginalCovariance)."""
+    J = -adjoint(se3_inverse(T_mq))
+    return J @ S_mm @ J.T + J @ S_mq + S_mq.T @ J.T + S_qq
+
+
+def gate_chi2(T_mq: np.ndarray, Z: np.ndarray, S: np.ndarray, rel: np.ndarray) -> float:
+    """Chi-square gate distance of a loop Z = T_match_query (covariance S) against the
+    estimated T_mq, whose relative covariance is `rel`: Mahalanobis norm of Log(Z^-1 T_mq)
+    under the loop covariance moved to the residual plus `rel`."""
+    E = se3_inverse(Z) @ T_mq
+    cov = transport(se3_inverse(E), S) + rel
+    return float(mahalanobis2(se3_log(E), cov))
 
 
 class OdometryChain:
@@ -163,7 +111,7 @@ class OdometryChain:
         """Batched T_i_j = D_i^-1 D_j and its right-perturbation covariance."""
         Di, Dj = self._D[i], self._D[j]
         dC = self._C[np.maximum(i, j)] - self._C[np.minimum(i, j)]
-        return inverse(Di) @ Dj, transport(inverse(Dj), dC)
+        return se3_inverse(Di) @ Dj, transport(se3_inverse(Dj), dC)
 
 
 def cycle_error(
@@ -174,18 +122,18 @@ def cycle_error(
 
     Za = T_ma_qa, O1 = T_ma_mb, Zb = T_mb_qb, O2 = T_qb_qa (batched over the b loops).
     """
-    A = inverse(Za)
+    A = se3_inverse(Za)
     SA = transport(Za, Sa)  # (Za Exp(z))^-1 = Za^-1 Exp(-Ad_Za z)
     tail2 = O2
     tail1 = Zb @ O2
     tail0 = O1 @ tail1
     cov = (
-        transport(inverse(tail0), SA)
-        + transport(inverse(tail1), S1)
-        + transport(inverse(tail2), Sb)
+        transport(se3_inverse(tail0), SA)
+        + transport(se3_inverse(tail1), S1)
+        + transport(se3_inverse(tail2), Sb)
         + S2
     )
-    return mahalanobis2(log_se3(A @ tail0), cov)
+    return mahalanobis2(se3_log(A @ tail0), cov)
 
 
 @dataclass
@@ -271,6 +219,14 @@ class ConsistencySet:
                     if not bad[other]:
                         del bad[other]
         return out
+
+    def verdict(self, loop_id: int, excluded: set[int]) -> tuple[str, str]:
+        """(status, reason) of a stored loop outside the consistent set: rejected when the
+        cover excluded it, else pending until it has enough consistent partners."""
+        if loop_id in excluded:
+            return "rejected", f"PCM: inconsistent with {len(self.inconsistent[loop_id])} loops"
+        n_ok = len(self.consistent[loop_id] - excluded)
+        return "pending", f"PCM: {n_ok} of {self.config.pcm_min_support} partners"
 
     def accepted(self) -> tuple[set[int], set[int]]:
         """(loops in the consistent set with enough support, loops excluded by conflicts)."""

@@ -15,10 +15,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from loopclosure.types import LoopResult
-from odometry.loop_pose import LoopPoseConfig, estimate_loop_pose
+from odometry.loop_config import LoopPoseConfig
+from odometry.loop_pose import estimate_loop_pose
 from odometry.types import LoopPose, OdometryStep
 from slam.datasets.base import Frame, Sequence
-from slam.graph import LoopDecision, PoseGraph
+from slam.graph import PoseGraph
+from slam.graph_types import LoopDecision
 from slam.odometry_sources import OdometrySource
 
 log = logging.getLogger(__name__)

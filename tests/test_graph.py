@@ -10,9 +10,11 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from slam.backend_sim import compose_steps, exp_se3
-from slam.graph import GraphConfig, PoseGraph, robust_model
+from odometry.geometry import se3_exp
+from slam.backend_sim import compose_steps
+from slam.graph import PoseGraph
 from slam.graph_io import load_g2o
+from slam.graph_types import GraphConfig, robust_model
 from slam.outliers import OutlierConfig
 from slam.trajectory import read_kitti_poses, read_tum_poses
 
@@ -23,11 +25,11 @@ ODO_SIG = np.sqrt(np.diag(ODO_COV))
 
 def circle(n=330, radius=50.0, seed=0):
     """Ground truth on a circle (yaw about camera y) and noisy, slightly yaw-biased steps."""
-    steps = np.repeat(exp_se3([0, 1.0 / radius, 0, 0, 0, 1.0])[None], n, axis=0)
+    steps = np.repeat(se3_exp([0, 1.0 / radius, 0, 0, 0, 1.0])[None], n, axis=0)
     gt = compose_steps(steps)
     rng = np.random.default_rng(seed)
     bias = np.array([0, 5e-5, 0, 0, 0, 0])
-    noisy = np.stack([s @ exp_se3(rng.normal(size=6) * ODO_SIG + bias) for s in steps])
+    noisy = np.stack([s @ se3_exp(rng.normal(size=6) * ODO_SIG + bias) for s in steps])
     return gt, noisy
 
 
@@ -89,7 +91,7 @@ def test_wrong_loop_against_a_corrected_estimate_fails_the_chi2_gate():
     gt, steps = circle()
     loops = [(k, k - 314) for k in range(315, 331, 3)]
     graph, _ = build(gt, steps, loops)
-    wrong = true_loop(gt, 330, 16) @ exp_se3([0, 0, 0, 4.0, 0, 0])
+    wrong = true_loop(gt, 330, 16) @ se3_exp([0, 0, 0, 4.0, 0, 0])
     decision = graph.add_loop(330, 160, wrong, LOOP_COV)
     assert not decision.accepted and decision.reason.startswith("chi2 gate")
     assert decision.chi2 > 1e3

@@ -9,7 +9,7 @@ from conftest import shared_path
 
 from slam.backend_sim import SimConfig, run_online, simulate
 from slam.datasets.loop_truth import load_loop_matrix
-from slam.graph import GraphConfig
+from slam.graph_types import GraphConfig
 from slam.metrics import ate, kitti_segment_errors
 from slam.outliers import OutlierConfig
 from slam.trajectory import read_kitti_poses

@@ -2,42 +2,19 @@
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
 from conftest import shared_path
 
 from odometry.geometry import se3_exp, se3_inverse, so3_log
-from odometry.loop_pose import (
-    LoopPoseConfig,
-    estimate_loop_pose,
-    pose_fundamental,
-    refine_with_icp,
-)
+from odometry.loop_config import LoopPoseConfig
+from odometry.loop_matching import epipolar_distance, orb_fundamental_matches, pose_fundamental
+from odometry.loop_pose import estimate_loop_pose, refine_with_icp
 from odometry.types import LoopPose
 
 
 def rot_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.linalg.norm(so3_log(R))))
-
-
-def orb_pairs(query: np.ndarray, match: np.ndarray, n: int = 2000):
-    """Keypoint pairs standing in for the detector's: ORB + ratio test + RANSAC F."""
-    orb = cv2.ORB_create(n)
-    kq, dq = orb.detectAndCompute(query, None)
-    km, dm = orb.detectAndCompute(match, None)
-    pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(dq, dm, k=2)
-    good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.8 * p[1].distance]
-    pq = np.float32([kq[g.queryIdx].pt for g in good])
-    pm = np.float32([km[g.trainIdx].pt for g in good])
-    if len(good) < 8:
-        return pq, pm, None
-    cv2.setRNGSeed(0)
-    F, mask = cv2.findFundamentalMat(pm, pq, cv2.FM_RANSAC, 1.5, 0.999)
-    if F is None or F.shape != (3, 3):
-        return pq, pm, None
-    keep = mask.ravel() > 0
-    return pq[keep], pm[keep], F
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +26,8 @@ def euroc():
 
 def euroc_loop(seq, q: int, m: int, **kw) -> tuple[LoopPose, np.ndarray]:
     fq, fm = seq[q], seq[m]
-    kq, km, F = orb_pairs(fq.left, fm.left)
+    orb = orb_fundamental_matches(fq.left, fm.left)
+    kq, km, F = orb.query, orb.match, orb.F
     cal = seq.calibration
     lp = estimate_loop_pose(q, m, kq, km, cal.K, baseline_m=cal.baseline_m, match_left=fm.left,
                             match_right=fm.right, F=F, **kw)
@@ -81,7 +59,8 @@ def test_euroc_non_loop_is_rejected(euroc):
 def test_euroc_rejection_reasons(euroc):
     f0, f1 = euroc[0], euroc[1]
     cal = euroc.calibration
-    kq, km, F = orb_pairs(f0.left, f1.left)
+    orb = orb_fundamental_matches(f0.left, f1.left)
+    kq, km, F = orb.query, orb.match, orb.F
     stereo = {"baseline_m": cal.baseline_m, "match_left": f1.left, "match_right": f1.right}
 
     few = estimate_loop_pose(0, 1, kq[:12], km[:12], cal.K, F=F, **stereo)
@@ -195,7 +174,8 @@ def test_synthetic_loops_within_1deg_5pct(synthetic_kitti):
     good = 0
     for k, (q, m) in enumerate(pairs):
         fq, fm = seq[int(q)], seq[int(m)]
-        kq, km, F = orb_pairs(fq.left, fm.left)
+        orb = orb_fundamental_matches(fq.left, fm.left)
+        kq, km, F = orb.query, orb.match, orb.F
         kw = {}
         if k % 4 == 0:
             kw = {"query_scan": fq.lidar, "match_scan": fm.lidar, "T_cam_lidar": cal.T_cam_lidar}
@@ -208,3 +188,36 @@ def test_synthetic_loops_within_1deg_5pct(synthetic_kitti):
         tol = max(0.05 * np.linalg.norm(T[:3, 3]), 0.05)
         good += np.linalg.norm(lp.T_match_query[:3, 3] - T[:3, 3]) < tol
     assert good >= 18, good
+
+
+def test_orb_fundamental_matches_against_a_synthetic_pair_with_known_geometry():
+    """Frames 14 and 10 of a synthetic drive (3.6 m apart; exact poses, K and depth): the ORB
+    pairs lie on the true epipolar lines, the recovered F fits the true correspondences of the
+    match keypoints (back-projected through the depth map), and no texture gives no F."""
+    from slam.datasets.synthetic import make_sequence
+
+    seq = make_sequence(n_frames=20, seed=0, lidar=False)
+    K, gt = seq.calibration.K, seq.gt_poses
+    q, m = 14, 10
+    orb = orb_fundamental_matches(seq[q].left, seq[m].left)
+    assert orb.ok and orb.reason == "" and len(orb.query) >= 100
+    assert orb.query.dtype == np.float32 and orb.query.shape == orb.match.shape
+    d_true = epipolar_distance(pose_fundamental(se3_inverse(gt[m]) @ gt[q], K), orb.query,
+                               orb.match)
+    assert np.median(d_true) < 0.6 and np.mean(d_true < 1.5) > 0.85
+    # true query pixel of each match keypoint, from the match camera's depth map
+    _, (depth, _) = seq.render_views(m)
+    xm = orb.match.astype(np.float64)
+    z = depth[np.rint(xm[:, 1]).astype(int), np.rint(xm[:, 0]).astype(int)]
+    X = np.c_[(xm - K[:2, 2]) / [K[0, 0], K[1, 1]] * z[:, None], z]
+    T_qm = se3_inverse(gt[q]) @ gt[m]
+    Y = X @ T_qm[:3, :3].T + T_qm[:3, 3]
+    xq = Y[:, :2] / Y[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+    d_est = epipolar_distance(orb.F, xq, xm)
+    assert np.median(d_est) < 0.6 and np.mean(d_est < 1.5) >= 0.95
+    # a textureless image: no pairs, no F, and the reason says so
+    blank = np.full_like(seq[q].left, 128)
+    none = orb_fundamental_matches(blank, seq[m].left)
+    assert not none.ok and none.F is None and "too few" in none.reason
+    with pytest.raises(ValueError, match="query"):
+        orb_fundamental_matches(np.dstack([blank] * 3), seq[m].left)

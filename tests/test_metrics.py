@@ -9,11 +9,11 @@ import pytest
 from conftest import shared_path
 from scipy.spatial.transform import Rotation
 
+from odometry.geometry import se3_inverse
 from slam.datasets.base import DatasetError
 from slam.evaluate import evaluate_trajectory, format_table
 from slam.metrics import (
     ate,
-    inverse_se3,
     kitti_segment_errors,
     path_distances,
     rpe,
@@ -326,6 +326,6 @@ def test_evaluate_rejects_unassociable_files(tmp_path):
         evaluate_trajectory(tmp_path / "a.tum", tmp_path / "b.tum")
 
 
-def test_inverse_se3():
+def test_se3_inverse():
     T = wavy_path(5)[3] @ se3(Rotation.from_rotvec([0.1, 0.2, 0.3]).as_matrix(), [1, 2, 3])
-    np.testing.assert_allclose(inverse_se3(T) @ T, np.eye(4), atol=1e-12)
+    np.testing.assert_allclose(se3_inverse(T) @ T, np.eye(4), atol=1e-12)

@@ -1,23 +1,21 @@
-"""Outlier layers: SE(3) helpers against GTSAM, chain covariance against iSAM2 marginals,
-pairwise consistency and the GNC re-check on graphs with known wrong loops."""
+"""Outlier layers: chain covariance against iSAM2 marginals, pairwise consistency and the GNC
+re-check on graphs with known wrong loops (the SE(3) helpers: tests/test_geometry.py)."""
 
 from __future__ import annotations
 
-import gtsam
 import numpy as np
 import pytest
 
-from slam.backend_sim import compose_steps, exp_se3
-from slam.graph import GraphConfig, PoseGraph
+from odometry.geometry import adjoint, se3_exp, se3_inverse
+from slam.backend_sim import compose_steps
+from slam.graph import PoseGraph
+from slam.graph_types import GraphConfig
 from slam.outliers import (
     ConsistencySet,
     OdometryChain,
     OutlierConfig,
-    adjoint,
     chi2_bound,
     cycle_error,
-    inverse,
-    log_se3,
 )
 
 ODO_COV = np.diag([1e-3**2] * 3 + [0.02**2] * 3)
@@ -26,25 +24,10 @@ ODO_SIG = np.array([1e-3] * 3 + [0.02] * 3)
 LOOP_SIG = np.array([0.005] * 3 + [0.05] * 3)
 
 
-def random_poses(rng, n, scale=3.0):
-    return np.stack([exp_se3(rng.normal(size=6) * [1, 1, 1, scale, scale, scale]) for _ in range(n)])
-
-
-def test_log_adjoint_inverse_match_gtsam():
-    rng = np.random.default_rng(0)
-    T = random_poses(rng, 20)
-    logs = log_se3(T)
-    for k in range(len(T)):
-        p = gtsam.Pose3(T[k])
-        np.testing.assert_allclose(logs[k], gtsam.Pose3.Logmap(p), atol=1e-9)
-        np.testing.assert_allclose(adjoint(T[k]), p.AdjointMap(), atol=1e-12)
-        np.testing.assert_allclose(inverse(T[k]), p.inverse().matrix(), atol=1e-12)
-
-
 def circle_steps(n, radius=40.0):
     """Steps of a planar circle in the camera's x-z plane (yaw about y), 1 m apart."""
     dth = 1.0 / radius
-    step = exp_se3([0, dth, 0, 0, 0, 1.0])
+    step = se3_exp([0, dth, 0, 0, 0, 1.0])
     return np.repeat(step[None], n, axis=0)
 
 
@@ -64,16 +47,16 @@ def test_chain_covariance_equals_isam2_relative_marginal():
         T_rel, cov = chain.relative(np.array([i]), np.array([j]))
         jm = graph._isam.jointMarginalCovariance([i, j])
         T_ij = est.atPose3(i).between(est.atPose3(j)).matrix()
-        J = -adjoint(inverse(T_ij))
+        J = -adjoint(se3_inverse(T_ij))
         rel = (J @ jm.at(i, i) @ J.T + J @ jm.at(i, j) + jm.at(i, j).T @ J.T + jm.at(j, j))
         np.testing.assert_allclose(T_rel[0], T_ij, atol=1e-6)
         np.testing.assert_allclose(cov[0], rel, rtol=2e-3, atol=1e-9)
 
 
 def make_loop(gt, q, m, rng, wrong_offset=None):
-    Z = np.linalg.inv(gt[m]) @ gt[q] @ exp_se3(rng.normal(size=6) * LOOP_SIG)
+    Z = np.linalg.inv(gt[m]) @ gt[q] @ se3_exp(rng.normal(size=6) * LOOP_SIG)
     if wrong_offset is not None:
-        Z = Z @ exp_se3([0, 0, 0, wrong_offset, 0, 0])
+        Z = Z @ se3_exp([0, 0, 0, wrong_offset, 0, 0])
     return Z
 
 
@@ -84,7 +67,7 @@ def test_cycle_error_separates_true_and_wrong_pairs():
     chain = OdometryChain()
     chain.append(None, None)
     for s in steps:
-        chain.append(s @ exp_se3(rng.normal(size=6) * ODO_SIG), ODO_COV)
+        chain.append(s @ se3_exp(rng.normal(size=6) * ODO_SIG), ODO_COV)
     bound = chi2_bound(0.999)
     Za = make_loop(gt, 250, 10, rng)
     good = make_loop(gt, 260, 20, rng)
@@ -104,7 +87,7 @@ def test_consistency_set_keeps_supported_group_and_drops_wrong():
     chain = OdometryChain()
     chain.append(None, None)
     for s in steps:
-        chain.append(s @ exp_se3(rng.normal(size=6) * ODO_SIG), ODO_COV)
+        chain.append(s @ se3_exp(rng.normal(size=6) * ODO_SIG), ODO_COV)
     cs = ConsistencySet(OutlierConfig(pcm_min_support=2))
     true_ids = []
     for k, (q, m) in enumerate([(320, 6), (325, 11), (330, 16), (335, 21), (340, 26), (345, 31)]):
@@ -129,7 +112,7 @@ def gnc_scene(with_wrong: bool) -> tuple[PoseGraph, np.ndarray]:
     graph = PoseGraph(cfg)
     graph.add_odometry(0, np.eye(4), ODO_COV)
     for k, s in enumerate(steps, start=1):
-        graph.add_odometry(k, s @ exp_se3(rng.normal(size=6) * ODO_SIG), ODO_COV)
+        graph.add_odometry(k, s @ se3_exp(rng.normal(size=6) * ODO_SIG), ODO_COV)
         if k in (315, 320, 325, 330):
             graph.add_loop(k, k - 314, make_loop(gt, k, k - 314, rng), LOOP_COV)
         if k == 200 and with_wrong:
@@ -161,7 +144,7 @@ def test_gnc_recheck_removes_a_wrong_loop_admitted_without_defence():
 def test_bad_loop_covariance_is_rejected_with_a_clear_error(bad):
     graph = PoseGraph()
     graph.add_odometry(0, np.eye(4), ODO_COV)
-    graph.add_odometry(1, exp_se3([0, 0, 0, 0, 0, 1.0]), ODO_COV)
+    graph.add_odometry(1, se3_exp([0, 0, 0, 0, 0, 1.0]), ODO_COV)
     with pytest.raises(ValueError, match="loop 1->0"):
         graph.add_loop(1, 0, np.eye(4), bad)
 
@@ -172,8 +155,8 @@ def test_isam2_marginal_gate_matches_the_odometry_chain_gate_before_any_loop():
     steps = circle_steps(320, radius=50.0)
     gt = compose_steps(steps)
     rng = np.random.default_rng(5)
-    noisy = [s @ exp_se3(rng.normal(size=6) * ODO_SIG) for s in steps]
-    wrong = make_loop(gt, 320, 6, rng) @ exp_se3([0, 0, 0, 3.0, 0, 0])
+    noisy = [s @ se3_exp(rng.normal(size=6) * ODO_SIG) for s in steps]
+    wrong = make_loop(gt, 320, 6, rng) @ se3_exp([0, 0, 0, 3.0, 0, 0])
     chi2 = {}
     for kind in ("isam2", "odometry"):
         graph = PoseGraph(GraphConfig(outliers=OutlierConfig(gate_covariance=kind, pcm=False)))

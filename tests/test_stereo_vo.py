@@ -12,9 +12,6 @@ from conftest import shared_path
 
 from odometry.config import StereoVOConfig
 from odometry.geometry import (
-    PnPError,
-    pnp_ransac_refine,
-    refine_stereo_two_view,
     se3_exp,
     se3_inverse,
     se3_log,
@@ -22,6 +19,7 @@ from odometry.geometry import (
     transform_points,
     triangulate_stereo,
 )
+from odometry.pnp import PnPError, pnp_ransac_refine, refine_stereo_two_view
 from odometry.stereo import StereoOdometry
 
 # -- a tiny ray-cast world: textured ground, two walls, far wall; exact poses ---------------

@@ -1,0 +1,70 @@
+"""Settings of the loop-pose stage (`odometry.loop_pose`) and the helpers its methods share.
+
+`LoopPoseConfig` holds the thresholds of every method (stereo, stereo+icp, mono-essential,
+the extra ORB correspondences); `rejected_pose` is the one form of a rejection: identity pose,
+`REJECTED_COVARIANCE`, ok False and the reason.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from pydantic import BaseModel, Field
+
+from odometry.types import LoopPose
+
+
+class LoopPoseConfig(BaseModel):
+    """Thresholds of the loop-pose stage (pixels, metres, degrees)."""
+
+    min_points: int = Field(20, ge=6)  # 3-D points needed before PnP
+    min_inliers: int = Field(15, ge=6)  # PnP inliers needed
+    reproj_threshold_px: float = Field(3.0, gt=0)
+    max_rmse_px: float = Field(2.0, gt=0)
+    min_sigma_px: float = Field(0.5, gt=0)  # floor of the keypoint noise in the covariance
+    ransac_iterations: int = Field(500, ge=10)
+    # stereo correspondence of the match keypoints (ZNCC block matching along the row)
+    block_size: int = Field(11, ge=3)
+    max_disparity_px: int = Field(160, ge=8)
+    min_ncc: float = Field(0.8, ge=-1, le=1)
+    uniqueness: float = Field(0.95, gt=0, le=1)  # 2nd peak (beyond +-2 px) below this x best
+    max_lr_error_px: float = Field(1.0, gt=0)
+    min_disparity_px: float = Field(1.0, gt=0)
+    max_depth_m: float = Field(80.0, gt=0)
+    # degeneracy: singular values s1 >= s2 >= s3 of the centred 3-D points, and the spread
+    # of the query keypoints as a fraction of the image size (2 cx, 2 cy)
+    min_line_ratio: float = Field(0.05, ge=0)  # s2 / s1 below: nearly collinear
+    min_plane_ratio: float = Field(0.002, ge=0)  # s3 / s1 below: nearly exactly coplanar
+    min_image_spread: float = Field(0.03, ge=0)  # std of x and of y over W and H
+    # agreement of PnP with the epipolar geometry of the keypoint pairs
+    epipolar_agreement_px: float = Field(3.0, gt=0)
+    min_epipolar_agreement: float = Field(0.6, ge=0, le=1)
+    # extra ORB correspondences between the two left images
+    extra_features: bool = True
+    orb_features: int = Field(2000, ge=0)
+    ratio_test: float = Field(0.8, gt=0, le=1)
+    epipolar_px: float = Field(2.0, gt=0)
+    # LiDAR refinement
+    icp_voxel_m: float = Field(0.5, gt=0)
+    icp_max_distance_m: float = Field(1.0, gt=0)
+    icp_iterations: int = Field(50, ge=1)
+    min_icp_fitness: float = Field(0.3, ge=0, le=1)
+    icp_covariance_inflation: float = Field(4.0, gt=0)
+    # monocular
+    mono_scale_variance: float = Field(1e6, gt=0)
+    mono_refine_iterations: int = Field(10, ge=0)
+    seed: int = 0
+
+
+REJECTED_COVARIANCE = np.eye(6) * 1e6
+
+
+def elapsed_ms(t0: float) -> float:
+    """Milliseconds since the perf_counter reading t0."""
+    return 1e3 * (time.perf_counter() - t0)
+
+
+def rejected_pose(qi: int, mi: int, method: str, reason: str, **kw) -> LoopPose:
+    """A rejected loop pose: identity, REJECTED_COVARIANCE, ok False, with the reason."""
+    return LoopPose(qi, mi, np.eye(4), REJECTED_COVARIANCE.copy(), False, method, reason, **kw)

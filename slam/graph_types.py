@@ -1,0 +1,192 @@
+"""Pose-graph vocabulary: the back-end config, loop records and decisions, input checks,
+the GTSAM settings / factors built from a config, and the loop list file: the stateless
+parts of `slam.graph` (which keeps the iSAM2 state and the online loop bookkeeping).
+
+`GraphConfig` is composed into `slam.config.SlamConfig`; `LoopRecord` / `LoopDecision` are what
+`PoseGraph.add_loop` / `PoseGraph.loops` hand out; `loop_row` is one flat row of the loop list
+that `write_loop_list` writes as .csv or .json.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import gtsam
+import numpy as np
+from pydantic import BaseModel, Field
+
+from slam.outliers import OutlierConfig
+
+Kernel = Literal["cauchy", "huber", "geman-mcclure", "dcs", "none"]
+
+
+class GraphConfig(BaseModel):
+    """Back-end settings; sigmas in rad and m, kernel parameters in whitened units."""
+
+    prior_rot_sigma: float = Field(1e-4, gt=0)
+    prior_trans_sigma: float = Field(1e-4, gt=0)
+    relinearize_threshold: float = Field(0.1, gt=0, description="rotation delta, rad")
+    relinearize_threshold_trans: float | None = Field(
+        0.5, gt=0, description="translation delta, m (None: relinearize_threshold)")
+    relinearize_skip: int = Field(10, ge=1)
+    partial_relinearization_check: bool = Field(
+        False, description="iSAM2: check deltas only where the tree was touched (faster)")
+    factorization: Literal["QR", "CHOLESKY"] = Field(
+        "QR", description="QR: stable on long loop-free chains, where Cholesky can fail")
+    loop_kernel: Kernel = "cauchy"
+    loop_kernel_param: float = Field(3.0, gt=0)
+    loop_iterations: int = Field(1, ge=0, description="extra iSAM2 updates after a loop joins")
+    loop_warm_start: float = Field(
+        3.0, ge=0, description="insert Gaussian while whitened residual > this x kernel param")
+    optimize_every: int = Field(1, ge=1, description="frames between iSAM2 updates")
+    loop_batch_frames: int = Field(20, ge=1, description="frames between loop insertions")
+    outliers: OutlierConfig = Field(default_factory=OutlierConfig)
+
+
+@dataclass
+class LoopRecord:
+    """A loop the graph was given and what became of it (status: accepted/pending/rejected)."""
+
+    loop_id: int
+    query_index: int
+    match_index: int
+    T_match_query: np.ndarray
+    covariance: np.ndarray
+    source: str
+    status: str = "pending"
+    reason: str = ""
+    chi2: float = float("nan")
+    factor_index: int | None = None
+
+
+@dataclass
+class LoopDecision:
+    """The answer of `add_loop` at the time the loop arrived (it may change later)."""
+
+    loop_id: int
+    accepted: bool
+    status: str
+    reason: str
+    chi2: float
+    factor_index: int | None
+
+
+# ----- input checks -----------------------------------------------------------------------
+_I3 = np.eye(3)
+
+
+def _det3(a: list[list[float]]) -> float:
+    return (a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
+            - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+            + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0]))
+
+
+def check_covariance(cov: np.ndarray, name: str) -> np.ndarray:
+    """6x6 symmetric positive-definite float64 covariance, or ValueError naming it."""
+    cov = np.asarray(cov, dtype=np.float64)
+    if cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
+        raise ValueError(f"{name}: expected a finite 6x6 covariance, got shape {cov.shape}")
+    cov = 0.5 * (cov + cov.T)
+    try:
+        np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError as err:
+        raise ValueError(f"{name}: covariance is not positive definite") from err
+    return cov
+
+
+def check_pose(T: np.ndarray, name: str) -> np.ndarray:
+    """Finite 4x4 float64 pose with a proper rotation block, or ValueError naming it."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"{name}: expected a finite 4x4 pose, got shape {T.shape}")
+    R = T[:3, :3]
+    if np.abs(R.T @ R - _I3).max() > 1e-6 or _det3(R.tolist()) < 0:
+        raise ValueError(f"{name}: rotation block is not a rotation matrix")
+    return T
+
+
+# ----- GTSAM objects of a config ----------------------------------------------------------
+def relinearize_thresholds(cfg: GraphConfig):
+    """iSAM2 threshold: one float, or per tangent dimension for the integer (char 0) keys."""
+    if cfg.relinearize_threshold_trans is None:
+        return cfg.relinearize_threshold
+    thresholds = gtsam.ISAM2ThresholdMap()
+    thresholds.insert(("\x00", np.array([cfg.relinearize_threshold] * 3
+                                         + [cfg.relinearize_threshold_trans] * 3)))
+    return thresholds
+
+
+def isam2_params(cfg: GraphConfig) -> gtsam.ISAM2Params:
+    """iSAM2 settings of a GraphConfig."""
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(relinearize_thresholds(cfg))
+    params.relinearizeSkip = cfg.relinearize_skip
+    params.setFactorization(cfg.factorization)
+    params.enablePartialRelinearizationCheck = cfg.partial_relinearization_check
+    return params
+
+
+def prior_factor(index: int, T: np.ndarray, cfg: GraphConfig) -> gtsam.PriorFactorPose3:
+    """The prior that anchors the first pose at T (sigmas of the config)."""
+    sig = [cfg.prior_rot_sigma] * 3 + [cfg.prior_trans_sigma] * 3
+    return gtsam.PriorFactorPose3(
+        index, gtsam.Pose3(T), gtsam.noiseModel.Diagonal.Sigmas(np.array(sig))
+    )
+
+
+def robust_model(kind: Kernel, param: float, base: gtsam.noiseModel.Base):
+    """Base noise model wrapped in the chosen M-estimator ("none": the base itself)."""
+    est = gtsam.noiseModel.mEstimator
+    makers = {"cauchy": est.Cauchy, "huber": est.Huber, "geman-mcclure": est.GemanMcClure,
+              "dcs": est.DCS}
+    if kind == "none":
+        return base
+    return gtsam.noiseModel.Robust.Create(makers[kind].Create(param), base)
+
+
+def loop_factors(rec: LoopRecord, cfg: GraphConfig, robust: bool):
+    """(factor, base) of a loop: BetweenFactorPose3 with the robust model (robust=True) or
+    the Gaussian one, and the Gaussian one (what g2o export and GNC use)."""
+    base = gtsam.noiseModel.Gaussian.Covariance(rec.covariance)
+    Z = gtsam.Pose3(rec.T_match_query)
+    plain = gtsam.BetweenFactorPose3(rec.match_index, rec.query_index, Z, base)
+    if not robust:
+        return plain, plain
+    model = robust_model(cfg.loop_kernel, cfg.loop_kernel_param, base)
+    return gtsam.BetweenFactorPose3(rec.match_index, rec.query_index, Z, model), plain
+
+
+# ----- loop list --------------------------------------------------------------------------
+LOOP_COLUMNS = ("loop_id", "query_index", "match_index", "status", "reason", "chi2",
+                "factor_index", "source", "tx", "ty", "tz")
+
+
+def loop_row(rec: LoopRecord) -> dict:
+    """One loop record as a flat, JSON-serialisable dict (translation of T_match_query)."""
+    t = rec.T_match_query[:3, 3]
+    return {"loop_id": rec.loop_id, "query_index": rec.query_index,
+            "match_index": rec.match_index, "status": rec.status, "reason": rec.reason,
+            "chi2": None if np.isnan(rec.chi2) else round(rec.chi2, 3),
+            "factor_index": rec.factor_index, "source": rec.source,
+            "tx": float(t[0]), "ty": float(t[1]), "tz": float(t[2])}
+
+
+def write_loop_list(path: str | Path, records: list[LoopRecord]) -> Path:
+    """Loop records as a .csv or .json list (one `loop_row` each)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rows = [loop_row(r) for r in records]
+    if path.suffix.lower() == ".json":
+        path.write_text(json.dumps(rows, indent=1))
+    elif path.suffix.lower() == ".csv":
+        with path.open("w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(LOOP_COLUMNS))
+            writer.writeheader()
+            writer.writerows(rows)
+    else:
+        raise ValueError(f"{path}: loop list must end in .csv or .json")
+    return path
