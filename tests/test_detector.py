@@ -311,10 +311,10 @@ def synthetic_root(request):
 def test_synthetic_world_recall_at_full_precision(synthetic_root, tmp_path):
     """`fildslam loops` end to end on the synthetic revisit world, default detector config.
 
-    Measured (stride 3): recall at 100 % precision 0.944 (tau 55); at the default tau = 30,
+    Measured (stride 3): recall at 100 % precision 1.0 (tau 40); at the default tau = 30,
     precision 0.9: the two detections outside the ground truth are real same-place views the
-    GT's 6 m / 40 deg rule excludes (18.9 m apart looking down the same street, 0 deg; and
-    0.8 m apart at 46 deg). So every accepted detection must at least be physically close.
+    GT's 6 m / 40 deg rule excludes (e.g. far apart looking down the same street, or close at
+    more than 40 deg). So every accepted detection must at least be physically close.
     """
     import csv
     import json
