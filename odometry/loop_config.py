@@ -54,6 +54,13 @@ class LoopPoseConfig(BaseModel):
     # monocular
     mono_scale_variance: float = Field(1e6, gt=0)
     mono_refine_iterations: int = Field(10, ge=0)
+    # Resampling check: E is re-estimated on `mono_resamples` random halves of the inliers. On
+    # near-planar or low-parallax pairs the Sampson Hessian is confident about a wrong minimum
+    # (EuRoC V1: 12 deg rotation error at 0.2 deg reported sd); there the halves disagree.
+    # Rotation spread above the bound: rejected; otherwise their scatter is added to the
+    # covariance (half samples: about twice the full-sample variance, so conservative).
+    mono_resamples: int = Field(10, ge=0)
+    mono_max_rotation_spread_deg: float = Field(3.0, gt=0)
     seed: int = 0
 
 

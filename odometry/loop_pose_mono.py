@@ -3,8 +3,11 @@
 E = K^T F K (or E fitted by RANSAC), decomposed by cv2.recoverPose, then refined by
 Gauss-Newton on the inliers' Sampson errors. The covariance comes from the Sampson-error
 Hessian and leaves the scale unconstrained (`mono_scale_variance` along the translation
-direction). At small baselines E's rotation can be off by 10+ degrees while fitting the pairs
-to < 1 px (bas-relief ambiguity): `odometry.loop_pose` prefers stereo when it can.
+direction). At small baselines or on near-planar scenes E's rotation can be off by 10+
+degrees while fitting the pairs to < 1 px, and the Hessian does not show it (EuRoC V1: 12 deg
+error at 0.2 deg reported sd). So E is re-estimated on random halves of the inliers: a rotation
+spread above `mono_max_rotation_spread_deg` rejects the pose, a smaller one is added to the
+covariance. `odometry.loop_pose` prefers stereo when it can.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ import time
 import cv2
 import numpy as np
 
-from odometry.geometry import se3_exp, se3_inverse, skew
+from odometry.geometry import se3_exp, se3_inverse, se3_log, skew
 from odometry.loop_config import LoopPoseConfig, elapsed_ms, rejected_pose
 from odometry.loop_matching import epipolar_distance
 from odometry.types import LoopPose
@@ -34,7 +37,10 @@ def essential_pose(kq: np.ndarray, km: np.ndarray, K: np.ndarray, F: np.ndarray 
         mask = mask.astype(np.uint8).reshape(-1, 1)
     else:
         cv2.setRNGSeed(cfg.seed)
-        E, mask = cv2.findEssentialMat(km, kq, K, cv2.RANSAC, 0.999, cfg.epipolar_px)
+        try:
+            E, mask = cv2.findEssentialMat(km, kq, K, cv2.RANSAC, 0.999, cfg.epipolar_px)
+        except cv2.error:  # the 5-point solver asserts on degenerate samples: no E, no crash
+            return None
         if E is None or E.shape != (3, 3):
             return None
     n, R, t, mask2 = cv2.recoverPose(E, km, kq, K, mask=mask.copy())
@@ -43,6 +49,28 @@ def essential_pose(kq: np.ndarray, km: np.ndarray, K: np.ndarray, F: np.ndarray 
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t.ravel() / max(np.linalg.norm(t), 1e-12)
     return T, mask2.ravel() > 0
+
+
+def resample_scatter(kq: np.ndarray, km: np.ndarray, K: np.ndarray, T_match_query: np.ndarray,
+                     cfg: LoopPoseConfig) -> tuple[float, np.ndarray]:
+    """E re-estimated on `cfg.mono_resamples` random halves of the matches: the largest
+    rotation difference to T_match_query (deg) and the scatter E[xi xi^T] (6x6, right
+    perturbation of T_match_query, unit translations) of the re-estimates."""
+    rng = np.random.default_rng(cfg.seed)
+    xis, worst = [], 0.0
+    for i in range(cfg.mono_resamples):
+        idx = np.sort(rng.choice(len(kq), len(kq) // 2, replace=False))
+        ess = essential_pose(kq[idx], km[idx], K, None, cfg.model_copy(update={"seed": cfg.seed + i}))
+        if ess is None:
+            continue
+        T_i = se3_inverse(ess[0])
+        xi = se3_log(se3_inverse(T_match_query) @ T_i)
+        worst = max(worst, float(np.degrees(np.linalg.norm(xi[:3]))))
+        xis.append(xi)
+    if not xis:
+        return float("inf"), np.zeros((6, 6))
+    X = np.array(xis)
+    return worst, X.T @ X / len(X)
 
 
 def _sampson(T_query_match: np.ndarray, xq: np.ndarray, xm: np.ndarray) -> np.ndarray:
@@ -72,7 +100,8 @@ def mono_essential_pose(qi: int, mi: int, kq: np.ndarray, km: np.ndarray, K: np.
 
     E (RANSAC, or K^T F K) is refined by Gauss-Newton on the inliers' Sampson errors.
     Covariance: s^2 inv(J^T J) of the Sampson errors w.r.t. a right perturbation of
-    T_match_query (numerical Jacobian; the scale direction is in its null space), plus
+    T_match_query (numerical Jacobian; the scale direction is in its null space), plus the
+    half-sample scatter (`resample_scatter`) off the scale direction, plus
     `mono_scale_variance` along the unit translation direction (query frame).
     """
     t0 = time.perf_counter()
@@ -100,6 +129,13 @@ def mono_essential_pose(qi: int, mi: int, kq: np.ndarray, km: np.ndarray, K: np.
         T0[:3, 3] /= np.linalg.norm(T0[:3, 3])
         if np.linalg.norm(step) < 1e-10:
             break
+    spread_deg, scatter = (resample_scatter(kq[inl], km[inl], K, T0, cfg)
+                           if cfg.mono_resamples else (0.0, np.zeros((6, 6))))
+    if spread_deg > cfg.mono_max_rotation_spread_deg:
+        return rejected_pose(qi, mi, "mono-essential", "degenerate geometry: essential matrices "
+                             f"of half the inliers disagree by {spread_deg:.1f} deg in rotation "
+                             f"(> {cfg.mono_max_rotation_spread_deg}; planar scene or too little "
+                             "parallax)", n_points=len(kq), n_inliers=n_inl)
     r0, J = _sampson_jacobian(T0, xq, xm)
     rmse_px = float(np.sqrt(np.mean(r0**2)) * K[0, 0])
     s2 = max(float(np.sum(r0**2)) / max(n_inl - 5, 1), (0.1 / K[0, 0]) ** 2)
@@ -108,7 +144,8 @@ def mono_essential_pose(qi: int, mi: int, kq: np.ndarray, km: np.ndarray, K: np.
     u /= np.linalg.norm(u)
     P = np.eye(6) - np.outer(u, u)
     H = P @ (J.T @ J) @ P
-    cov = s2 * np.linalg.pinv(H, rcond=1e-10) + cfg.mono_scale_variance * np.outer(u, u)
+    cov = (s2 * np.linalg.pinv(H, rcond=1e-10) + P @ scatter @ P
+           + cfg.mono_scale_variance * np.outer(u, u))
     cov = 0.5 * (cov + cov.T)
     if rmse_px > cfg.max_rmse_px:
         return rejected_pose(qi, mi, "mono-essential", f"Sampson RMSE {rmse_px:.2f} px > "

@@ -221,3 +221,44 @@ def test_orb_fundamental_matches_against_a_synthetic_pair_with_known_geometry():
     assert not none.ok and none.F is None and "too few" in none.reason
     with pytest.raises(ValueError, match="query"):
         orb_fundamental_matches(np.dstack([blank] * 3), seq[m].left)
+
+
+@pytest.mark.parametrize("q,m", [(0, 1), (1, 0), (2, 3), (3, 2)])
+def test_mono_on_euroc_is_rejected_or_right(euroc, q, m):
+    """The Vicon room's pairs are near-planar for two-view geometry: E fits them to ~1 px with a
+    rotation up to 12 deg off while the Sampson Hessian reports 0.2 deg. The half-sample check
+    must catch that: every mono pose is either rejected as degenerate or within 3 deg."""
+    fq, fm = euroc[q], euroc[m]
+    orb = orb_fundamental_matches(fq.left, fm.left)
+    lp = estimate_loop_pose(q, m, orb.query, orb.match, euroc.calibration.K, F=orb.F)
+    gt = se3_inverse(fm.gt_pose) @ fq.gt_pose
+    assert lp.method == "mono-essential"
+    if lp.ok:
+        assert rot_deg(lp.T_match_query[:3, :3].T @ gt[:3, :3]) < 3.0
+    else:
+        assert "degenerate geometry" in lp.reason, lp.reason
+
+
+def test_mono_on_synthetic_loops(synthetic_kitti):
+    """Monocular loop poses on 16 ground-truth loops of the synthetic town: most pass the
+    half-sample check, and those that do are within 1 deg, with the translation direction
+    within 10 deg for loops over 1 m long."""
+    from slam.datasets.factory import load_sequence
+
+    seq = load_sequence("kitti", synthetic_kitti, sequence="00")
+    loops = np.argwhere(np.load(synthetic_kitti / "loops" / "00.npy") > 0)
+    pairs = loops[np.sort(np.random.default_rng(0).choice(len(loops), 16, replace=False))]
+    accepted = 0
+    for q, m in pairs:
+        orb = orb_fundamental_matches(seq[int(q)].left, seq[int(m)].left)
+        lp = estimate_loop_pose(int(q), int(m), orb.query, orb.match, seq.calibration.K, F=orb.F)
+        if not lp.ok:
+            continue
+        accepted += 1
+        T = se3_inverse(seq.gt_poses[m]) @ seq.gt_poses[q]
+        assert rot_deg(lp.T_match_query[:3, :3].T @ T[:3, :3]) < 1.0, (q, m)
+        d = np.linalg.norm(T[:3, 3])
+        if d > 1.0:
+            cos = lp.T_match_query[:3, 3] @ T[:3, 3] / d
+            assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 10.0, (q, m)
+    assert accepted >= 10, accepted
