@@ -96,3 +96,19 @@ def test_run_sequence_odometry_only(synthetic_kitti, tmp_path):
     assert summary["n_frames"] == 120
     assert summary["n_loops_accepted"] == 0
     assert summary["ate_corrected_m"] == pytest.approx(summary["ate_odometry_m"], rel=1e-6)
+
+
+def test_run_sequence_lidar_odometry(synthetic_kitti, tmp_path):
+    """`fildslam run ... --odometry lidar`: kiss-icp through the pipeline, camera-frame poses in
+    the standard files, close to the ground truth from frame 0."""
+    cfg = SlamConfig()
+    cfg.run.detect_loops = False
+    summary = run_sequence("kitti", synthetic_kitti, tmp_path, config=cfg, odometry="lidar",
+                           max_frames=100)
+    assert summary["n_frames"] == 100
+    est = np.loadtxt(tmp_path / "poses_odometry.txt").reshape(-1, 3, 4)
+    gt = load_sequence("kitti", synthetic_kitti, sequence="00").gt_poses[:100]
+    path = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum()
+    err = np.linalg.norm(est[:, :, 3] - (np.linalg.inv(gt[0]) @ gt)[:, :3, 3], axis=1)
+    assert path > 50 and err.max() <= 0.01 * path, (path, err.max())
+    assert summary["ate_odometry_m"] <= 0.01 * path
