@@ -344,7 +344,7 @@ class LidarOdometry:
         Why: kiss-icp starts at zero velocity against a one-scan map, and point-to-point ICP
         against a single scan aliases on the ground's scan rings (on flat ground the rings of
         consecutive scans nearly coincide), pulling the estimate toward zero motion: 0.13 to
-        0.48 m for 0.9 m steps in the synthetic town. Point-to-plane residuals on the ground
+        0.45 m for 0.9 m steps in the synthetic town. Point-to-plane residuals on the ground
         constrain only height, roll and pitch, so the ground cannot pull the step back.
         """
         kiss = self._kiss

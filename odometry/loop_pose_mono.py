@@ -60,7 +60,8 @@ def resample_scatter(kq: np.ndarray, km: np.ndarray, K: np.ndarray, T_match_quer
     xis, worst = [], 0.0
     for i in range(cfg.mono_resamples):
         idx = np.sort(rng.choice(len(kq), len(kq) // 2, replace=False))
-        ess = essential_pose(kq[idx], km[idx], K, None, cfg.model_copy(update={"seed": cfg.seed + i}))
+        ess = essential_pose(kq[idx], km[idx], K, None,
+                             cfg.model_copy(update={"seed": cfg.seed + i}))
         if ess is None:
             continue
         T_i = se3_inverse(ess[0])
@@ -110,12 +111,12 @@ def mono_essential_pose(qi: int, mi: int, kq: np.ndarray, km: np.ndarray, K: np.
         ess = essential_pose(kq, km, K, None, cfg)
     if ess is None:
         return rejected_pose(qi, mi, "mono-essential", "no essential matrix could be recovered",
-                       n_points=len(kq))
+                             n_points=len(kq))
     T_qm, inl = ess
     n_inl = int(inl.sum())
     if n_inl < cfg.min_inliers:
-        return rejected_pose(qi, mi, "mono-essential", f"too few essential-matrix inliers: {n_inl} < "
-                       f"{cfg.min_inliers}", n_points=len(kq), n_inliers=n_inl)
+        return rejected_pose(qi, mi, "mono-essential", "too few essential-matrix inliers: "
+                             f"{n_inl} < {cfg.min_inliers}", n_points=len(kq), n_inliers=n_inl)
     Ki = np.linalg.inv(K)
     xq = np.c_[kq[inl], np.ones(n_inl)] @ Ki.T
     xm = np.c_[km[inl], np.ones(n_inl)] @ Ki.T
@@ -129,6 +130,12 @@ def mono_essential_pose(qi: int, mi: int, kq: np.ndarray, km: np.ndarray, K: np.
         T0[:3, 3] /= np.linalg.norm(T0[:3, 3])
         if np.linalg.norm(step) < 1e-10:
             break
+    r0, J = _sampson_jacobian(T0, xq, xm)
+    rmse_px = float(np.sqrt(np.mean(r0**2)) * K[0, 0])
+    if rmse_px > cfg.max_rmse_px:
+        return rejected_pose(qi, mi, "mono-essential", f"Sampson RMSE {rmse_px:.2f} px > "
+                             f"{cfg.max_rmse_px}", n_points=len(kq), n_inliers=n_inl,
+                             rmse_px=rmse_px)
     spread_deg, scatter = (resample_scatter(kq[inl], km[inl], K, T0, cfg)
                            if cfg.mono_resamples else (0.0, np.zeros((6, 6))))
     if spread_deg > cfg.mono_max_rotation_spread_deg:
@@ -136,8 +143,6 @@ def mono_essential_pose(qi: int, mi: int, kq: np.ndarray, km: np.ndarray, K: np.
                              f"of half the inliers disagree by {spread_deg:.1f} deg in rotation "
                              f"(> {cfg.mono_max_rotation_spread_deg}; planar scene or too little "
                              "parallax)", n_points=len(kq), n_inliers=n_inl)
-    r0, J = _sampson_jacobian(T0, xq, xm)
-    rmse_px = float(np.sqrt(np.mean(r0**2)) * K[0, 0])
     s2 = max(float(np.sum(r0**2)) / max(n_inl - 5, 1), (0.1 / K[0, 0]) ** 2)
     u = np.zeros(6)
     u[3:] = T0[:3, :3].T @ T0[:3, 3]  # translation direction in the query frame
@@ -147,8 +152,5 @@ def mono_essential_pose(qi: int, mi: int, kq: np.ndarray, km: np.ndarray, K: np.
     cov = (s2 * np.linalg.pinv(H, rcond=1e-10) + P @ scatter @ P
            + cfg.mono_scale_variance * np.outer(u, u))
     cov = 0.5 * (cov + cov.T)
-    if rmse_px > cfg.max_rmse_px:
-        return rejected_pose(qi, mi, "mono-essential", f"Sampson RMSE {rmse_px:.2f} px > "
-                       f"{cfg.max_rmse_px}", n_points=len(kq), n_inliers=n_inl, rmse_px=rmse_px)
     return LoopPose(qi, mi, T0, cov, True, "mono-essential", n_points=len(kq), n_inliers=n_inl,
                     rmse_px=rmse_px, timings_ms={"essential": elapsed_ms(t0)})

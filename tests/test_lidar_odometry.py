@@ -59,6 +59,7 @@ def test_kaist03_relative_steps_match_slam_poses(kaist03, kaist_run):
     lidar_steps = [Xi @ s.T_prev_curr @ X for s in steps[1:]]
     t_err = [np.linalg.norm(T[:3, 3] - rel(gt, i)[:3, 3]) for i, T in enumerate(lidar_steps, 1)]
     r_err = [rot_deg(T[:3, :3].T @ rel(gt, i)[:3, :3]) for i, T in enumerate(lidar_steps, 1)]
+    print(f"KAIST03 mean per-step error {100 * np.mean(t_err):.2f} cm")
     assert np.mean(t_err) <= 0.10, t_err
     assert np.mean(r_err) <= 0.5, r_err
     # the camera-frame trajectory is the extrinsic-conjugated LiDAR trajectory
@@ -178,6 +179,7 @@ def test_synthetic_drift_below_one_percent(synthetic_kitti):
     gt = se3_inverse(seq.gt_poses[0]) @ seq.gt_poses[:n]
     path = np.sum(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1))
     drift = np.linalg.norm(P[:, :3, 3] - gt[:, :3, 3], axis=1).max() / path
+    print(f"synthetic LiDAR drift from frame 0: {100 * drift:.2f} % of {path:.0f} m")
     assert path > 100 and drift <= 0.01, (path, drift)
     assert max(rot_deg(a[:3, :3].T @ b[:3, :3]) for a, b in zip(P, gt)) < 1.0
     assert sum(s.ok for s in steps) >= 0.9 * n
@@ -200,5 +202,8 @@ def test_bootstrap_fixes_the_first_steps(synthetic_kitti):
         steps = [odo.step(s, i) for i, s in enumerate(scans)]
         errors[k] = np.array([abs(np.linalg.norm(s.T_prev_curr[:3, 3]) - g) / g
                               for s, g in zip(steps[1:], gt_steps)])
+        print(f"bootstrap_frames={k}: first steps",
+              [round(float(np.linalg.norm(s.T_prev_curr[:3, 3])), 2) for s in steps[1:]],
+              "m, truth", [round(float(g), 2) for g in gt_steps])
     assert errors[3].max() < 0.1, errors
     assert errors[0].max() > 2 * errors[3].max(), errors

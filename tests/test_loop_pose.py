@@ -239,6 +239,20 @@ def test_mono_on_euroc_is_rejected_or_right(euroc, q, m):
         assert "degenerate geometry" in lp.reason, lp.reason
 
 
+def test_mono_without_the_half_sample_check_is_confidently_wrong_on_euroc(euroc):
+    """Why the check exists: with it off, img_2 -> img_3 is accepted about 12 deg off while
+    the Sampson Hessian reports well under 1 deg."""
+    fq, fm = euroc[2], euroc[3]
+    orb = orb_fundamental_matches(fq.left, fm.left)
+    lp = estimate_loop_pose(2, 3, orb.query, orb.match, euroc.calibration.K, F=orb.F,
+                            config=LoopPoseConfig(mono_resamples=0))
+    gt = se3_inverse(fm.gt_pose) @ fq.gt_pose
+    err = rot_deg(lp.T_match_query[:3, :3].T @ gt[:3, :3])
+    sd = np.degrees(np.sqrt(np.diag(lp.covariance)[:3]).max())
+    print(f"mono img_2->img_3 without the check: rotation error {err:.2f} deg, sd {sd:.2f} deg")
+    assert lp.ok and err > 5.0 and sd < 1.0, (lp.ok, err, sd)
+
+
 def test_mono_on_synthetic_loops(synthetic_kitti):
     """Monocular loop poses on 16 ground-truth loops of the synthetic town: most pass the
     half-sample check, and those that do are within 1 deg, with the translation direction
@@ -248,7 +262,7 @@ def test_mono_on_synthetic_loops(synthetic_kitti):
     seq = load_sequence("kitti", synthetic_kitti, sequence="00")
     loops = np.argwhere(np.load(synthetic_kitti / "loops" / "00.npy") > 0)
     pairs = loops[np.sort(np.random.default_rng(0).choice(len(loops), 16, replace=False))]
-    accepted = 0
+    accepted, worst = 0, 0.0
     for q, m in pairs:
         orb = orb_fundamental_matches(seq[int(q)].left, seq[int(m)].left)
         lp = estimate_loop_pose(int(q), int(m), orb.query, orb.match, seq.calibration.K, F=orb.F)
@@ -256,9 +270,12 @@ def test_mono_on_synthetic_loops(synthetic_kitti):
             continue
         accepted += 1
         T = se3_inverse(seq.gt_poses[m]) @ seq.gt_poses[q]
-        assert rot_deg(lp.T_match_query[:3, :3].T @ T[:3, :3]) < 1.0, (q, m)
+        err = rot_deg(lp.T_match_query[:3, :3].T @ T[:3, :3])
+        worst = max(worst, err)
+        assert err < 1.0, (q, m)
         d = np.linalg.norm(T[:3, 3])
         if d > 1.0:
             cos = lp.T_match_query[:3, 3] @ T[:3, 3] / d
             assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 10.0, (q, m)
+    print(f"mono synthetic loops: {accepted}/16 accepted, worst rotation {worst:.2f} deg")
     assert accepted >= 10, accepted

@@ -330,6 +330,11 @@ def test_kitti_seq2_shape_and_rotation(kitti_runs):
     scaled[:, :3, 3] *= len_gt / len_est
     t_err, r_err = end_drift(scaled, gt)
     assert t_err <= 0.015 and r_err <= 1.25, (t_err, r_err)
+    step_rot = [abs(np.degrees(np.linalg.norm(so3_log(est[i][:3, :3].T @ est[i + 1][:3, :3])))
+                    - np.degrees(np.linalg.norm(so3_log(gt[i][:3, :3].T @ gt[i + 1][:3, :3]))))
+                for i in range(len(gt) - 1)]
+    print(f"seq2 per-frame rotation agreement: {np.mean(step_rot):.3f} deg mean")
+    assert np.mean(step_rot) < 0.1
 
 
 def camera_height_above_road(left: np.ndarray, right: np.ndarray, K: np.ndarray,
@@ -365,6 +370,7 @@ def test_kitti_snippet_stereo_geometry_is_metric(name):
     has the wrong scale: its path is ~13 % shorter than the stereo motion (see the seq2 test)."""
     K, b, _, lefts, rights = load_kitti_snippet(name)
     heights = [camera_height_above_road(lefts[i], rights[i], K, b) for i in range(0, 51, 10)]
+    print(f"{name} camera height above the road: median {np.median(heights):.3f} m")
     assert abs(np.median(heights) - 1.65) < 0.05, heights
 
 
