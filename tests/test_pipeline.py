@@ -51,6 +51,23 @@ def test_full_pipeline_corrects_drift(full_run):
     assert summary["recall_at_100_precision"] >= 0.9
 
 
+def test_back_end_reaches_the_loop_pose_oracle(full_run, synthetic_kitti):
+    """The corrected ATE is within 10 % of the floor of this run's loops: batch LM over the
+    written graph with every loop measurement replaced by the ground-truth relative pose. What
+    is left above that floor is odometry error no loop observes, not the back end's."""
+    from slam.backend.graph_io import exact_loop_oracle
+    from slam.metrics import ate
+    from slam.trajectory import read_kitti_poses
+
+    out, summary = full_run
+    gt = read_kitti_poses(synthetic_kitti / "poses" / "00.txt")
+    corrected = read_kitti_poses(out / "poses_corrected.txt")
+    oracle = ate(exact_loop_oracle(out / "graph.g2o", gt), gt).rmse
+    print(f"corrected {ate(corrected, gt).rmse:.4f} m, exact-loop oracle {oracle:.4f} m")
+    assert ate(corrected, gt).rmse == pytest.approx(summary["ate_corrected_m"], rel=1e-6)
+    assert ate(corrected, gt).rmse <= 1.10 * oracle
+
+
 def test_no_false_loop_survives(full_run):
     """Every loop kept joins the same place (GT poses) with a metric pose close to the truth.
 

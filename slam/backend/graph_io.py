@@ -79,3 +79,37 @@ def load_g2o(path: str | Path, is3D: bool, config: GraphConfig | None = None,
             pg.update()
     pg.update(force=True)
     return pg
+
+
+def exact_loop_oracle(path: str | Path, gt_poses: np.ndarray,
+                      loop_sigma: float = 1e-3) -> np.ndarray:
+    """Batch LM over a written run graph with every loop's measurement replaced by the
+    ground-truth relative pose (isotropic `loop_sigma`), odometry factors kept as written.
+
+    The floor any back end can reach with that run's odometry and loop pairs: what remains
+    is odometry error the loops do not observe.
+    """
+    path = Path(path)
+    graph, initial = gtsam.readG2o(str(path), True)
+    n = initial.size()
+    if gt_poses.shape != (n, 4, 4):
+        raise ValueError(f"{path}: {n} poses in the graph, ground truth has shape "
+                         f"{gt_poses.shape}")
+    oracle = gtsam.NonlinearFactorGraph()
+    loop_noise = gtsam.noiseModel.Isotropic.Sigma(6, loop_sigma)
+    for k in range(graph.size()):
+        f = graph.at(k)
+        a, b = (int(x) for x in f.keys())  # noqa: SIM118 (gtsam KeyVector)
+        if abs(b - a) == 1:
+            oracle.add(f)
+        else:
+            rel = np.linalg.inv(gt_poses[a]) @ gt_poses[b]
+            oracle.add(gtsam.BetweenFactorPose3(a, b, gtsam.Pose3(rel), loop_noise))
+    oracle.add(gtsam.PriorFactorPose3(0, initial.atPose3(0),
+                                      gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(100)
+    params.setRelativeErrorTol(1e-8)
+    params.setAbsoluteErrorTol(1e-10)
+    result = gtsam.LevenbergMarquardtOptimizer(oracle, initial, params).optimize()
+    return np.stack([result.atPose3(k).matrix() for k in range(n)])
