@@ -154,6 +154,11 @@ class MonoOdometry:
             return float(scale), f"scale: {src}"
         return self._scale, f"scale: previous step's ({src} value missing or invalid: {scale})"
 
+    @property
+    def tracked_points(self) -> np.ndarray:
+        """(M, 2) float32 points tracked into the last processed image (a copy)."""
+        return self._pts.copy()
+
     def step(self, image: np.ndarray, index: int, scale: float | None = None) -> OdometryStep:
         """Process one grey frame; `scale` is this step's length in metres (see module doc)."""
         t0 = time.perf_counter()

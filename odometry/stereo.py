@@ -109,6 +109,11 @@ class StereoOdometry:
         self._cov_since_kf = np.zeros((6, 6))
 
     @property
+    def tracked_points(self) -> np.ndarray:
+        """(M, 2) float32 points tracked into the last processed image (a copy)."""
+        return self._pts.copy()
+
+    @property
     def rig_offset(self) -> np.ndarray:
         """Current estimate (c0, c1) in px of the right image's x offset (see local_ba)."""
         return self.window.c.copy()

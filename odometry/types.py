@@ -34,6 +34,7 @@ class OdometryStep:
     n_inliers: int = 0
     rmse_px: float = float("nan")
     timings_ms: dict[str, float] = field(default_factory=dict)
+    keypoints: np.ndarray | None = None  # (M, 2) tracked points in this image, for viewers
 
 
 @dataclass

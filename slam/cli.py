@@ -13,7 +13,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="FILD++ loop closure, odometry and a GTSAM back end: "
                        "a camera (and LiDAR) stream in, a drift-corrected trajectory out.")
 
-KindArg = Annotated[str, typer.Argument(help="dataset kind: kitti, folder, euroc, scans")]
+KindArg = Annotated[str, typer.Argument(help="dataset kind: kitti, folder, euroc, scans, rosbag")]
 PathArg = Annotated[Path, typer.Argument(help="dataset root")]
 OutOpt = Annotated[Path, typer.Option("--out", "-o", help="output folder")]
 ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="YAML config")]
@@ -21,11 +21,41 @@ ThreadsOpt = Annotated[int | None, typer.Option(
     min=1, help="threads of every library (torch, OpenVINO, OpenCV, BLAS); default: all cores")]
 OverwriteOpt = Annotated[bool, typer.Option(
     "--overwrite", help="replace the outputs of an earlier run in --out (else refused)")]
+VizOpt = Annotated[bool, typer.Option("--viz", help="live view in rerun (extra 'viz')")]
+VizSaveOpt = Annotated[Path | None, typer.Option(
+    "--viz-save", help="log the live view to this .rrd file instead of a viewer")]
+TopicOpt = Annotated[list[str] | None, typer.Option(
+    "--topic", help="rosbag: KEY=TOPIC, KEY one of left, right, info_left, info_right, "
+    "lidar (repeatable; detected when left out)")]
 
 
 def _setup_logging(verbose: bool) -> None:
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
+
+
+def _observer(viz: bool, viz_save: Path | None):
+    """The rerun live-view factory for run_sequence, or None when neither option is set."""
+    if not (viz or viz_save):
+        return None
+    from slam.viewer import rerun_observer
+
+    try:
+        return rerun_observer(save=viz_save, spawn=viz_save is None)
+    except ImportError as exc:
+        _fail(exc)
+
+
+def _topics(kind: str, topics: list[str] | None) -> dict[str, str]:
+    """--topic KEY=TOPIC options as loader options (rosbag only)."""
+    keys = ("left", "right", "info_left", "info_right", "lidar")
+    if topics and kind != "rosbag":
+        _fail(ValueError("--topic is for the rosbag kind only"))
+    pairs = [t.partition("=") for t in topics or []]
+    bad = [k for k, eq, _ in pairs if not eq or k not in keys]
+    if bad:
+        _fail(ValueError(f"--topic expects KEY=TOPIC with KEY in {', '.join(keys)}; got {bad}"))
+    return {k: v for k, _, v in pairs}
 
 
 def _fail(exc: Exception) -> None:
@@ -38,6 +68,7 @@ def demo(out: OutOpt = Path("runs/demo"),
          frames: Annotated[int, typer.Option(help="frames of the synthetic world")] = 600,
          seed: Annotated[int, typer.Option(help="world and noise seed")] = 0,
          overwrite: OverwriteOpt = False,
+         viz: VizOpt = False, viz_save: VizSaveOpt = None,
          verbose: bool = False) -> None:
     """The embedded default: render the synthetic town, run everything, report the drift fix."""
     _setup_logging(verbose)
@@ -45,7 +76,8 @@ def demo(out: OutOpt = Path("runs/demo"),
     from slam.run_folder import RunFolderError
 
     try:
-        run_demo(out, frames=frames, seed=seed, overwrite=overwrite)
+        run_demo(out, frames=frames, seed=seed, overwrite=overwrite,
+                 observer=_observer(viz, viz_save))
     except RunFolderError as exc:
         _fail(exc)
 
@@ -64,6 +96,7 @@ def run(kind: KindArg, path: PathArg, out: OutOpt,
         save_map: Annotated[Path | None, typer.Option(
             "--save-map", help="also write a session map there (for `fildslam relocalise`)")]
         = None,
+        topic: TopicOpt = None, viz: VizOpt = False, viz_save: VizSaveOpt = None,
         verbose: bool = False) -> None:
     """Run the online pipeline over a sequence and write poses, loops, graph, summary, plots."""
     _setup_logging(verbose)
@@ -74,7 +107,8 @@ def run(kind: KindArg, path: PathArg, out: OutOpt,
     try:
         summary = run_sequence(kind, path, out, config_path=config, sequence=sequence,
                                odometry=odometry, gt_loops_path=gt_loops, max_frames=max_frames,
-                               threads=threads, overwrite=overwrite, save_map=save_map)
+                               threads=threads, overwrite=overwrite, save_map=save_map,
+                               observer=_observer(viz, viz_save), **_topics(kind, topic))
     except (DatasetError, RunFolderError, ValueError, FileNotFoundError) as exc:
         _fail(exc)
     from slam.run import format_summary

@@ -30,9 +30,10 @@ def ensure_world(root: Path, frames: int, seed: int) -> Path:
 
 
 def run_demo(out: str | Path = "runs/demo", frames: int = 600, seed: int = 0,
-             overwrite: bool = False) -> dict:
+             overwrite: bool = False, observer=None) -> dict:
     """Render (or reuse) the world in out/world and run on it; `overwrite` replaces an
-    earlier demo's outputs in `out` (refused otherwise, before any rendering)."""
+    earlier demo's outputs in `out` (refused otherwise, before any rendering); `observer`
+    as in `run_sequence` (the live view)."""
     from slam.run_folder import prepare_run_folder
 
     out = Path(out)
@@ -40,7 +41,8 @@ def run_demo(out: str | Path = "runs/demo", frames: int = 600, seed: int = 0,
     prepare_run_folder(out, overwrite)
     world = ensure_world(out / "world", frames, seed)
     config = SlamConfig()
-    summary = run_sequence("kitti", world, out, config=config, sequence="00")
+    summary = run_sequence("kitti", world, out, config=config, sequence="00",
+                           observer=observer)
     print()
     print("fildslam demo: synthetic revisit town, stereo VO + FILD++ + iSAM2")
     print(format_summary(summary))

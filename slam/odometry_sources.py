@@ -37,7 +37,9 @@ class StereoSource:
     def step(self, frame: Frame) -> OdometryStep:
         if frame.right is None:
             raise ValueError(f"frame {frame.index}: stereo odometry needs a right image")
-        return self._vo.step(frame.left, frame.right, frame.index)
+        step = self._vo.step(frame.left, frame.right, frame.index)
+        step.keypoints = self._vo.tracked_points
+        return step
 
 
 class MonoSource:
@@ -64,7 +66,9 @@ class MonoSource:
         if self.config.scale_source == "gt_speed" and frame.index > 0:
             gt = self._gt
             scale = float(np.linalg.norm(gt[frame.index, :3, 3] - gt[frame.index - 1, :3, 3]))
-        return self._vo.step(frame.left, frame.index, scale=scale)
+        step = self._vo.step(frame.left, frame.index, scale=scale)
+        step.keypoints = self._vo.tracked_points
+        return step
 
 
 class LidarSource:

@@ -23,6 +23,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -46,6 +47,7 @@ class FrameRecord:
 
     index: int
     odometry: OdometryStep
+    frame: Frame | None = None
     loop: LoopResult | None = None
     loop_pose: LoopPose | None = None
     decision: LoopDecision | None = None
@@ -97,6 +99,14 @@ class PipelineResult:
 
 
 FrameCallback = Callable[[FrameRecord], None]
+
+
+class PipelineObserver(Protocol):
+    """Sees every frame's record as it is done and the result at the end (e.g. a viewer)."""
+
+    def on_frame(self, record: FrameRecord) -> None: ...
+
+    def on_finish(self, result: PipelineResult) -> None: ...
 
 
 class Pipeline:
@@ -249,7 +259,7 @@ class Pipeline:
         """Loop pose (for the loops the graph wants) and the graph update of one frame."""
         t2 = time.perf_counter()
         self.graph.add_odometry(frame.index, step.T_prev_curr, step.covariance)
-        record = FrameRecord(index=frame.index, odometry=step, loop=loop)
+        record = FrameRecord(index=frame.index, odometry=step, frame=frame, loop=loop)
         wanted = loop is not None and loop.accepted and self.graph.wants_loop(
             loop.query_index, int(loop.match_index))
         if wanted:

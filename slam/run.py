@@ -7,6 +7,7 @@ point composes the stages the same way.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from pathlib import Path
 
 from slam.backend.graph import PoseGraph
@@ -14,7 +15,7 @@ from slam.config import SlamConfig
 from slam.datasets.base import Sequence
 from slam.odometry_sources import make_odometry_source
 from slam.outputs import write_run_outputs
-from slam.pipeline import Pipeline
+from slam.pipeline import Pipeline, PipelineObserver
 
 log = logging.getLogger(__name__)
 
@@ -38,12 +39,15 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
                  sequence: str = "00", odometry: str | None = None,
                  gt_loops_path: str | Path | None = None, max_frames: int | None = None,
                  threads: int | None = None, overwrite: bool = False,
-                 save_map: str | Path | None = None, **loader_options) -> dict:
+                 save_map: str | Path | None = None,
+                 observer: Callable[[Pipeline], PipelineObserver] | None = None,
+                 **loader_options) -> dict:
     """Load a sequence, run the pipeline, write every output into `out`; returns the summary.
     `threads` overrides config.run.threads (the process thread budget, slam/threads.py).
     `out` is checked before any work: a folder holding another run is refused unless
     `overwrite` (slam/run_folder.py). `save_map`: write a session map there for
-    relocalisation (slam/maps/session.py)."""
+    relocalisation (slam/maps/session.py). `observer(pipeline)` makes an observer that sees
+    every frame and the result (e.g. `slam.viewer.rerun_observer`)."""
     from slam.loops import evaluate_results, find_loop_truth, open_sequence
     from slam.run_folder import prepare_run_folder
     from slam.threads import apply_thread_budget, pipeline_threads
@@ -69,7 +73,12 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     # before the detector compiles its CNN; half the cores each when the halves overlap
     budget = apply_thread_budget(pipeline_threads(config.run.threads, config.run.overlap))
     pipeline = build_pipeline(seq, config)
+    watcher = None if observer is None else observer(pipeline)
+    if watcher is not None:
+        pipeline.callbacks.append(watcher.on_frame)
     result = pipeline.run()
+    if watcher is not None:
+        watcher.on_finish(result)
     extra = {}
     if gt_loops is not None and pipeline.detector is not None:
         n = len(result.odometry_poses)

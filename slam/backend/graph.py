@@ -177,6 +177,15 @@ class PoseGraph:
         self._refresh()
 
     # ----- results --------------------------------------------------------------------
+    def current_poses(self) -> np.ndarray:
+        """The estimate (N, 4, 4) as it stands, pending factors left pending: reading it
+        changes nothing (for viewers; `poses()` flushes first)."""
+        if not self._indices:
+            return np.zeros((0, 4, 4))
+        est = self._isam.calculateEstimate()
+        return np.stack([(est.atPose3(i) if est.exists(i) else self._pose3(i)).matrix()
+                         for i in self._indices])
+
     def poses(self) -> np.ndarray:
         """Current estimate (N, 4, 4) in frame order (everything pending is flushed first)."""
         self.update(force=True)

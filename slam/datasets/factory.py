@@ -31,6 +31,7 @@ def _register_builtins() -> None:
     from slam.datasets.euroc import load_euroc
     from slam.datasets.folder import load_folder
     from slam.datasets.kitti import load_kitti
+    from slam.datasets.rosbag import load_rosbag
     from slam.datasets.scans import load_scans
 
     for kind, fn in (
@@ -38,6 +39,7 @@ def _register_builtins() -> None:
         ("folder", load_folder),
         ("euroc", load_euroc),
         ("scans", load_scans),
+        ("rosbag", load_rosbag),
     ):
         _LOADERS.setdefault(kind, fn)
 
