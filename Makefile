@@ -2,25 +2,32 @@
 PY ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
-STAMP := $(VENV)/.installed
+RUNTIME := $(VENV)/.installed-runtime
+DEV := $(VENV)/.installed-dev
 
 .PHONY: demo test lint bench clean
 
-$(STAMP): pyproject.toml
+# The runtime set (`pip install -e .`): all `make demo` needs.
+$(RUNTIME): pyproject.toml
 	@command -v apt-get >/dev/null && ! ldconfig -p | grep -q libusb-1.0 && \
 		{ (apt-get update -qq && apt-get install -y -qq libusb-1.0-0) || sudo apt-get install -y -qq libusb-1.0-0; } || true
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[dev]'
-	@touch $(STAMP)
+	$(BIN)/python -m pip install -q -e .
+	@touch $(RUNTIME)
 
-demo: $(STAMP)
+# The dev extra on top (pytest, ruff, evo, the optional extras the tests exercise).
+$(DEV): $(RUNTIME)
+	$(BIN)/python -m pip install -q -e '.[dev]'
+	@touch $(DEV)
+
+demo: $(RUNTIME)
 	$(BIN)/fildslam demo --out runs/demo --overwrite
 
-test: $(STAMP)
+test: $(DEV)
 	$(BIN)/python -m pytest -q
 
-lint: $(STAMP)
+lint: $(DEV)
 	$(BIN)/ruff check slam loopclosure odometry tests benchmarks examples
 
 clean:

@@ -30,13 +30,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from slam.backend.graph_io import exact_loop_oracle  # noqa: E402
-from slam.config import SlamConfig  # noqa: E402
-from slam.demo import ensure_world  # noqa: E402
-from slam.metrics import ate  # noqa: E402
-from slam.run import run_sequence  # noqa: E402
-from slam.run_folder import atomic_write_text  # noqa: E402
-from slam.trajectory import read_kitti_poses  # noqa: E402
+from slam.backend.graph_io import exact_loop_oracle
+from slam.config import SlamConfig
+from slam.demo import ensure_world
+from slam.metrics import ate
+from slam.run import run_sequence
+from slam.run_folder import atomic_write_text
+from slam.trajectory import read_kitti_poses
 
 RESULTS = Path(__file__).resolve().parent / "results" / "demo_floor.json"
 ROT_SIGMAS = (1e-4, 4.5e-4, 2e-3, 1e-2)  # rad per step

@@ -9,7 +9,7 @@
   frames its scale drops from 1.4 to about 0.74 (the paper's Table of scales: recall 0.926
   at 0.7 against 0.949 at 1.4 on KITTI 00), below-cap images (640x192) are unchanged. The
   cap was set by speed alone (>= 10 Hz end to end on the KITTI snippets,
-  benchmarks/realtime.py); what it costs in inliers is measured, not tuned (README).
+  benchmarks/realtime.py); what it costs in inliers is measured, not tuned (docs/RESULTS.md).
 - "sift": SIFT local features (128-d) instead of attention features; int8 local store with a
   128 KiB per-frame budget so all 1000 SIFT features are kept.
 - "xfeat": XFeat local features (64-d), int8 store.

@@ -81,7 +81,7 @@ class LocalBAConfig(BaseModel):
         False, description="estimate the right-image offset (c0, c1) online in the window. "
         "Off by default: on a rig without an offset (the synthetic world) the running "
         "estimate wanders and the loop-corrected demo gets worse; on (OFFSET_VO below) for a "
-        "rig with a rectification offset such as KITTI 01's (figures: README, Odometry)"
+        "rig with a rectification offset such as KITTI 01's (figures: docs/RESULTS.md, Odometry)"
     )
     estimate_rig_scale: bool = Field(
         True, description="estimate c1 too (else only the shift c0; c1 stays at its initial value)"
@@ -243,5 +243,5 @@ class MonoVOConfig(BaseModel):
 OFFSET_VO: dict = {"output": "latest", "local_ba": {"estimate_rig_offset": True}}
 """StereoVOConfig overrides for a rig whose right image carries a rectification offset
 (`StereoVOConfig.model_validate(OFFSET_VO)`, or `stereo_vo:` in a run's YAML): the window
-estimates it online (drift with and without it: README, tests/test_stereo_vo.py)."""
+estimates it online (drift with and without it: docs/RESULTS.md, tests/test_stereo_vo.py)."""
 

@@ -184,7 +184,7 @@ def test_euroc_loop_pairs():
         R = poses[a, :3, :3].T @ poses[b, :3, :3]
         return np.degrees(np.arccos((np.trace(R) - 1) / 2))
 
-    assert angle(0, 1) == pytest.approx(37.5, abs=0.1)  # README figures
+    assert angle(0, 1) == pytest.approx(37.5, abs=0.1)  # docs/RESULTS.md figures
     assert angle(2, 3) == pytest.approx(15.6, abs=0.1)
     assert angle(0, 2) > 140
 
@@ -282,7 +282,7 @@ def test_kaist03_scans():
     np.testing.assert_allclose(s.gt_poses[:, :3], rows)
     np.testing.assert_allclose(s.timestamps, np.loadtxt(path / "times.txt")[:21])
     steps = np.linalg.norm(np.diff(s.gt_poses[:, :3, 3], axis=0), axis=1)
-    assert np.all((steps > 0.5) & (steps < 2.0))  # keyframes about 1 m apart (README)
+    assert np.all((steps > 0.5) & (steps < 2.0))  # keyframes about 1 m apart (docs/RESULTS.md)
     np.testing.assert_allclose(s.calibration.T_cam_lidar, np.eye(4))
     frame = s[20]
     assert frame.left.shape == (0, 0) and frame.right is None

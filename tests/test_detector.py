@@ -269,7 +269,7 @@ def test_local_pixel_cap_lowers_the_scale_of_large_images_only():
 
 @pytest.mark.slow
 def test_realtime_preset_keeps_euroc_pair_and_rejects_non_loop():
-    """The realtime preset's price, measured (README): EuRoC img_0/img_1 falls from 32 to
+    """The realtime preset's price, measured (docs/RESULTS.md): EuRoC img_0/img_1 falls from 32 to
     about 21 inliers, under tau (that loop is missed); img_2/img_3 (57 -> ~50) still passes
     and the non-loop stays at 0."""
     from loopclosure.features import build_extractor

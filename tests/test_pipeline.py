@@ -148,26 +148,51 @@ def test_run_sequence_lidar_odometry(synthetic_kitti, tmp_path):
 
 
 @pytest.mark.slow
-def test_overlapped_pipeline_gives_the_sequential_result(synthetic_small):
-    """Front half in a worker thread or inline: the same loops and, to 1e-9, the same poses
-    (each half keeps its order, and every random step is seeded per call)."""
+def _small_world_run(world, overlap: bool):
+    """Stereo VO + detector (psi 10 s) + loop pose + graph over `synthetic_small`."""
+    from loopclosure.detector import LoopDetector
+
     cfg = SlamConfig()
     cfg.detector.psi_s = 10.0
-    results = {}
-    for overlap in (False, True):
-        seq = load_sequence("kitti", synthetic_small, sequence="00")
-        from loopclosure.detector import LoopDetector
+    seq = load_sequence("kitti", world, sequence="00")
+    odo = make_odometry_source("stereo", seq, cfg.stereo_vo)
+    pipe = Pipeline(seq, odo, LoopDetector(cfg.detector, fps=seq.fps), PoseGraph(cfg.graph),
+                    loop_pose_config=cfg.loop_pose, overlap=overlap)
+    return cfg, pipe.run()
 
-        odo = make_odometry_source("stereo", seq, cfg.stereo_vo)
-        pipe = Pipeline(seq, odo, LoopDetector(cfg.detector, fps=seq.fps), PoseGraph(cfg.graph),
-                        loop_pose_config=cfg.loop_pose, overlap=overlap)
-        results[overlap] = pipe.run()
-    seq_run, par_run = results[False], results[True]
+
+@pytest.fixture(scope="module")
+def small_sequential_run(synthetic_small):
+    return _small_world_run(synthetic_small, overlap=False)
+
+
+def test_overlapped_pipeline_gives_the_sequential_result(synthetic_small, small_sequential_run):
+    """Front half in a worker thread or inline: the same loops and, to 1e-9, the same poses
+    (each half keeps its order, and every random step is seeded per call)."""
+    _cfg, seq_run = small_sequential_run
+    _cfg, par_run = _small_world_run(synthetic_small, overlap=True)
     assert len(seq_run.accepted_loops) >= 3
     assert [(lp.query_index, lp.match_index, lp.accepted, lp.reason) for lp in seq_run.loops] \
         == [(lp.query_index, lp.match_index, lp.accepted, lp.reason) for lp in par_run.loops]
     np.testing.assert_allclose(par_run.corrected_poses, seq_run.corrected_poses, atol=1e-9)
     np.testing.assert_allclose(par_run.odometry_poses, seq_run.odometry_poses, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_embedding_example_gives_the_pipeline_result(synthetic_small, small_sequential_run):
+    """examples/embed.py (the README's detector -> loop pose -> graph loop, by hand) gives the
+    Pipeline's trajectory on a stereo-only world: the library pieces compose as documented."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+    import embed
+
+    cfg, result = small_sequential_run
+    odometry, corrected, n_loops = embed.correct(synthetic_small, detector_config=cfg.detector)
+    assert n_loops == len(result.accepted_loops) >= 3
+    np.testing.assert_allclose(odometry, result.odometry_poses, atol=1e-9)
+    np.testing.assert_allclose(corrected, result.corrected_poses, atol=1e-9)
 
 
 class _BrokenOdometry:

@@ -285,7 +285,7 @@ def test_kitti_seq2_raw_drift(kitti_runs):
     normalised x), which stretches far points most; the window BA estimates that offset
     online. With the PnP consensus polished by LM (OpenCV's EPnP re-fit lost frames 23-24 and
     gave bad poses elsewhere, see `odometry.pnp.pnp_ransac`) the raw drift is 1.86 %, asserted
-    at <= 2 %: the issue's 1.5 % target is NOT reached (see the README). Rotation stays
+    at <= 2 %: the issue's 1.5 % target is NOT reached (see docs/RESULTS.md). Rotation stays
     within 1 deg."""
     gt, est, steps, c = kitti_runs["seq2"]
     assert all(s.ok for s in steps), [(s.index, s.reason) for s in steps if not s.ok]

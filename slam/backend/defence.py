@@ -1,6 +1,6 @@
 """The false-loop defence: which offered loops enter the pose graph, and which leave it.
 
-Decisions for each offered loop, in this order (the design and why: README, "Back end"):
+Decisions for each offered loop, in this order (the design and why: docs/RESULTS.md, "Back end"):
 1. Consistency among loops first (`slam.backend.outliers.ConsistencySet`): PCM over cycles
    whose odometry legs are short, weighed by the reported covariance plus the drift model, so
    a group of true loops is recognised however far the odometry has drifted. A loop needs
