@@ -17,7 +17,6 @@ bias of 0.01 deg per frame, about 50 m of dead-reckoning ATE on KITTI 00.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import logging
 from pathlib import Path
@@ -26,6 +25,7 @@ from slam.backend.graph_types import GraphConfig, loop_row
 from slam.backend.simulation import LoopSimConfig, OdometrySimConfig, SimConfig, simulate
 from slam.backend.study import OnlineResult, oracle_poses, run_online
 from slam.datasets.loop_truth import load_loop_matrix
+from slam.loop_table import write_loops_csv
 from slam.metrics import ate
 from slam.trajectory import read_kitti_poses
 
@@ -40,17 +40,20 @@ log = logging.getLogger("kitti00_backend")
 def write_outputs(out: Path, tag: str, gt, run, result: OnlineResult) -> None:
     result.graph.write_poses(out / f"poses_{tag}.txt")
     result.graph.write_poses(out / f"poses_{tag}_tum.txt", fmt="tum")
-    with (out / f"loops_{tag}.csv").open("w", newline="") as fh:
-        rows = [loop_row(r) | {"true_loop": int(t), "kind": k}
-                for r, t, k in zip(result.loops, result.truth, result.kinds, strict=True)]
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else ["loop_id"])
-        writer.writeheader()
-        writer.writerows(rows)
-    from slam.plots import plot_trajectories
+    rows = []
+    for r, t, k in zip(result.loops, result.truth, result.kinds, strict=True):
+        row = loop_row(r)
+        row.gt_loop = bool(t)
+        row.method = f"{row.method} ({k})" if k else row.method
+        rows.append(row)
+    write_loops_csv(out / f"loops_{tag}.csv", rows)
+    from slam.plots import loop_verdicts, plot_trajectories
 
-    edges = [(r.query_index, r.match_index) for r in result.loops if r.status == "accepted"]
+    edges = [(r.query, r.match) for r in rows]
+    verdicts = loop_verdicts([r.graph_accepted for r in rows], [r.gt_loop for r in rows])
     plot_trajectories(out / f"trajectory_{tag}.png", gt=gt, odometry=run.dead_reckoning,
-                      corrected=result.poses, loops=edges, title=f"KITTI 00 back end ({tag})")
+                      corrected=result.poses, loops=edges, verdicts=verdicts,
+                      title=f"KITTI 00 back end ({tag})")
 
 
 def main(argv: list[str] | None = None) -> dict:

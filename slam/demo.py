@@ -39,11 +39,17 @@ def run_demo(out: str | Path = "runs/demo", frames: int = 600, seed: int = 0,
     t0 = time.perf_counter()
     prepare_run_folder(out, overwrite)
     world = ensure_world(out / "world", frames, seed)
+    render_s = round(time.perf_counter() - t0, 3)
     config = SlamConfig()
-    summary = run_sequence("kitti", world, out, config=config, sequence="00")
+    summary = run_sequence("kitti", world, out, config=config, sequence="00",
+                           dataset_name=f"synthetic revisit town ({frames} frames, seed {seed})",
+                           command="demo", summary_extra={
+                               "demo": {"frames": frames, "seed": seed, "world": str(world),
+                                        "render_s": render_s}})
     print()
     print("fildslam demo: synthetic revisit town, stereo VO + FILD++ + iSAM2")
     print(format_summary(summary))
     print(f"wall time: {time.perf_counter() - t0:.0f} s; outputs in {out} "
-          "(trajectory.png, ate_along_path.png, pr_curve.png, timing.png, summary.json)")
+          "(see docs/outputs.md: trajectory.png, ate_along_path.png, pr_curve.png, "
+          "similarity.png, timing.png, loops.csv, summary.json)")
     return summary

@@ -1,18 +1,17 @@
 """`fildslam loops`: run the FILD++ detector alone over a sequence and evaluate it.
 
-Writes DIR/loops.csv (one row per query), DIR/summary.json (recall at 100 % precision, the
-detector's precision / recall at its own tau, timing per stage, the config) and DIR/pr.png.
+Writes DIR/loops.csv (one row per query, the common schema of slam/loop_table.py),
+DIR/summary.json (recall at 100 % precision, the detector's precision / recall at its own
+tau, timing per stage, the config), DIR/pr.png and DIR/similarity.png (docs/outputs.md).
 Ground truth: `gt` (.mat/.npy/.txt), else PATH/loops/SEQUENCE.npy when the layout has one
 (the synthetic world writes it); without ground truth only counts and timings are reported.
 """
 
 from __future__ import annotations
 
-import csv
 import inspect
-import io
-import json
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
@@ -25,16 +24,14 @@ from loopclosure.evaluation import (
     precision_recall_curve,
     temporal_scores,
 )
-from slam.datasets.base import DatasetError
+from slam.datasets.base import DatasetError, Sequence
 from slam.datasets.factory import get_loader, load_sequence
 from slam.datasets.loop_truth import load_loop_matrix
-from slam.run_folder import atomic_write_text, prepare_run_folder
+from slam.loop_table import LoopRow, candidate_pairs, write_loops_csv
+from slam.run_folder import prepare_run_folder
+from slam.summary import input_paths, run_info, write_summary
 
 log = logging.getLogger(__name__)
-
-CSV_FIELDS = ["query", "match", "accepted", "similarity", "inliers", "reason"] + [
-    f"{s}_ms" for s in STAGES
-]
 
 
 def _resolve_config(config: str | Path | DetectorConfig | None) -> DetectorConfig:
@@ -94,17 +91,31 @@ def run_detector(seq, detector: LoopDetector, max_frames: int | None, progress: 
     return results
 
 
-def _write_csv(path: Path, results) -> None:
-    buf = io.StringIO(newline="")
-    w = csv.writer(buf)
-    w.writerow(CSV_FIELDS)
+def detector_rows(results, timestamps: np.ndarray, gt: np.ndarray | None,
+                  gt_tolerance_frames: int = 0) -> list[LoopRow]:
+    """One loops.csv row per query: its best candidate (match empty when none), the
+    detector's verdict and reason, and the GT label when there is ground truth."""
+    rows = []
     for r in results:
-        w.writerow(
-            [r.query_index, -1 if r.match_index is None else r.match_index, int(r.accepted),
-             f"{r.similarity:.5f}", r.n_inliers, r.reason]
-            + [f"{r.timings_ms.get(s, 0.0):.3f}" for s in STAGES]
-        )
-    atomic_write_text(path, buf.getvalue())
+        m = r.match_index
+        truth = None
+        if gt is not None and m is not None:
+            truth = bool(is_true_positive(gt, [r.query_index], [m], gt_tolerance_frames)[0])
+        rows.append(LoopRow(
+            query=r.query_index, match=m, query_time_s=float(timestamps[r.query_index]),
+            match_time_s=None if m is None else float(timestamps[m]),
+            similarity=float(r.similarity), inliers=int(r.n_inliers),
+            detector_accepted=bool(r.accepted), gt_loop=truth, reason=r.reason))
+    return rows
+
+
+def dataset_title(kind: str, path: Path, sequence: Sequence) -> str:
+    """Plot titles' name of a dataset: the sequence's name, or "synthetic world ..." for a
+    world rendered by `fildslam synth` (which the kitti loader would call kitti_00)."""
+    marker = Path(path) / "sequences" / sequence.name.removeprefix("kitti_") / "synthetic.json"
+    if kind == "kitti" and marker.is_file():
+        return f"synthetic world {Path(path).name} ({sequence.name})"
+    return sequence.name
 
 
 def evaluate_results(
@@ -166,6 +177,7 @@ def run_loops(
         raise ValueError(f"stride must be >= 1, got {stride}")
     from slam.threads import apply_thread_budget
 
+    t_start = time.perf_counter()
     out = prepare_run_folder(out, overwrite)
     budget = apply_thread_budget(threads)  # before the detector compiles its CNN
     cfg = _resolve_config(config)
@@ -173,8 +185,15 @@ def run_loops(
     gt_matrix, gt_path = find_loop_truth(Path(path), sequence, gt, len(seq))
     detector = LoopDetector(cfg, fps=seq.fps / stride, image_provider=lambda i: seq[i].left)
     results = run_detector(seq, detector, max_frames, progress, stride)
-    _write_csv(out / "loops.csv", results)
+    rows = detector_rows(results, seq.timestamps, gt_matrix, gt_tolerance_frames)
+    write_loops_csv(out / "loops.csv", rows)
+    n_frames = len(seq) if max_frames is None else min(len(seq), int(max_frames))
+    name = dataset_title(kind, Path(path), seq)
+    inputs = input_paths(path=path, config=config if isinstance(config, str | Path)
+                         and Path(config).is_file() else None, gt_loops=gt_path)
     summary = {
+        **run_info("loops", kind, name, {**inputs, "sequence": sequence}, seq.fps, n_frames,
+                   t_start),
         "kind": kind,
         "path": str(path),
         "sequence": sequence,
@@ -188,15 +207,35 @@ def run_loops(
         "thread_budget": budget,
         "config": cfg.model_dump(mode="json"),
     }
-    pr = summary.get("pr_curve")
-    if pr and pr["precision"]:
-        try:
-            from slam.plots import plot_pr_curve
-
-            plot_pr_curve(out / "pr.png", np.asarray(pr["precision"]), np.asarray(pr["recall"]),
-                          label=f"FILD++ ({cfg.features.backbone})", title=f"Loops {sequence}")
-            summary["pr_plot"] = str(out / "pr.png")
-        except ImportError as exc:  # plots are optional output
-            log.warning("no PR plot: %s", exc)
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    summary["plots"] = _write_plots(out, results, rows, summary, gt_matrix, n_frames,
+                                    f"FILD++ ({cfg.features.backbone})", name)
+    summary["wall_time_s"] = round(time.perf_counter() - t_start, 3)
+    write_summary(out, summary)
     return summary
+
+
+def _write_plots(out: Path, results, rows: list[LoopRow], summary: dict, gt, n_frames: int,
+                 label: str, name: str) -> list[str]:
+    """pr.png (with loop GT and detections) and similarity.png (with candidates); names
+    written. Plots are optional output: without matplotlib they are skipped, logged."""
+    try:
+        from slam import plots
+    except ImportError as exc:
+        log.warning("no plots: %s", exc)
+        return []
+    written = []
+    if plots.plot_pr_summary(out / "pr.png", summary, label,
+                             f"{name}: loop detection") is not None:
+        summary["pr_plot"] = str(out / "pr.png")
+        written.append("pr.png")
+    q, m, s = candidate_pairs(results)
+    if q.size:
+        found = [r for r in rows if r.detector_accepted]
+        plots.plot_similarity_matrix(
+            out / "similarity.png", n_frames, q, m, s, loops=[(r.query, r.match) for r in found],
+            verdicts=plots.loop_verdicts([True] * len(found), [r.gt_loop for r in found]),
+            gt=gt, title=f"{name}: loop similarity")
+        written.append("similarity.png")
+    else:
+        log.info("similarity.png skipped: the detector retrieved no candidates")
+    return written

@@ -1,4 +1,5 @@
-"""Everything a run leaves in its output folder: poses, loops, graph, summary, plots.
+"""Everything a run leaves in its output folder: poses, loops, graph, summary, plots
+(each file documented in docs/outputs.md).
 
 Writing is kept apart from the pipeline so a result can be saved, re-plotted or compared
 without re-running it.
@@ -6,18 +7,17 @@ without re-running it.
 
 from __future__ import annotations
 
-import csv
-import io
-import json
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
 
 from slam import plots
+from slam.loop_table import LoopRow, candidate_pairs, sigmas_of, write_loops_csv
 from slam.metrics import ate, kitti_segment_errors, path_distances, rotation_angles
-from slam.pipeline import STAGES, PipelineResult
-from slam.run_folder import atomic_write_text
+from slam.pipeline import STAGES, LoopEvent, PipelineResult
+from slam.summary import write_summary
 from slam.trajectory import write_kitti_poses, write_tum_poses
 
 log = logging.getLogger(__name__)
@@ -80,38 +80,43 @@ def _angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(rotation_angles(R[None])[0]))
 
 
-def write_loops_csv(path: Path, rows: list[dict]) -> Path:
-    fields = ["query", "match", "inliers", "similarity", "pose_ok", "accepted", "method",
-              "reason", "gt_loop", "gt_distance_m", "gt_angle_deg", "pose_err_m",
-              "pose_err_deg"]
-    buf = io.StringIO(newline="")
-    w = csv.DictWriter(buf, fieldnames=fields, restval="")
-    w.writeheader()
-    for row in rows:
-        w.writerow({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in row.items()})
-    return atomic_write_text(path, buf.getvalue())
+def loop_status(lp: LoopEvent) -> str:
+    """The graph's verdict on a detector loop: accepted, rejected, skipped or no pose."""
+    if lp.skipped:
+        return "skipped"
+    if not lp.pose_ok:
+        return "no pose"
+    return "accepted" if lp.accepted else "rejected"
 
 
-def loop_rows(result: PipelineResult, gt_loops: np.ndarray | None, tolerance: int) -> list[dict]:
-    """One row per detector loop: its verdicts and, where GT exists, its truth."""
+def loop_rows(result: PipelineResult, gt_loops: np.ndarray | None, tolerance: int
+              ) -> list[LoopRow]:
+    """One loops.csv row per detector loop: times, verdicts, the loop pose and its sigmas
+    and, where GT exists, its truth and geometry."""
     rows = []
+    ts = result.timestamps
     for lp in result.loops:
         truth = loop_truth(gt_loops, lp.query_index, lp.match_index, tolerance)
-        rows.append({"query": lp.query_index, "match": lp.match_index,
-                     "inliers": lp.n_inliers, "similarity": lp.similarity,
-                     "pose_ok": int(lp.pose_ok), "accepted": int(lp.accepted),
-                     "method": lp.method, "reason": lp.reason,
-                     "gt_loop": "" if truth is None else int(truth),
-                     **loop_geometry(result.gt_poses, lp)})
+        rows.append(LoopRow(
+            query=lp.query_index, match=lp.match_index, query_time_s=float(ts[lp.query_index]),
+            match_time_s=float(ts[lp.match_index]), similarity=lp.similarity,
+            inliers=lp.n_inliers, detector_accepted=True, graph_accepted=lp.accepted,
+            graph_status=loop_status(lp), gt_loop=truth, reason=lp.reason, method=lp.method,
+            T_match_query=lp.T_match_query, sigmas=sigmas_of(lp.covariance),
+            **loop_geometry(result.gt_poses, lp)))
     return rows
 
 
 def write_run_outputs(result: PipelineResult, out: str | Path, graph, config_dump: dict,
                       gt_loops: np.ndarray | None = None, tolerance_frames: int = 0,
-                      extra: dict | None = None) -> dict:
+                      extra: dict | None = None, info: dict | None = None,
+                      t_start: float | None = None) -> dict:
     """Write poses (KITTI + TUM), loops.csv, graph.g2o, PNG plots and, last, summary.json
     (its presence marks a complete run), each file atomically.
 
+    info: `slam.summary.run_info` keys, put first in the summary (its dataset_kind picks the
+    top view's ground plane, its fps the timing plot's real-time line, its dataset_name the
+    titles); t_start: time.perf_counter() at the start, for wall_time_s.
     Returns the summary dict (also written to summary.json).
     """
     out = Path(out)
@@ -125,8 +130,9 @@ def write_run_outputs(result: PipelineResult, out: str | Path, graph, config_dum
     graph.write_g2o(out / "graph.g2o")
 
     accepted = result.accepted_loops
-    kept = [r for r in rows if r["accepted"]]
+    kept = [r for r in rows if r.graph_accepted]
     summary: dict = {
+        **(info or {}),
         "sequence": result.sequence_name,
         "n_frames": len(result.odometry_poses),
         "n_loops_detected": len(result.loops),
@@ -138,37 +144,63 @@ def write_run_outputs(result: PipelineResult, out: str | Path, graph, config_dum
         "timing_ms": timing_summary(result.timings_ms),
     }
     if gt_loops is not None:
-        summary["n_loops_accepted_unlabelled"] = int(sum(r["gt_loop"] == 0 for r in kept))
+        summary["n_loops_accepted_unlabelled"] = int(sum(r.gt_loop is False for r in kept))
     if result.gt_poses is not None and kept:
-        summary["accepted_loop_max_gt_distance_m"] = max(r["gt_distance_m"] for r in kept)
-        summary["accepted_loop_max_gt_angle_deg"] = max(r["gt_angle_deg"] for r in kept)
-        summary["accepted_loop_max_pose_err_m"] = max(r["pose_err_m"] for r in kept)
-        summary["accepted_loop_max_pose_err_deg"] = max(r["pose_err_deg"] for r in kept)
+        for key in ("gt_distance_m", "gt_angle_deg", "pose_err_m", "pose_err_deg"):
+            summary[f"accepted_loop_max_{key}"] = max(getattr(r, key) for r in kept)
     summary.update(extra or {})
     summary["config"] = config_dump
-    _write_plots(out, result, summary.get("pr_curve"))
-    atomic_write_text(out / "summary.json",
-                      json.dumps(summary, indent=2, default=_json_default))
+    summary["plots"] = write_run_plots(out, result, rows, summary, gt_loops)
+    if t_start is not None:
+        summary["wall_time_s"] = round(time.perf_counter() - t_start, 3)
+    write_summary(out, summary)
     return summary
 
 
-def _write_plots(out: Path, result: PipelineResult, pr_curve: dict | None = None) -> None:
-    edges = [(lp.query_index, lp.match_index) for lp in result.accepted_loops]
+def _verdicts(rows: list[LoopRow]) -> list[str]:
+    return plots.loop_verdicts([r.graph_accepted for r in rows], [r.gt_loop for r in rows])
+
+
+def write_run_plots(out: Path, result: PipelineResult, rows: list[LoopRow], summary: dict,
+                    gt_loops: np.ndarray | None = None) -> list[str]:
+    """trajectory.png, ate_along_path.png (with GT poses), timing.png, pr_curve.png (with
+    loop GT), similarity.png (with detector candidates); returns the names written. A plot
+    without data (no loops, no labels) is skipped with a log message."""
+    name = summary.get("dataset_name") or result.sequence_name
+    frame = plots.world_frame(summary.get("dataset_kind"))
+    a, b = (plots.AXIS_NAMES[i] for i in plots.ground_plane(frame))
+    shown = [r for r in rows if r.graph_status != "skipped"]
+    written = ["trajectory.png"]
     plots.plot_trajectories(out / "trajectory.png", gt=result.gt_poses,
                             odometry=result.odometry_poses, corrected=result.corrected_poses,
-                            loops=edges, title=f"{result.sequence_name}: top view")
+                            loops=[(r.query, r.match) for r in shown], verdicts=_verdicts(shown),
+                            frame=frame, title=f"{name}: top view ({a}-{b} ground plane)")
     if result.gt_poses is not None:
         align = "none" if len(result.gt_poses) < 3 else "se3"
-        errors = {name: _ate_errors(p, result.gt_poses, align)
-                  for name, p in (("odometry", result.odometry_poses),
-                                  ("corrected", result.corrected_poses))}
+        errors = {k: _ate_errors(p, result.gt_poses, align)
+                  for k, p in (("odometry", result.odometry_poses),
+                               ("corrected", result.corrected_poses))}
         plots.plot_ate_along_path(out / "ate_along_path.png", errors,
-                                  path_distances(result.gt_poses))
+                                  path_distances(result.gt_poses), title=f"{name}: ATE")
+        written.append("ate_along_path.png")
+    fps = summary.get("fps")
     plots.plot_timing(out / "timing.png", {k: v for k, v in result.timings_ms.items()
-                                           if k in STAGES and k != "total"})
-    if pr_curve is not None:
-        plots.plot_pr_curve(out / "pr_curve.png", np.array(pr_curve["precision"]),
-                            np.array(pr_curve["recall"]), label="FILD++")
+                                           if k in STAGES and k != "total"},
+                      title=f"{name}: per-frame time", budget_ms=1000.0 / fps if fps else None)
+    written.append("timing.png")
+    if plots.plot_pr_summary(out / "pr_curve.png", summary, "FILD++",
+                             f"{name}: loop detection") is not None:
+        written.append("pr_curve.png")
+    q, m, s = candidate_pairs(result.detector_results)
+    if q.size:
+        plots.plot_similarity_matrix(
+            out / "similarity.png", len(result.odometry_poses), q, m, s,
+            loops=[(r.query, r.match) for r in shown], verdicts=_verdicts(shown), gt=gt_loops,
+            title=f"{name}: loop similarity")
+        written.append("similarity.png")
+    else:
+        log.info("similarity.png skipped: the detector retrieved no candidates")
+    return written
 
 
 def _ate_errors(poses: np.ndarray, gt: np.ndarray, align: str) -> np.ndarray:
@@ -176,13 +208,3 @@ def _ate_errors(poses: np.ndarray, gt: np.ndarray, align: str) -> np.ndarray:
         return ate(poses, gt, align=align).errors
     except ValueError:
         return ate(poses, gt, align="none").errors
-
-
-def _json_default(obj):
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"not JSON serialisable: {type(obj)}")

@@ -65,6 +65,7 @@ class LoopEvent:
     reason: str
     method: str = ""
     T_match_query: np.ndarray | None = None
+    covariance: np.ndarray | None = None
     skipped: bool = False
 
 
@@ -303,7 +304,8 @@ def _loop_event(record: FrameRecord) -> LoopEvent:
     return LoopEvent(query_index=loop.query_index, match_index=int(loop.match_index),
                      n_inliers=loop.n_inliers, similarity=loop.similarity, pose_ok=pose.ok,
                      accepted=accepted, reason=reason, method=pose.method,
-                     T_match_query=pose.T_match_query if pose.ok else None)
+                     T_match_query=pose.T_match_query if pose.ok else None,
+                     covariance=pose.covariance if pose.ok else None)
 
 
 def _progress_bar(total: int, name: str):

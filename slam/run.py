@@ -7,6 +7,7 @@ point composes the stages the same way.
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 
 from slam.backend.graph import PoseGraph
@@ -38,16 +39,22 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
                  sequence: str = "00", odometry: str | None = None,
                  gt_loops_path: str | Path | None = None, max_frames: int | None = None,
                  threads: int | None = None, overwrite: bool = False,
-                 save_map: str | Path | None = None, **loader_options) -> dict:
+                 save_map: str | Path | None = None, dataset_name: str | None = None,
+                 command: str = "run", summary_extra: dict | None = None,
+                 **loader_options) -> dict:
     """Load a sequence, run the pipeline, write every output into `out`; returns the summary.
     `threads` overrides config.run.threads (the process thread budget, slam/threads.py).
     `out` is checked before any work: a folder holding another run is refused unless
     `overwrite` (slam/run_folder.py). `save_map`: write a session map there for
-    relocalisation (slam/maps/session.py)."""
-    from slam.loops import evaluate_results, find_loop_truth, open_sequence
+    relocalisation (slam/maps/session.py). dataset_name: the plots' titles and the
+    summary's dataset_name (default: `dataset_title`); command and summary_extra go into
+    summary.json (docs/outputs.md)."""
+    from slam.loops import dataset_title, evaluate_results, find_loop_truth, open_sequence
     from slam.run_folder import prepare_run_folder
+    from slam.summary import input_paths, run_info
     from slam.threads import apply_thread_budget, pipeline_threads
 
+    t_start = time.perf_counter()
     prepare_run_folder(out, overwrite)
     if save_map is not None and Path(save_map).exists() and not Path(save_map).is_dir():
         raise ValueError(f"--save-map {save_map} is a file, not a folder")
@@ -65,7 +72,7 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         config = config.model_copy(update={"run": config.run.model_copy(update=updates)})
         SlamConfig.model_validate(config.model_dump())  # re-check the changed fields
     seq = open_sequence(kind, Path(path), sequence, **loader_options)
-    gt_loops, _ = find_loop_truth(Path(path), sequence, gt_loops_path, len(seq))
+    gt_loops, gt_file = find_loop_truth(Path(path), sequence, gt_loops_path, len(seq))
     # before the detector compiles its CNN; half the cores each when the halves overlap
     budget = apply_thread_budget(pipeline_threads(config.run.threads, config.run.overlap))
     pipeline = build_pipeline(seq, config)
@@ -84,8 +91,13 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         save_session_map(save_map, pipeline.detector, result.corrected_poses, kind, path,
                          sequence, seq.calibration)
         extra["session_map"] = str(save_map)
+    extra.update(summary_extra or {})
+    info = run_info(command, kind, dataset_name or dataset_title(kind, Path(path), seq),
+                    input_paths(path=path, config=config_path, gt_loops=gt_file),
+                    seq.fps, len(result.odometry_poses), t_start)
+    info["inputs"]["sequence"] = sequence
     return write_run_outputs(result, out, pipeline.graph, config.model_dump(mode="json"),
-                             gt_loops=gt_loops, extra=extra)
+                             gt_loops=gt_loops, extra=extra, info=info, t_start=t_start)
 
 
 def format_summary(summary: dict) -> str:

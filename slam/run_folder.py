@@ -21,6 +21,7 @@ RUN_OUTPUTS = (
     "poses_odometry.txt", "poses_corrected.txt",
     "poses_odometry_tum.txt", "poses_corrected_tum.txt",
     "trajectory.png", "ate_along_path.png", "timing.png", "pr_curve.png", "pr.png",
+    "similarity.png",
 )
 _TMP_TAG = ".fildslam-tmp"
 

@@ -392,9 +392,9 @@ def test_synthetic_world_recall_at_full_precision(synthetic_kitti, tmp_path):
     GT's 6 m / 40 deg rule excludes (e.g. far apart looking down the same street, or close at
     more than 40 deg). So every accepted detection must at least be physically close.
     """
-    import csv
     import json
 
+    from slam.loop_table import read_loops_csv
     from slam.loops import run_loops
 
     out = tmp_path / "loops"
@@ -410,9 +410,8 @@ def test_synthetic_world_recall_at_full_precision(synthetic_kitti, tmp_path):
     assert set(saved["timing_ms"]) == set(STAGES)
     assert DetectorConfig.model_validate(saved["config"]) == DetectorConfig()
     poses = np.loadtxt(synthetic_kitti / "poses" / "00.txt").reshape(-1, 3, 4)
-    with (out / "loops.csv").open() as fh:
-        accepted = [(int(r["query"]), int(r["match"])) for r in csv.DictReader(fh)
-                    if r["accepted"] == "1"]
+    accepted = [(r.query, r.match) for r in read_loops_csv(out / "loops.csv")
+                if r.detector_accepted]
     assert len(accepted) == summary["n_detections"]
     for q, m in accepted:
         dist = np.linalg.norm(poses[q, :, 3] - poses[m, :, 3])

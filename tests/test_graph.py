@@ -16,6 +16,7 @@ from slam.backend.graph_io import load_g2o
 from slam.backend.graph_types import GraphConfig, robust_model
 from slam.backend.outliers import OutlierConfig
 from slam.backend.simulation import compose_steps
+from slam.loop_table import LOOP_CSV_COLUMNS, read_loops_csv
 from slam.trajectory import read_kitti_poses, read_tum_poses
 
 ODO_COV = np.diag([1e-3**2] * 3 + [0.02**2] * 3)
@@ -189,10 +190,17 @@ def test_exports_g2o_poses_and_loop_list(tmp_path):
     np.testing.assert_allclose(kitti, graph.poses(), atol=1e-9)
     np.testing.assert_allclose(tum, graph.poses(), atol=1e-9)
     rows = json.loads(graph.write_loops(tmp_path / "loops.json").read_text())
-    assert [r["status"] for r in rows] == [r.status for r in graph.loops()]
+    assert [r["graph_status"] for r in rows] == [r.status for r in graph.loops()]
+    assert [r["graph_accepted"] for r in rows] == [r.status == "accepted" for r in graph.loops()]
     csv_text = graph.write_loops(tmp_path / "loops.csv").read_text().splitlines()
-    assert csv_text[0].startswith("loop_id,query_index,match_index,status")
-    assert len(csv_text) == 1 + len(rows)
+    assert tuple(csv_text[0].split(",")) == LOOP_CSV_COLUMNS
+    read = read_loops_csv(tmp_path / "loops.csv")
+    assert len(read) == len(rows) == len(graph.loops())
+    for row, rec in zip(read, graph.loops(), strict=True):
+        assert (row.query, row.match, row.graph_status) == (rec.query_index, rec.match_index,
+                                                            rec.status)
+        np.testing.assert_allclose(row.T_match_query, rec.T_match_query, atol=1e-8)
+        np.testing.assert_allclose(row.sigmas, np.sqrt(np.diag(rec.covariance)), rtol=1e-8)
 
 
 def test_bad_input_names_the_problem():

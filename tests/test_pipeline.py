@@ -19,7 +19,8 @@ from slam.run import run_sequence
 
 OUTPUT_FILES = ["poses_odometry.txt", "poses_corrected.txt", "poses_odometry_tum.txt",
                 "poses_corrected_tum.txt", "loops.csv", "graph.g2o", "summary.json",
-                "trajectory.png", "ate_along_path.png", "timing.png", "pr_curve.png"]
+                "trajectory.png", "ate_along_path.png", "timing.png", "pr_curve.png",
+                "similarity.png"]
 
 
 @pytest.fixture(scope="module")
@@ -66,12 +67,11 @@ def test_no_false_loop_survives(full_run):
     # unlabelled real revisits are few among the loops the graph used or found redundant
     # (`wants_loop` skips the pose of a loop next to an accepted one, so the accepted count
     # alone shrinks by design)
-    import csv
+    from slam.loop_table import read_loops_csv
 
-    with (_out / "loops.csv").open() as fh:
-        used = [r for r in csv.DictReader(fh)
-                if r["accepted"] == "1" or r["reason"].startswith("skipped")]
-    assert sum(r["gt_loop"] == "0" for r in used) <= 0.1 * len(used)
+    used = [r for r in read_loops_csv(_out / "loops.csv")
+            if r.graph_accepted or r.graph_status == "skipped"]
+    assert sum(r.gt_loop is False for r in used) <= 0.1 * len(used)
 
 
 def test_run_writes_every_output(full_run):

@@ -3,15 +3,12 @@ the GTSAM settings / factors built from a config, and the loop list file: the st
 parts of `slam.backend.graph` (which keeps the iSAM2 state and the online loop bookkeeping).
 
 `GraphConfig` is composed into `slam.config.SlamConfig`; `LoopRecord` / `LoopDecision` are what
-`PoseGraph.add_loop` / `PoseGraph.loops` hand out; `loop_row` is one flat row of the loop list
-that `write_loop_list` writes as .csv or .json.
+`PoseGraph.add_loop` / `PoseGraph.loops` hand out; `loop_row` is a record as a row of the common
+loops.csv schema (slam/loop_table.py) that `write_loop_list` writes as .csv or .json.
 """
 
 from __future__ import annotations
 
-import csv
-import io
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -21,7 +18,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from slam.backend.outliers import OutlierConfig
-from slam.run_folder import atomic_write_text
+from slam.loop_table import LoopRow, sigmas_of, write_loops_csv, write_loops_json
 
 Kernel = Literal["cauchy", "huber", "geman-mcclure", "dcs", "none"]
 
@@ -183,30 +180,22 @@ def loop_factors(rec: LoopRecord, cfg: GraphConfig, robust: bool):
 
 
 # ----- loop list --------------------------------------------------------------------------
-LOOP_COLUMNS = ("loop_id", "query_index", "match_index", "status", "reason", "chi2",
-                "factor_index", "source", "tx", "ty", "tz")
-
-
-def loop_row(rec: LoopRecord) -> dict:
-    """One loop record as a flat, JSON-serialisable dict (translation of T_match_query)."""
-    t = rec.T_match_query[:3, 3]
-    return {"loop_id": rec.loop_id, "query_index": rec.query_index,
-            "match_index": rec.match_index, "status": rec.status, "reason": rec.reason,
-            "chi2": None if np.isnan(rec.chi2) else round(rec.chi2, 3),
-            "factor_index": rec.factor_index, "source": rec.source,
-            "tx": float(t[0]), "ty": float(t[1]), "tz": float(t[2])}
+def loop_row(rec: LoopRecord) -> LoopRow:
+    """One loop record as a row of the common loops.csv schema (slam/loop_table.py): the
+    graph's verdict and status, the source as method, T_match_query and its sigmas."""
+    return LoopRow(query=rec.query_index, match=rec.match_index,
+                   graph_accepted=rec.status == "accepted", graph_status=rec.status,
+                   reason=rec.reason, method=rec.source, T_match_query=rec.T_match_query,
+                   sigmas=sigmas_of(rec.covariance),
+                   chi2=None if np.isnan(rec.chi2) else float(rec.chi2))
 
 
 def write_loop_list(path: str | Path, records: list[LoopRecord]) -> Path:
-    """Loop records as a .csv or .json list (one `loop_row` each)."""
+    """Loop records as loops.csv (the common schema) or the same rows as .json."""
     path = Path(path)
     rows = [loop_row(r) for r in records]
     if path.suffix.lower() == ".json":
-        return atomic_write_text(path, json.dumps(rows, indent=1))
+        return write_loops_json(path, rows)
     if path.suffix.lower() != ".csv":
         raise ValueError(f"{path}: loop list must end in .csv or .json")
-    buf = io.StringIO(newline="")
-    writer = csv.DictWriter(buf, fieldnames=list(LOOP_COLUMNS))
-    writer.writeheader()
-    writer.writerows(rows)
-    return atomic_write_text(path, buf.getvalue())
+    return write_loops_csv(path, rows)
