@@ -27,7 +27,7 @@ RansacMethod = Literal["FM_RANSAC", "FM_LMEDS", "USAC_DEFAULT", "USAC_MAGSAC", "
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class HnswConfig(_Strict):

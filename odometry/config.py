@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field
 class TrackingConfig(BaseModel):
     """Corner detection (FAST, bucketed) and KLT tracking shared by stereo and mono VO."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     max_features: int = Field(1500, gt=0, description="cap on tracked features per frame")
     redetect_below: int = Field(1000, ge=0, description="re-detect when fewer are tracked")
@@ -47,7 +47,7 @@ class LocalBAConfig(BaseModel):
     (1, 1) px; KITTI snippets and the seed-0 world are held out.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     enabled: bool = Field(True, description="run the window BA on every keyframe")
     window_keyframes: int = Field(7, ge=2, description="keyframes in one window solve")
@@ -135,7 +135,7 @@ class StereoVOConfig(BaseModel):
     """Stereo VO: KLT tracks, KLT stereo disparity, PnP RANSAC + two-view BA per frame, a
     sliding-window stereo BA on keyframes (`local_ba`)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)
     stereo_levels: int = Field(4, ge=0, description="KLT levels for new corners' disparity")
@@ -208,17 +208,24 @@ class StereoVOConfig(BaseModel):
     fallback_trans_sigma_m: float = Field(1.0, gt=0, description="sigma of a failed step")
 
 
+SCALE_SIGMA_REL: dict[str, float] = {"gt_speed": 0.01, "external": 0.05, "unit": 1e3,
+                                     "free": 0.05}
+"""Default 1-sigma of a mono step's length along t, relative to |t|, per scale source."""
+
+
 class MonoVOConfig(BaseModel):
     """Monocular VO: KLT tracks, essential matrix RANSAC + recoverPose, user-named scale."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     tracking: TrackingConfig = Field(
         default_factory=lambda: TrackingConfig(fb_check_px=1.0),
         description="forward-backward check on: the essential matrix degenerates on bad tracks",
     )
-    scale_source: Literal["gt_speed", "external", "unit"] = Field(
-        "unit", description="where step(scale=...) comes from; 'unit' ignores it (|t| = 1)"
+    scale_source: Literal["gt_speed", "external", "unit", "free"] = Field(
+        "unit", description="where step(scale=...) comes from; 'unit' ignores it (|t| = 1); "
+        "'free' ignores it too: the first step is 1 unit and later steps keep that scale by "
+        "triangulation (odometry/mono_scale.py)"
     )
     ransac_threshold_px: float = Field(1.0, gt=0)
     ransac_confidence: float = Field(0.999, gt=0, lt=1)
@@ -229,9 +236,15 @@ class MonoVOConfig(BaseModel):
         1.0, ge=0, description="median flow below this: no reliable translation direction"
     )
     scale_sigma_rel: dict[str, float] = Field(
-        default_factory=lambda: {"gt_speed": 0.01, "external": 0.05, "unit": 1e3},
-        description="1-sigma of the step length along t, relative to |t|, per scale source",
+        default_factory=lambda: dict(SCALE_SIGMA_REL),
+        description="1-sigma of the step length along t, relative to |t|, per scale source "
+        "(a source left out takes its SCALE_SIGMA_REL default)",
     )
+    free_min_points: int = Field(
+        20, ge=3, description="'free' scale: fewer tracks with a depth from the previous step "
+        "than this, and the step keeps the previous step's length")
+    free_min_angle_deg: float = Field(
+        0.3, ge=0, description="'free' scale: rays meeting at less than this give no depth")
     sigma_floor_px: float = Field(0.05, gt=0)
     max_gap_frames: int = Field(
         5, ge=1, description="after this many failed frames, re-initialise instead of bridging"

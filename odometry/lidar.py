@@ -20,7 +20,7 @@ import numpy as np
 import open3d as o3d
 from kiss_icp.config import KISSConfig
 from kiss_icp.kiss_icp import KissICP
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
 from odometry.geometry import adjoint
@@ -36,6 +36,8 @@ class LidarOdometryConfig(BaseModel):
     initial_threshold is kiss-icp's first correspondence gate (m); the default 2 m also
     covers keyframe scans about 1 m apart (MulRan KAIST03 sample).
     """
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     max_range: float = Field(100.0, gt=0)
     min_range: float = Field(0.0, ge=0)

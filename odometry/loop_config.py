@@ -10,13 +10,15 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from pydantic import BaseModel, Field, PositiveInt
+from pydantic import BaseModel, ConfigDict, Field, PositiveInt
 
 from odometry.types import LoopPose
 
 
 class LoopPoseConfig(BaseModel):
     """Thresholds of the loop-pose stage (pixels, metres, degrees)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     min_points: int = Field(20, ge=6)  # 3-D points needed before PnP
     min_inliers: int = Field(15, ge=6)  # PnP inliers needed

@@ -4,7 +4,9 @@ A single camera gives rotation and the direction of translation only; the step l
 from a source the user names in `MonoVOConfig.scale_source`:
 - "gt_speed": `step(..., scale=d)` with d the true distance travelled since the previous frame,
 - "external": d from another sensor (e.g. LiDAR odometry),
-- "unit": |t| = 1 per step (the `scale` argument is ignored).
+- "unit": |t| = 1 per step (the `scale` argument is ignored),
+- "free": no scale needed: the first step is 1 unit long and later steps keep that scale by
+  triangulating the tracks (odometry/mono_scale.py); the `scale` argument is ignored.
 The source used is stated in `OdometryStep.reason` ("scale: gt_speed", "scale: previous ...").
 
 Covariance (GTSAM order (rx, ry, rz, tx, ty, tz), right perturbation of T_prev_curr, i.e. in
@@ -23,8 +25,9 @@ import time
 import cv2
 import numpy as np
 
-from odometry.config import MonoVOConfig
+from odometry.config import SCALE_SIGMA_REL, MonoVOConfig
 from odometry.geometry import se3_exp, se3_inverse
+from odometry.mono_scale import relative_scale, triangulate_depths
 from odometry.stereo import check_image, detect_corners, track_klt
 from odometry.types import OdometryStep
 
@@ -133,17 +136,25 @@ class MonoOdometry:
         self._shape: tuple[int, ...] | None = None
         self._prev: np.ndarray | None = None
         self._pts = np.zeros((0, 2), np.float32)
+        self._depth = np.zeros(0)  # per track: depth in the reference frame ('free' scale)
         self._velocity = np.eye(4)
         self._scale = 1.0
         self._T_ref_last = np.eye(4)
         self._gap_scale = 0.0  # metres travelled (as given) since the reference frame
         self._gap = 0
         self._started = False
+        self._scaled = False  # 'free' scale: the unit step was taken
         self._warned_unit = False
 
     def _step_scale(self, scale: float | None) -> tuple[float, str]:
         """Step length in metres and the reason text naming its source."""
         src = self.config.scale_source
+        if src == "free":
+            if scale is not None and not self._warned_unit:
+                log.warning("mono VO: scale_source is 'free'; the given scale (%s) is ignored",
+                            scale)
+                self._warned_unit = True
+            return self._scale, "scale: free"
         if src == "unit":
             if scale is not None and not self._warned_unit:
                 log.warning("mono VO: scale_source is 'unit'; the given scale (%s) is ignored "
@@ -177,6 +188,7 @@ class MonoOdometry:
         pts, ok = track_klt(self._prev, img, self._pts, None, tc, tc.klt_levels, tc.fb_check_px)
         timings = {"track": _ms(t1)}
         p0, p1 = self._pts[ok].astype(np.float64), pts[ok].astype(np.float64)
+        d0 = self._depth[ok]
         if len(p0) < cfg.min_inliers:
             return self._fail(index, f"too few tracks: {len(p0)} < {cfg.min_inliers}", t0, s_step)
         flow = float(np.median(np.linalg.norm(p1 - p0, axis=1)))
@@ -196,12 +208,15 @@ class MonoOdometry:
                               s_step)
         timings["essential"] = _ms(t1)
         metres = s_step + self._gap_scale
+        if cfg.scale_source == "free":
+            metres, scale_note = self._free_length(R, t, p0[inl], p1[inl], d0[inl], s_step)
         T_cr = np.eye(4)
         T_cr[:3, :3], T_cr[:3, 3] = R, t.reshape(3) * metres
         T_ref_curr = refine_mono(se3_inverse(T_cr), p0[inl], p1[inl], self.K,
                                  cfg.refine_iterations, cfg.huber_px)
         T_prev_curr = se3_inverse(self._T_ref_last) @ T_ref_curr
-        sig_s = cfg.scale_sigma_rel[cfg.scale_source] * max(metres, 1e-3)
+        rel = cfg.scale_sigma_rel.get(cfg.scale_source, SCALE_SIGMA_REL[cfg.scale_source])
+        sig_s = rel * max(metres, 1e-3)
         cov = mono_covariance(T_ref_curr, p0[inl], p1[inl], self.K, sig_s, cfg.sigma_floor_px)
         if not (np.isfinite(T_prev_curr).all() and np.isfinite(cov).all()):
             return self._fail(index, "non-finite pose or covariance", t0, s_step)
@@ -212,18 +227,43 @@ class MonoOdometry:
             reason += f"; recovered: matched against the frame {self._gap + 1} back"
         else:
             self._velocity = T_prev_curr
-        self._scale = s_step
-        self._set_state(img, pts[ok][inl])
+        self._scale = s_step if cfg.scale_source != "free" else metres / (self._gap + 1)
+        depth = np.full(int(inl.sum()), np.nan)
+        if cfg.scale_source == "free":
+            T_curr_ref = se3_inverse(T_ref_curr)
+            _, depth = triangulate_depths(T_curr_ref[:3, :3], T_curr_ref[:3, 3], p0[inl],
+                                          p1[inl], self.K, cfg.free_min_angle_deg)
+        self._set_state(img, pts[ok][inl], depth)
         timings["total"] = _ms(t0)
         return OdometryStep(index, T_prev_curr, cov, ok=True, reason=reason,
                             n_features=len(p0), n_inliers=int(inl.sum()), rmse_px=rmse,
                             timings_ms=timings)
 
-    def _set_state(self, img: np.ndarray, pts: np.ndarray) -> None:
+    def _free_length(self, R: np.ndarray, t: np.ndarray, p0: np.ndarray, p1: np.ndarray,
+                     d0: np.ndarray, s_step: float) -> tuple[float, str]:
+        """'free' scale: length of this reference-to-current step and its reason text."""
+        cfg = self.config
+        if not self._scaled:  # the first step defines the unit
+            self._scaled = True
+            return 1.0, "scale: free (first step = 1 unit)"
+        unit_ref, _ = triangulate_depths(R, t.reshape(3), p0, p1, self.K, cfg.free_min_angle_deg)
+        scale, count = relative_scale(d0, unit_ref, cfg.free_min_points)
+        if scale is None or not np.isfinite(scale) or scale <= 0:
+            return s_step * (self._gap + 1), (
+                f"scale: free, previous step's length kept ({count} tracks with depth "
+                f"< {cfg.free_min_points})")
+        return scale, f"scale: free ({count} tracks)"
+
+    def _set_state(self, img: np.ndarray, pts: np.ndarray, depth: np.ndarray | None = None
+                   ) -> None:
         tc = self.config.tracking
+        depth = np.full(len(pts), np.nan) if depth is None else np.asarray(depth, np.float64)
         if len(pts) < tc.redetect_below:
             new = detect_corners(img, pts, tc, self._fast)
-            pts = np.concatenate([pts, new]) if len(new) else pts
+            if len(new):
+                pts = np.concatenate([pts, new])
+                depth = np.concatenate([depth, np.full(len(new), np.nan)])
+        self._depth = depth
         self._pts = np.ascontiguousarray(pts, dtype=np.float32)
         self._prev = img
         self._T_ref_last = np.eye(4)

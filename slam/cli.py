@@ -21,11 +21,38 @@ ThreadsOpt = Annotated[int | None, typer.Option(
     min=1, help="threads of every library (torch, OpenVINO, OpenCV, BLAS); default: all cores")]
 OverwriteOpt = Annotated[bool, typer.Option(
     "--overwrite", help="replace the outputs of an earlier run in --out (else refused)")]
+VerboseOpt = Annotated[int, typer.Option(
+    "--verbose", "-v", count=True, help="-v: info messages, -vv: debug messages")]
+QuietOpt = Annotated[bool, typer.Option(
+    "--quiet", "-q", help="errors only: no progress bars, warnings or summary (outputs are "
+    "still written)")]
 
 
-def _setup_logging(verbose: bool) -> None:
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
+def _setup_logging(verbose: int = 0, quiet: bool = False) -> None:
+    """WARNING by default, INFO with -v, DEBUG with -vv, ERROR with --quiet."""
+    if quiet and verbose:
+        _fail(ValueError("--quiet and --verbose contradict each other; pass one"))
+    level = (logging.ERROR if quiet else logging.WARNING if not verbose
+             else logging.INFO if verbose == 1 else logging.DEBUG)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", force=True)
+
+
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            typer.echo(f"fildslam {version('fildslam')}")
+        except PackageNotFoundError:
+            typer.echo("fildslam (not installed: version unknown)")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(_version_flag: Annotated[bool, typer.Option(
+        "--version", callback=_version, is_eager=True,
+        help="print the version and exit")] = False) -> None:
+    """FILD++ loop closure, odometry and a GTSAM back end."""
 
 
 def _fail(exc: Exception) -> None:
@@ -38,7 +65,7 @@ def demo(out: OutOpt = Path("runs/demo"),
          frames: Annotated[int, typer.Option(help="frames of the synthetic world")] = 600,
          seed: Annotated[int, typer.Option(help="world and noise seed")] = 0,
          overwrite: OverwriteOpt = False,
-         verbose: bool = False) -> None:
+         verbose: VerboseOpt = 0) -> None:
     """The embedded default: render the synthetic town, run everything, report the drift fix."""
     _setup_logging(verbose)
     from slam.demo import run_demo
@@ -64,19 +91,47 @@ def run(kind: KindArg, path: PathArg, out: OutOpt,
         save_map: Annotated[Path | None, typer.Option(
             "--save-map", help="also write a session map there (for `fildslam relocalise`)")]
         = None,
-        verbose: bool = False) -> None:
-    """Run the online pipeline over a sequence and write poses, loops, graph, summary, plots."""
-    _setup_logging(verbose)
+        loops: Annotated[bool | None, typer.Option(
+            "--loops/--no-loops", help="loop detection on/off (default: run.detect_loops)")]
+        = None,
+        fx: Annotated[float | None, typer.Option(help="folder: focal length x, px")] = None,
+        fy: Annotated[float | None, typer.Option(help="folder: focal length y, px")] = None,
+        cx: Annotated[float | None, typer.Option(help="folder: principal point x, px")] = None,
+        cy: Annotated[float | None, typer.Option(help="folder: principal point y, px")] = None,
+        baseline: Annotated[float | None, typer.Option(
+            help="folder: stereo baseline, metres")] = None,
+        right: Annotated[Path | None, typer.Option(help="folder: right-image folder")] = None,
+        poses: Annotated[Path | None, typer.Option(
+            help="folder: ground-truth poses (KITTI or TUM, one per image)")] = None,
+        fps: Annotated[float | None, typer.Option(
+            help="frame rate (default: from the timestamps, else 10)")] = None,
+        times: Annotated[Path | None, typer.Option(
+            help="folder: one timestamp (s) per image, increasing")] = None,
+        camera: Annotated[Path | None, typer.Option(
+            help="folder: camera YAML (Kalibr camchain, OpenCV/ROS, ORB-SLAM)")] = None,
+        verbose: VerboseOpt = 0, quiet: QuietOpt = False) -> None:
+    """Run the online pipeline over a sequence and write poses, loops, graph, summary, plots.
+
+    Your own images: `fildslam run folder LEFT --right RIGHT --fx F --cx CX --cy CY
+    --baseline B` (or `--camera cam.yaml`); these also come from the config's `dataset:`
+    section, the options winning."""
+    _setup_logging(verbose, quiet)
     from slam.datasets.base import DatasetError
     from slam.run import run_sequence
     from slam.run_folder import RunFolderError
 
+    given = {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "baseline_m": baseline, "right": right,
+             "poses": poses, "fps": fps, "times": times, "camera": camera}
     try:
         summary = run_sequence(kind, path, out, config_path=config, sequence=sequence,
                                odometry=odometry, gt_loops_path=gt_loops, max_frames=max_frames,
-                               threads=threads, overwrite=overwrite, save_map=save_map)
+                               threads=threads, overwrite=overwrite, save_map=save_map,
+                               dataset={k: v for k, v in given.items() if v is not None},
+                               detect_loops=loops, progress=False if quiet else None)
     except (DatasetError, RunFolderError, ValueError, FileNotFoundError) as exc:
         _fail(exc)
+    if quiet:
+        return
     from slam.run import format_summary
 
     typer.echo(format_summary(summary))
@@ -94,9 +149,9 @@ def loops_command(kind: KindArg, path: PathArg, out: OutOpt,
                       help="process every N-th frame (psi stays in seconds)")] = 1,
                   threads: ThreadsOpt = None,
                   overwrite: OverwriteOpt = False,
-                  verbose: bool = False) -> None:
+                  verbose: VerboseOpt = 0, quiet: QuietOpt = False) -> None:
     """Run the FILD++ detector alone; write loops.csv, summary.json and a PR curve."""
-    _setup_logging(verbose)
+    _setup_logging(verbose, quiet)
     from slam.datasets.base import DatasetError
     from slam.loops import run_loops
     from slam.run_folder import RunFolderError
@@ -105,9 +160,11 @@ def loops_command(kind: KindArg, path: PathArg, out: OutOpt,
         summary = run_loops(kind, path, sequence=sequence, gt=gt,
                             config=None if config is None else str(config), out=out,
                             max_frames=max_frames, stride=stride, threads=threads,
-                            overwrite=overwrite)
+                            overwrite=overwrite, progress=not quiet)
     except (DatasetError, RunFolderError, ValueError, FileNotFoundError) as exc:
         _fail(exc)
+    if quiet:
+        return
     keys = ("n_queries", "n_detections", "precision", "recall", "recall_at_100_precision")
     typer.echo(json.dumps({k: summary.get(k) for k in keys}, indent=2))
     typer.echo(f"outputs written to {out}")
@@ -117,7 +174,7 @@ def loops_command(kind: KindArg, path: PathArg, out: OutOpt,
 def relocalise(map_dir: Annotated[Path, typer.Argument(help="a session map (run --save-map)")],
                images: Annotated[list[Path], typer.Argument(help="query image(s)")],
                json_out: Annotated[Path | None, typer.Option("--json")] = None,
-               verbose: bool = False) -> None:
+               verbose: VerboseOpt = 0) -> None:
     """Where in a saved map each image was taken: best verified place and metric pose."""
     _setup_logging(verbose)
     import numpy as np
@@ -153,32 +210,72 @@ def synth(out: Annotated[Path, typer.Argument(help="output root (KITTI layout)")
           width: int = 640, height: int = 192,
           lidar: Annotated[bool, typer.Option(help="render 64-beam LiDAR scans")] = True,
           photo_dir: Annotated[Path | None, typer.Option(
-              help="folder of real photos pasted on facades")] = None) -> None:
+              help="folder of real photos pasted on facades")] = None,
+          quiet: QuietOpt = False) -> None:
     """Render the synthetic revisit town in the KITTI odometry layout (+ loops/00.npy)."""
-    from slam.datasets.synthetic import synth_command
+    from pydantic import ValidationError
 
+    from slam.datasets.synthetic import SyntheticConfig, synth_command
+
+    if out.exists() and not out.is_dir():
+        _fail(ValueError(f"OUT {out} is a file, not a folder"))
+    options = {"frames": "n_frames", "width": "width", "height": "height", "seed": "seed"}
+    try:
+        SyntheticConfig(n_frames=frames, seed=seed, width=width, height=height, lidar=lidar)
+    except ValidationError as exc:
+        names = {v: k for k, v in options.items()}
+        _fail(ValueError("; ".join(
+            (f"--{names.get(str(e['loc'][0]), e['loc'][0])} {e['input']!r}: " if e["loc"]
+             else "") + e["msg"] for e in exc.errors())))
     synth_command(out, frames=frames, seed=seed, width=width, height=height, lidar=lidar,
-                  photo_dir=photo_dir)
+                  photo_dir=photo_dir, progress=not quiet)
 
 
 @app.command("eval")
-def eval_command(est: Annotated[Path, typer.Argument(help="estimated poses (KITTI or TUM)")],
-                 gt: Annotated[Path, typer.Argument(help="ground-truth poses (KITTI or TUM)")],
-                 align: Annotated[str, typer.Option(help="se3 | sim3 | none")] = "se3",
-                 json_out: Annotated[Path | None, typer.Option("--json")] = None) -> None:
-    """ATE (SE3/Sim3), RPE and KITTI segment errors of a trajectory against ground truth."""
+def eval_command(
+        ref_arg: Annotated[Path | None, typer.Argument(
+            metavar="REF", help="reference (ground-truth) poses, KITTI or TUM")] = None,
+        est_arg: Annotated[Path | None, typer.Argument(
+            metavar="EST", help="estimated poses, KITTI or TUM")] = None,
+        ref: Annotated[Path | None, typer.Option(
+            "--ref", help="reference poses (instead of the first argument)")] = None,
+        est: Annotated[Path | None, typer.Option(
+            "--est", help="estimated poses (instead of the second argument)")] = None,
+        align: Annotated[str, typer.Option(help="se3 | sim3 | none")] = "se3",
+        json_out: Annotated[Path | None, typer.Option(
+            "--json", help="also write the figures as JSON (folders are created)")] = None,
+        quiet: QuietOpt = False) -> None:
+    """ATE (SE3/Sim3), RPE and KITTI segment errors of EST against REF (evo's order:
+    `fildslam eval REF EST`, or `--ref REF --est EST`)."""
     from slam.datasets.base import DatasetError
     from slam.evaluate import evaluate_trajectory, format_table
 
+    if ref is not None and est is not None and (ref_arg or est_arg):
+        _fail(ValueError("give REF and EST either as arguments or as --ref/--est, not both"))
+    if ref is None and est is None:
+        ref, est = ref_arg, est_arg
+    elif ref is None:
+        ref = ref_arg if est_arg is None else None
+    elif est is None:
+        est = ref_arg if est_arg is None else None
+    if ref is None or est is None:
+        _fail(ValueError("need the reference and the estimate: `fildslam eval REF EST` or "
+                         "`fildslam eval --ref REF --est EST`"))
+    if json_out is not None and json_out.is_dir():
+        _fail(ValueError(f"--json {json_out} is a folder; give a file name"))
     try:
-        result = evaluate_trajectory(est, gt, align=align)
+        result = evaluate_trajectory(est, ref, align=align)
     except (DatasetError, ValueError) as exc:
         _fail(exc)
-    typer.echo(format_table(result))
+    if not quiet:
+        typer.echo(format_table(result))
     if json_out is not None:
         from slam.run_folder import atomic_write_text
 
-        atomic_write_text(json_out, json.dumps(result, indent=2))
+        try:
+            atomic_write_text(json_out, json.dumps(result, indent=2))
+        except OSError as exc:
+            _fail(ValueError(f"--json {json_out}: cannot write it ({exc})"))
 
 
 @app.command("dump-config")
@@ -193,8 +290,8 @@ def dump_config(preset: Annotated[str | None, typer.Option(
 
         try:
             cfg = cfg.model_copy(update={"detector": get_preset(preset)})
-        except KeyError as exc:
-            _fail(exc)
+        except (KeyError, ValueError) as exc:
+            _fail(ValueError(f"--preset: {exc}"))
     typer.echo(cfg.to_yaml(), nl=False)
 
 

@@ -27,7 +27,7 @@ OdometryKind = Literal["stereo", "mono", "lidar", "gt-noisy"]
 class RunConfig(BaseModel):
     """What the pipeline runs: the odometry source, loop detection on/off, frame limit."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     odometry: OdometryKind = "stereo"
     detect_loops: bool = True
@@ -42,17 +42,57 @@ class RunConfig(BaseModel):
         "with overlap on")
 
 
+class MonoRunConfig(MonoVOConfig):
+    """MonoVOConfig plus "auto": "gt_speed" when the sequence has ground-truth poses, else
+    "free" (first step = 1 unit, scale carried by triangulation; slam/odometry_sources.py)."""
+
+    scale_source: Literal["auto", "gt_speed", "external", "unit", "free"] = Field(
+        "auto", description="auto: gt_speed with ground-truth poses, else free (no metric "
+        "scale: the first step is 1 unit and later steps keep it); see odometry/mono.py")
+
+
+class DatasetConfig(BaseModel):
+    """Loader options of `fildslam run folder DIR` (the CLI's --fx ... --camera override
+    them). Relative paths are tried as given, then next to the image folder."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    fx: float | None = Field(None, gt=0, description="focal length x, px (--fx)")
+    fy: float | None = Field(None, gt=0, description="focal length y, px (--fy)")
+    cx: float | None = Field(None, description="principal point x, px (--cx)")
+    cy: float | None = Field(None, description="principal point y, px (--cy)")
+    baseline_m: float | None = Field(None, gt=0, description="stereo baseline, m (--baseline)")
+    right: Path | None = Field(None, description="right-image folder (--right)")
+    poses: Path | None = Field(None, description="KITTI or TUM pose file (--poses)")
+    fps: float | None = Field(None, gt=0, description="frame rate (--fps); default from the "
+                              "timestamps, else 10")
+    times: Path | None = Field(None, description="one timestamp (s) per image (--times)")
+    camera: Path | None = Field(None, description="Kalibr / OpenCV / ORB-SLAM camera YAML "
+                                "(--camera); slam/datasets/camera_yaml.py")
+
+    def loader_options(self) -> dict:
+        """The options that are set, as keyword arguments of the loader."""
+        return {LOADER_NAMES.get(k, k): v for k, v in self.model_dump().items()
+                if v is not None}
+
+
+LOADER_NAMES = {"camera": "camera_file"}
+"""DatasetConfig field -> `load_folder` keyword, where they differ."""
+
+
 class SlamConfig(BaseModel):
     """The whole run: pipeline choices plus every stage's config (paper defaults)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     run: RunConfig = Field(default_factory=RunConfig)
+    dataset: DatasetConfig = Field(default_factory=DatasetConfig)
     detector: DetectorConfig = Field(default_factory=DetectorConfig)
     stereo_vo: StereoVOConfig = Field(default_factory=StereoVOConfig)
-    mono_vo: MonoVOConfig = Field(
-        default_factory=lambda: MonoVOConfig(scale_source="gt_speed"),
-        description="monocular VO; its metric scale from the GT speed by default")
+    mono_vo: MonoRunConfig = Field(
+        default_factory=MonoRunConfig,
+        description="monocular VO; scale from the GT speed when there is ground truth, else "
+        "free (see MonoRunConfig)")
     lidar: LidarOdometryConfig = Field(default_factory=LidarOdometryConfig)
     gt_noise: OdometrySimConfig = Field(default_factory=OdometrySimConfig)
     loop_pose: LoopPoseConfig = Field(default_factory=LoopPoseConfig)

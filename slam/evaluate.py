@@ -1,4 +1,4 @@
-"""`fildslam eval EST GT`: all trajectory metrics of one estimate as a JSON-ready dict.
+"""`fildslam eval REF EST`: all trajectory metrics of one estimate as a JSON-ready dict.
 
 Reads KITTI or TUM files (auto-detected), pairs the poses (by index when both have the same
 length, else by nearest timestamp when both have timestamps), and computes ATE (SE(3) and

@@ -6,6 +6,7 @@ of a `Frame`, so the pipeline never branches on the odometry kind.
 
 from __future__ import annotations
 
+import logging
 from typing import Literal, Protocol
 
 import numpy as np
@@ -13,6 +14,8 @@ import numpy as np
 from odometry.types import OdometryStep
 from slam.backend.simulation import OdometrySimConfig, simulate_odometry
 from slam.datasets.base import Frame, Sequence
+
+log = logging.getLogger(__name__)
 
 OdometryKind = Literal["stereo", "mono", "lidar", "gt-noisy"]
 
@@ -30,8 +33,16 @@ class StereoSource:
         from odometry.stereo import StereoOdometry
 
         calib = sequence.calibration
+        if not sequence.has_camera:
+            raise ValueError(f"{sequence.name}: stereo odometry needs images, and this sequence "
+                             "has none (LiDAR only); use --odometry lidar")
         if calib.baseline_m is None:
-            raise ValueError(f"{sequence.name}: stereo odometry needs a stereo baseline in the calibration")
+            raise ValueError(f"{sequence.name}: stereo odometry needs a stereo baseline in the "
+                             "calibration (folder: --baseline METRES or a --camera YAML with "
+                             "the right camera), or use --odometry mono")
+        if not sequence.has_right:
+            raise ValueError(f"{sequence.name}: stereo odometry needs right images (folder: "
+                             "--right DIR), or use --odometry mono")
         self._vo = StereoOdometry(calib.K, calib.baseline_m, config)
 
     def step(self, frame: Frame) -> OdometryStep:
@@ -40,10 +51,20 @@ class StereoSource:
         return self._vo.step(frame.left, frame.right, frame.index)
 
 
-class MonoSource:
-    """Monocular VO; with `scale_source="gt_speed"` each step's length is the GT speed.
+SCALE_DESCRIPTIONS = {
+    "gt_speed": "gt_speed: each step's length is the ground-truth distance (metric)",
+    "free": "free: no metric scale; the first step is 1 unit long and later steps keep that "
+            "scale by triangulation (the trajectory is in arbitrary units, with slow scale drift)",
+    "unit": "unit: every step is 1 unit long (no scale at all)",
+}
 
-    The scale source used is named in every step's `reason` ("scale: gt_speed", ...).
+
+class MonoSource:
+    """Monocular VO whose step length comes from `scale_source` (odometry/mono.py).
+
+    "auto" (the run config's default) is "gt_speed" when the sequence has ground-truth poses,
+    else "free" (no ground truth needed). `scale` describes the choice (summary.json's
+    `odometry_scale`); every step's `reason` names its source too.
     """
 
     kind = "mono"
@@ -52,11 +73,27 @@ class MonoSource:
         from odometry.config import MonoVOConfig
         from odometry.mono import MonoOdometry
 
-        self.config = config or MonoVOConfig(scale_source="gt_speed")
+        if not sequence.has_camera:
+            raise ValueError(f"{sequence.name}: mono odometry needs images, and this sequence "
+                             "has none (LiDAR only); use --odometry lidar")
+        data = {} if config is None else config.model_dump()
+        source = data.get("scale_source", "auto")
         self._gt = sequence.gt_poses
-        if self.config.scale_source == "gt_speed" and self._gt is None:
-            raise ValueError(f"{sequence.name}: mono VO with scale_source 'gt_speed' needs "
-                             "ground-truth poses; set mono_vo.scale_source to 'unit' instead")
+        if source == "auto":
+            source = "gt_speed" if self._gt is not None else "free"
+            if source == "free":
+                log.warning("%s: mono VO without ground-truth poses: %s", sequence.name,
+                            SCALE_DESCRIPTIONS["free"])
+        if source == "gt_speed" and self._gt is None:
+            raise ValueError(f"{sequence.name}: mono VO with mono_vo.scale_source 'gt_speed' "
+                             "needs ground-truth poses (folder: --poses FILE); set it to 'free' "
+                             "(or 'auto') to run without them")
+        if source == "external":
+            raise ValueError("mono_vo.scale_source 'external' needs a scale from another "
+                             "sensor, which the pipeline does not provide; use 'free', "
+                             "'gt_speed' or 'auto'")
+        self.config = MonoVOConfig.model_validate({**data, "scale_source": source})
+        self.scale = SCALE_DESCRIPTIONS[source]
         self._vo = MonoOdometry(sequence.calibration.K, self.config)
 
     def step(self, frame: Frame) -> OdometryStep:

@@ -10,7 +10,7 @@ import logging
 from pathlib import Path
 
 from slam.backend.graph import PoseGraph
-from slam.config import SlamConfig
+from slam.config import LOADER_NAMES, DatasetConfig, SlamConfig
 from slam.datasets.base import Sequence
 from slam.odometry_sources import make_odometry_source
 from slam.outputs import write_run_outputs
@@ -21,6 +21,11 @@ log = logging.getLogger(__name__)
 
 def build_pipeline(sequence: Sequence, config: SlamConfig) -> Pipeline:
     """Odometry source, detector and graph as the config says."""
+    if config.run.detect_loops and not sequence.has_camera:
+        raise ValueError(
+            f"{sequence.name}: loop detection needs images and this sequence has none (LiDAR "
+            "only); run it LiDAR-only: --odometry lidar --no-loops (or run.odometry: lidar and "
+            "run.detect_loops: false in the config)")
     odometry = make_odometry_source(config.run.odometry, sequence, config.odometry_config())
     detector = None
     if config.run.detect_loops:
@@ -38,12 +43,15 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
                  sequence: str = "00", odometry: str | None = None,
                  gt_loops_path: str | Path | None = None, max_frames: int | None = None,
                  threads: int | None = None, overwrite: bool = False,
-                 save_map: str | Path | None = None, **loader_options) -> dict:
+                 save_map: str | Path | None = None, dataset: dict | None = None,
+                 detect_loops: bool | None = None, progress: bool | None = None,
+                 **loader_options) -> dict:
     """Load a sequence, run the pipeline, write every output into `out`; returns the summary.
     `threads` overrides config.run.threads (the process thread budget, slam/threads.py).
     `out` is checked before any work: a folder holding another run is refused unless
     `overwrite` (slam/run_folder.py). `save_map`: write a session map there for
-    relocalisation (slam/maps/session.py)."""
+    relocalisation (slam/maps/session.py). `dataset`: loader options (fx, baseline_m, right,
+    ...) over the config's `dataset` section; `detect_loops` / `progress` override `run`."""
     from slam.loops import evaluate_results, find_loop_truth, open_sequence
     from slam.run_folder import prepare_run_folder
     from slam.threads import apply_thread_budget, pipeline_threads
@@ -61,10 +69,24 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         updates["max_frames"] = max_frames
     if threads is not None:
         updates["threads"] = threads
+    if detect_loops is not None:
+        updates["detect_loops"] = detect_loops
+    if progress is not None:
+        updates["progress"] = progress
+    sections = {}
     if updates:
-        config = config.model_copy(update={"run": config.run.model_copy(update=updates)})
-        SlamConfig.model_validate(config.model_dump())  # re-check the changed fields
-    seq = open_sequence(kind, Path(path), sequence, **loader_options)
+        sections["run"] = config.run.model_copy(update=updates)
+    if dataset:
+        sections["dataset"] = config.dataset.model_copy(update=dataset)
+    if sections:
+        # re-check the changed fields (model_copy does not validate)
+        config = SlamConfig.model_validate(config.model_copy(update=sections).model_dump())
+    options = {**config.dataset.loader_options(), **loader_options}
+    check_loader_options(kind, options)
+    seq = open_sequence(kind, Path(path), sequence, **options)
+    if seq.timestamps_invented:
+        log.warning("%s: no timestamps (no times.txt, --times or TUM poses): the TUM pose files "
+                    "get invented times index / %g Hz (set --fps or --times)", path, seq.fps)
     gt_loops, _ = find_loop_truth(Path(path), sequence, gt_loops_path, len(seq))
     # before the detector compiles its CNN; half the cores each when the halves overlap
     budget = apply_thread_budget(pipeline_threads(config.run.threads, config.run.overlap))
@@ -75,7 +97,14 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         n = len(result.odometry_poses)
         extra = evaluate_results(result.detector_results, gt_loops[:n, :n], config.detector)
         extra = {k: v for k, v in extra.items() if k not in ("n_queries",)}
+        if "pr_curve" in extra and not extra["pr_curve"].get("precision"):
+            log.warning("no PR plot: the detector found no loop candidate to score in %d "
+                        "frames", n)
+            extra["pr_curve"] = None
     extra["thread_budget"] = budget
+    scale = getattr(pipeline.odometry, "scale", None)
+    if scale is not None:
+        extra["odometry_scale"] = scale
     if save_map is not None:
         if pipeline.detector is None or pipeline.detector.database is None:
             raise ValueError("--save-map needs loop detection on (run.detect_loops)")
@@ -88,9 +117,35 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
                              gt_loops=gt_loops, extra=extra)
 
 
+def check_loader_options(kind: str, options: dict) -> None:
+    """ValueError naming the dataset options (config `dataset:` / CLI) `kind` cannot take."""
+    import inspect
+
+    from slam.datasets.factory import get_loader
+
+    params = inspect.signature(get_loader(kind)).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return
+    unknown = sorted(set(options) - set(params))
+    if unknown:
+        field = {v: k for k, v in LOADER_NAMES.items()}
+        names = ", ".join(f"dataset.{field.get(k, k)} (--{_CLI_NAMES.get(k, k)})"
+                          for k in unknown)
+        accepted = sorted(f for f in DatasetConfig.model_fields
+                          if LOADER_NAMES.get(f, f) in params)
+        raise ValueError(f"dataset kind {kind!r} does not take {names}; those are options of "
+                         f"the 'folder' kind" + (f" ({kind!r} takes {', '.join(accepted)})"
+                                                 if accepted else ""))
+
+
+_CLI_NAMES = {"baseline_m": "baseline", "camera_file": "camera"}
+
+
 def format_summary(summary: dict) -> str:
     """A few human-readable lines of a run summary."""
     lines = [f"frames: {summary['n_frames']}"]
+    if "odometry_scale" in summary:
+        lines.append(f"odometry scale: {summary['odometry_scale']}")
     if "ate_odometry_m" in summary:
         lines.append(f"ATE odometry:  {summary['ate_odometry_m']:.3f} m")
         lines.append(f"ATE corrected: {summary['ate_corrected_m']:.3f} m "

@@ -186,7 +186,23 @@ def read_timestamps(path: str | Path) -> np.ndarray:
     path = Path(path)
     rows = _numeric_rows(path)
     _check_columns(path, rows, 1, "timestamp")
-    return np.array([values[0] for _, values in rows])
+    stamps = np.array([values[0] for _, values in rows])
+    check_increasing(path, stamps, [lineno for lineno, _ in rows])
+    return stamps
+
+
+def check_increasing(path: str | Path, stamps: np.ndarray,
+                     linenos: list[int] | None = None) -> None:
+    """DatasetError naming the file and line (or data row) of the first timestamp that is
+    earlier than the one before it; equal neighbours are allowed."""
+    stamps = np.asarray(stamps, dtype=np.float64)
+    bad = np.flatnonzero(np.diff(stamps) < 0)
+    if bad.size:
+        k = int(bad[0]) + 1
+        where = f"line {linenos[k]}" if linenos is not None else f"row {k + 1}"
+        raise DatasetError(
+            path, f"{where}: timestamp {stamps[k]!r} is earlier than the one before it "
+            f"({stamps[k - 1]!r}); timestamps must increase")
 
 
 def associate_by_time(

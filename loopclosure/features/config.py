@@ -30,7 +30,7 @@ class FeatureConfig(BaseModel):
     scale 2.0, benchmarks/features.py --accuracy). Set pooling="gap" for the paper's pooling.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     backbone: Literal["efficientnet-lite0", "resnet50"] = "efficientnet-lite0"
     checkpoint: Path | None = None

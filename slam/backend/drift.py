@@ -22,7 +22,7 @@ inserted loops), reduced to its length and frame count: isotropic, so it needs n
 from __future__ import annotations
 
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from odometry.geometry import adjoint, se3_inverse
 
@@ -31,6 +31,8 @@ class DriftModel(BaseModel):
     """One-sigma odometry bias the back end allows beyond the reported covariance. The
     defaults cover a libviso2-class stereo VO (about 2.4 % and 0.01 deg/m on KITTI) with a
     margin of 1.5-3x: a loop test built on them does not trust the reported covariance."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     rot_per_m_deg: float = Field(0.03, ge=0, description="rotation bias, deg per metre")
     trans_per_m: float = Field(0.04, ge=0, description="translation bias, m per metre (scale)")

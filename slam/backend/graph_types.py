@@ -18,7 +18,7 @@ from typing import Literal
 
 import gtsam
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from slam.backend.outliers import OutlierConfig
 from slam.run_folder import atomic_write_text
@@ -28,6 +28,8 @@ Kernel = Literal["cauchy", "huber", "geman-mcclure", "dcs", "none"]
 
 class GraphConfig(BaseModel):
     """Back-end settings; sigmas in rad and m, kernel parameters in whitened units."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     prior_rot_sigma: float = Field(1e-4, gt=0)
     prior_trans_sigma: float = Field(1e-4, gt=0)

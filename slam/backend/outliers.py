@@ -25,7 +25,7 @@ from functools import lru_cache
 
 import gtsam
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 from scipy.stats import chi2
 
 from odometry.geometry import se3_inverse, se3_log
@@ -34,6 +34,8 @@ from slam.backend.drift import DriftModel, OdometryChain, transport
 
 class OutlierConfig(BaseModel):
     """Settings of the false-loop defence (`slam.backend.defence`)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     drift: DriftModel = Field(default_factory=DriftModel)
     pcm: bool = True

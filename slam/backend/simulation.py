@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
 from odometry.geometry import se3_exp
@@ -39,6 +39,8 @@ WrongKind = Literal["random", "aliasing", "burst"]
 
 class OdometrySimConfig(BaseModel):
     """Drift of the simulated odometry (defaults: a libviso2-class stereo VO)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     seed: int = 0
     rot_sigma: float = Field(8e-4, gt=0, description="per-step white rotation noise, rad")
@@ -51,6 +53,8 @@ class OdometrySimConfig(BaseModel):
 
 class LoopSimConfig(BaseModel):
     """Noise and outliers of the simulated loop measurements."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     seed: int = 0
     loop_every: int = Field(1, ge=1, description="keep every k-th labelled query frame")
@@ -69,6 +73,8 @@ class LoopSimConfig(BaseModel):
 
 class SimConfig(BaseModel):
     """A simulated back-end input: drifting odometry plus true and wrong loops."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     odometry: OdometrySimConfig = Field(default_factory=OdometrySimConfig)
     loops: LoopSimConfig = Field(default_factory=LoopSimConfig)

@@ -99,6 +99,21 @@ class Sequence(ABC):
     def timestamps(self) -> np.ndarray:
         return np.arange(len(self), dtype=np.float64) / self.fps
 
+    @property
+    def timestamps_invented(self) -> bool:
+        """True when the timestamps are index / fps, not read from the data."""
+        return type(self).timestamps is Sequence.timestamps
+
+    @property
+    def has_camera(self) -> bool:
+        """False for a LiDAR-only sequence (its frames' `left` is an empty image)."""
+        return True
+
+    @property
+    def has_right(self) -> bool:
+        """Whether frames carry a right (stereo) image."""
+        return self.calibration.baseline_m is not None
+
     def _check_index(self, index: int) -> int:
         n = len(self)
         if index < 0:

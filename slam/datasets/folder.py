@@ -15,13 +15,16 @@ import numpy as np
 from slam.datasets.base import Calibration, DatasetError, Frame, Sequence
 from slam.datasets.images import image_size, list_images, read_grey
 from slam.datasets.scans import read_scan
-from slam.trajectory import read_poses
+from slam.trajectory import check_increasing, read_poses, read_timestamps
 
 log = logging.getLogger(__name__)
 
 #: Focal length guess for unknown cameras, as a multiple of the larger image side (COLMAP's
 #: default prior, about a 45 degree horizontal field of view).
 DEFAULT_FOCAL_FACTOR = 1.2
+
+DEFAULT_FPS = 10.0
+"""Frame rate of a folder without timestamps (and without --fps)."""
 
 ImageTransform = Callable[[np.ndarray, str], np.ndarray]
 
@@ -63,6 +66,7 @@ class FileSequence(Sequence):
         self.lidar_files = lidar_files
         self._poses = None if poses is None else np.asarray(poses, dtype=np.float64)
         self._length = lengths.pop()
+        self._invented = timestamps is None
         self._timestamps = (
             np.arange(self._length, dtype=np.float64) / self.fps
             if timestamps is None
@@ -80,6 +84,18 @@ class FileSequence(Sequence):
     @property
     def timestamps(self) -> np.ndarray:
         return self._timestamps.copy()
+
+    @property
+    def timestamps_invented(self) -> bool:
+        return self._invented
+
+    @property
+    def has_camera(self) -> bool:
+        return self.left_files is not None
+
+    @property
+    def has_right(self) -> bool:
+        return self.right_files is not None
 
     def _image(self, files: list[Path] | None, index: int, side: str) -> np.ndarray | None:
         if files is None:
@@ -136,13 +152,33 @@ def _resolve(path: Path, other: str | Path) -> Path:
     return path.parent / other
 
 
+def _positive(name: str, value: float | None) -> float | None:
+    """A finite positive option, or ValueError naming it."""
+    if value is None:
+        return None
+    value = float(value)
+    if not (np.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value}")
+    return value
+
+
+def fps_from_stamps(stamps: np.ndarray | None) -> float | None:
+    """1 / median frame interval, or None when the stamps cannot give one."""
+    if stamps is None or len(stamps) < 2:
+        return None
+    step = float(np.median(np.diff(stamps)))
+    return 1.0 / step if step > 0 else None
+
+
 def load_folder(
     path: str | Path,
     *,
     right: str | Path | None = None,
     poses: str | Path | None = None,
     pose_format: str = "auto",
-    fps: float = 10.0,
+    fps: float | None = None,
+    times: str | Path | None = None,
+    camera_file: str | Path | None = None,
     fx: float | None = None,
     fy: float | None = None,
     cx: float | None = None,
@@ -152,12 +188,23 @@ def load_folder(
 ) -> FileSequence:
     """Sorted image folder (png/jpg/...) as a sequence.
 
-    right: optional right-image folder (relative paths are tried as given, then next to `path`).
-    poses: optional KITTI/TUM pose file (camera-to-world, one per image); TUM timestamps become
-    the frame timestamps, otherwise timestamps are index / fps.
-    fx, fy, cx, cy: intrinsics; any left out comes from `guess_K` (f = 1.2 * max(w, h), centre).
+    right: optional right-image folder (relative paths are tried as given, then next to `path`;
+    the same for `poses`, `times` and `camera_file`).
+    poses: optional KITTI/TUM pose file (camera-to-world, one per image).
+    times: optional file of one timestamp (s) per image, increasing; else TUM pose times.
+    fps: default from the timestamps (median interval), else 10; without timestamps the
+    frame times are index / fps (`timestamps_invented`).
+    camera_file: a Kalibr / OpenCV / ORB-SLAM camera YAML (slam/datasets/camera_yaml.py) giving
+    K and, for stereo, the baseline. fx, fy, cx, cy, baseline_m override it; any intrinsic
+    still missing comes from `guess_K` (f = 1.2 * max(w, h), centre).
     """
     path = Path(path)
+    fx, fy = _positive("fx (--fx)", fx), _positive("fy (--fy)", fy)
+    baseline_m = _positive("baseline (--baseline, metres)", baseline_m)
+    fps = _positive("fps (--fps)", fps)
+    for label, value in (("cx (--cx)", cx), ("cy (--cy)", cy)):
+        if value is not None and not np.isfinite(float(value)):
+            raise ValueError(f"{label} must be a finite number, got {value}")
     left_files = list_images(path)
     right_files = None
     if right is not None:
@@ -169,11 +216,25 @@ def load_folder(
             )
     width, height = image_size(left_files[0])
     K = guess_K(width, height)
+    cam = None
+    if camera_file is not None:
+        from slam.datasets.camera_yaml import read_camera_yaml
+
+        camera_file = _resolve(path, camera_file)
+        cam = read_camera_yaml(camera_file)
+        if cam.image_size is not None and cam.image_size != (width, height):
+            raise DatasetError(camera_file, f"camera resolution {cam.image_size[0]}x"
+                               f"{cam.image_size[1]} but the images in {path} are "
+                               f"{width}x{height}")
+        K = cam.K.copy()
+        if baseline_m is None:
+            baseline_m = cam.baseline_m
     for (r, c), value in {(0, 0): fx, (1, 1): fy, (0, 2): cx, (1, 2): cy}.items():
         if value is not None:
             K[r, c] = float(value)
-    if fx is None or fy is None:
-        log.info("%s: no focal length given, guessing fx=fy=%.1f px", path, K[0, 0])
+    if cam is None and (fx is None or fy is None):
+        log.warning("%s: no focal length given (--fx/--fy or --camera), guessing fx=fy=%.1f px"
+                    " (1.2 x the larger image side)", path, K[0, 0])
     stamps = pose_array = None
     if poses is not None:
         pose_path = _resolve(path, poses)
@@ -182,6 +243,17 @@ def load_folder(
             raise DatasetError(
                 pose_path, f"{len(pose_array)} poses but {len(left_files)} images in {path}"
             )
+        if stamps is not None:
+            check_increasing(pose_path, stamps)
+    if times is not None:
+        times_path = _resolve(path, times)
+        stamps = read_timestamps(times_path)
+        if len(stamps) != len(left_files):
+            raise DatasetError(
+                times_path, f"{len(stamps)} timestamps but {len(left_files)} images in {path}"
+            )
+    if fps is None:
+        fps = fps_from_stamps(stamps) or DEFAULT_FPS
     calib = Calibration(K=K, baseline_m=baseline_m, image_size=(width, height))
     return FileSequence(
         name=name or path.name,

@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -51,7 +52,11 @@ def list_images(folder: str | Path, suffixes: tuple[str, ...] = IMAGE_SUFFIXES) 
     folder = Path(folder)
     if not folder.is_dir():
         raise DatasetError(folder, "image folder not found")
-    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in suffixes]
+    entries = [p for p in folder.iterdir() if p.suffix.lower() in suffixes]
+    for p in sorted(entries, key=natural_key):
+        if p.is_symlink() and not p.exists():
+            raise DatasetError(p, f"dangling symlink: its target {os.readlink(p)} does not exist")
+    files = [p for p in entries if p.is_file()]
     if not files:
         raise DatasetError(folder, f"no image files ({', '.join(suffixes)}) in folder")
     return sorted(files, key=natural_key)

@@ -115,8 +115,11 @@ def _detect_layout(path: Path, sequence: str, camera: str) -> _Layout:
     else:
         seq_dir = path
         pose_file = path.parent.parent / "poses" / f"{path.name}.txt"
-        if (path / "poses.txt").is_file():
+        if (path / "poses.txt").exists():
             pose_file = path / "poses.txt"
+    if pose_file.exists() and not pose_file.is_file():
+        raise DatasetError(pose_file, "is a folder, not a pose file (KITTI pose format, one "
+                           "3x4 row per frame)")
     if not seq_dir.is_dir():
         raise DatasetError(seq_dir, "KITTI sequence folder not found")
     left_name, right_name = _FOLDERS[camera]
@@ -196,6 +199,13 @@ def load_kitti(
     baseline = None
     if right_files is not None:
         baseline = float(calib.camera_offset(p_left)[0] - calib.camera_offset(p_right)[0])
+        if not baseline > 0:
+            P = calib.P[p_right]
+            raise DatasetError(
+                layout.seq_dir / "calib.txt",
+                f"{p_right} gives a stereo baseline of {baseline:.6g} m ({p_right}[0,3] = "
+                f"{P[0, 3]:.6g}); it must be positive: {p_right}[0,3] = -fx * baseline is "
+                f"negative for a right camera (are the left and right rows swapped?)")
     lidar_files = _lidar_files(layout.seq_dir, left_files)
     T_cam_lidar = None
     if lidar_files is not None or calib.Tr is not None:

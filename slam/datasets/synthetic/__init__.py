@@ -29,7 +29,7 @@ LIDAR_BEHIND_CAMERA_M = 0.27  # KITTI: the Velodyne sits ~0.27 m behind camera 0
 class SyntheticConfig(BaseModel):
     """Synthetic town, route and sensors (KITTI-like defaults)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     n_frames: int = Field(600, ge=2)
     seed: int = 0

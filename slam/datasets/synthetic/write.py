@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import sys
 import time
 from pathlib import Path
 
@@ -52,8 +53,9 @@ def _write_frame(index: int) -> int:
 
 
 def write_kitti_layout(sequence, out_dir: str | Path, sequence_id: str = "00",
-                       workers: int = 2) -> Path:
-    """Render every frame of a `SyntheticSequence` into the KITTI layout; returns out_dir."""
+                       workers: int = 2, progress: bool = False) -> Path:
+    """Render every frame of a `SyntheticSequence` into the KITTI layout; returns out_dir.
+    `progress`: a tqdm bar over the rendered frames (stderr)."""
     global _SEQ, _DIRS
     out = Path(out_dir)
     seq_dir = out / "sequences" / sequence_id
@@ -74,30 +76,44 @@ def write_kitti_layout(sequence, out_dir: str | Path, sequence_id: str = "00",
     (seq_dir / "synthetic.json").write_text(json.dumps(meta))
     _ = sequence.world  # build the town before forking: the workers share it
     _SEQ, _DIRS = sequence, dirs
+    n = len(sequence)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, desc="render", unit="frame", dynamic_ncols=True)
     try:
-        n = len(sequence)
         if workers <= 1:
             for i in range(n):
                 _write_frame(i)
+                if bar is not None:
+                    bar.update(1)
         else:
             # no cv2.setNumThreads in the children: it deadlocks after a fork
             with mp.get_context("fork").Pool(workers) as pool:
                 for _ in pool.imap_unordered(_write_frame, range(n), chunksize=4):
-                    pass
+                    if bar is not None:
+                        bar.update(1)
     finally:
         _SEQ, _DIRS = None, None
+        if bar is not None:
+            bar.close()
     return out
 
 
 def synth_command(out: Path, frames: int = 600, seed: int = 0, width: int = 640,
-                  height: int = 192, lidar: bool = True, photo_dir: Path | None = None) -> Path:
-    """`fildslam synth OUT`: write a synthetic world, print a short summary."""
+                  height: int = 192, lidar: bool = True, photo_dir: Path | None = None,
+                  progress: bool = True) -> Path:
+    """`fildslam synth OUT`: write a synthetic world, print a short summary (and, with
+    `progress`, a bar over the rendered frames on stderr)."""
     from slam.datasets.synthetic import make_sequence
 
     start = time.perf_counter()
     seq = make_sequence(n_frames=frames, seed=seed, width=width, height=height, lidar=lidar,
                         photo_dir=photo_dir)
-    write_kitti_layout(seq, out)
+    if progress:
+        print(f"building the synthetic town (seed {seed}) ...", file=sys.stderr, flush=True)
+    write_kitti_layout(seq, out, progress=progress)
     xyz = seq.gt_poses[:, :3, 3]
     length = float(np.linalg.norm(np.diff(xyz, axis=0), axis=1).sum())
     queries = int(seq.loop_matrix.any(axis=1).sum())
