@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 from contextlib import contextmanager
 
@@ -232,3 +233,99 @@ def test_scans_pose_file_too_short(tmp_path):
     (tmp_path / "poses.txt").write_text("\n".join([eye] * 3) + "\n")
     with raises_for(tmp_path / "poses.txt", "3 pose rows", "needs row 4"):
         load_sequence("scans", tmp_path)
+
+
+# --------------------------------------------------------------- issue 14: unclear cases
+
+
+@pytest.mark.parametrize("p1_03", [0.0, 386.1448])
+def test_zero_or_negative_baseline_names_calib_and_p1(tmp_path, p1_03):
+    seq = _seq(tmp_path)
+    calib = seq / "calib.txt"
+    rows = calib.read_text().splitlines()
+    p1 = rows[1].split()
+    assert p1[0] == "P1:"
+    p1[4] = f"{p1_03:.6e}"  # P1[0, 3] = -fx * baseline
+    rows[1] = " ".join(p1)
+    calib.write_text("\n".join(rows) + "\n")
+    with raises_for(calib, "P1", "baseline", "must be positive"):
+        load_sequence("kitti", tmp_path)
+
+
+def test_dangling_image_symlink_names_the_file(tmp_path):
+    seq = _seq(tmp_path)
+    left = seq / "image_0" / "000001.png"
+    left.unlink()
+    left.symlink_to(tmp_path / "gone" / "000001.png")
+    with raises_for(left, "dangling symlink", "gone"):  # not the right folder
+        load_sequence("kitti", tmp_path)
+    with raises_for(left, "dangling symlink"):
+        load_sequence("folder", seq / "image_0", right=seq / "image_1")
+
+
+def test_decreasing_times_names_file_and_line(tmp_path):
+    seq = _seq(tmp_path)
+    times = seq / "times.txt"
+    times.write_text("# seconds\n0.0\n0.2\n0.1\n")
+    with raises_for(times, "line 4", "0.1", "earlier", "0.2"):
+        load_sequence("kitti", tmp_path)
+    with raises_for(times, "line 4", "earlier"):
+        load_sequence("folder", seq / "image_0", times=times)
+    tum = tmp_path / "p.tum"
+    tum.write_text("0.0 0 0 0 0 0 0 1\n0.2 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 0 1\n")
+    with raises_for(tum, "row 3", "earlier"):
+        load_sequence("folder", seq / "image_0", poses=tum)
+    times.write_text("0.0\n0.1\n0.1\n")  # a repeated time is allowed
+    assert load_sequence("kitti", tmp_path).timestamps.tolist() == [0.0, 0.1, 0.1]
+
+
+def test_poses_txt_that_is_a_folder(tmp_path):
+    seq = _seq(tmp_path)
+    (seq / "poses.txt").mkdir()  # snippet layout: SEQ/poses.txt
+    with raises_for(seq / "poses.txt", "is a folder"):
+        load_sequence("kitti", seq)
+    with raises_for(seq / "poses.txt", "not a file"):
+        load_sequence("folder", seq / "image_0", poses=seq / "poses.txt")
+    shutil.rmtree(tmp_path / "poses")
+    (tmp_path / "poses" / "00.txt").mkdir(parents=True)  # odometry layout: poses/XX.txt
+    with raises_for(tmp_path / "poses" / "00.txt", "is a folder"):
+        load_sequence("kitti", tmp_path)
+
+
+def test_folder_options_name_the_field(tmp_path):
+    seq = _seq(tmp_path)
+    for kwargs, name in (({"fx": 0.0}, "fx (--fx)"), ({"fy": -3.0}, "fy (--fy)"),
+                         ({"baseline_m": -0.5}, "baseline (--baseline"),
+                         ({"fps": 0.0}, "fps (--fps)"), ({"cx": float("nan")}, "cx (--cx)")):
+        with pytest.raises(ValueError, match=re.escape(name)):
+            load_sequence("folder", seq / "image_0", **kwargs)
+    times = seq / "times.txt"
+    times.write_text("0.0\n0.1\n")
+    with raises_for(times, "2 timestamps but 3 images"):
+        load_sequence("folder", seq / "image_0", times=times)
+
+
+def test_bad_camera_yaml_names_file_and_key(tmp_path):
+    seq = _seq(tmp_path)
+    cam = tmp_path / "camchain.yaml"
+    cam.write_text("cam0:\n  camera_model: pinhole\n  intrinsics: [700, 700, 20, 12]\n"
+                   "  distortion_model: radtan\n  distortion_coeffs: [-0.28, 0.07, 0, 0]\n"
+                   "  resolution: [40, 24]\n")
+    with raises_for(cam, "cam0.distortion_coeffs", "undistorted"):
+        load_sequence("folder", seq / "image_0", camera_file=cam)
+    cam.write_text("cam0:\n  intrinsics: [700, 700, 20, 12]\n  resolution: [640, 480]\n")
+    with raises_for(cam, "640x480", "40x24"):
+        load_sequence("folder", seq / "image_0", camera_file=cam)
+    cam.write_text("cam0:\n  intrinsics: [700, 700, 20, 12]\ncam1:\n  intrinsics: [700, 700, "
+                   "20, 12]\n  T_cn_cnm1: [[1, 0, 0, 0.5], [0, 1, 0, 0], [0, 0, 1, 0], "
+                   "[0, 0, 0, 1]]\n")
+    with raises_for(cam, "baseline -0.5", "not positive"):
+        load_sequence("folder", seq / "image_0", camera_file=cam)
+    cam.write_text("fx: 700\n")
+    with raises_for(cam, "no camera found", "Kalibr"):
+        load_sequence("folder", seq / "image_0", camera_file=cam)
+    cam.write_text("Camera.fx: 700\nCamera.fy: 700\nCamera.cx: 20\n")
+    with raises_for(cam, "missing key 'Camera.cy'"):
+        load_sequence("folder", seq / "image_0", camera_file=cam)
+    with raises_for(tmp_path / "none.yaml", "camera yaml not found"):
+        load_sequence("folder", seq / "image_0", camera_file=tmp_path / "none.yaml")

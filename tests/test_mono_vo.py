@@ -5,6 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from conftest import shared_path
 from test_stereo_vo import corridor_sequence, end_drift, load_kitti_snippet
 
 from odometry.config import MonoVOConfig
@@ -141,3 +142,71 @@ def test_mono_kitti_with_gt_speed(name):
     assert np.median(dirs) <= 2.0 and dirs.max() <= 10.0, dirs
     t_err, _ = end_drift(est, gt)
     assert t_err <= 0.03
+
+
+# -- "free" scale: no ground truth needed ----------------------------------------------------
+
+FREE_FRAMES = [0, 1, 2, 3, 5, 7, 8, 9, 11, 13, 14, 15, 17, 19]
+"""Corridor frames with gaps: the true step is 1 m or 2 m, so a fixed step length is wrong."""
+
+
+def _step_ratios(est: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """Estimated / true length of every step."""
+    e = np.linalg.norm(np.diff(est[:, :3, 3], axis=0), axis=1)
+    g = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)
+    return e / g
+
+
+def test_mono_free_scale_follows_the_speed(corridor):
+    """With no scale given, "free" keeps the first step's unit: steps of 2 m come out twice as
+    long as steps of 1 m (within the slow scale drift), where "unit" makes them all 1."""
+    K, _, gt, lefts, _ = corridor
+    images, truth = [lefts[i] for i in FREE_FRAMES], gt[FREE_FRAMES]
+    est, steps = run_mono(MonoOdometry(K, MonoVOConfig(scale_source="free")), images, truth,
+                          scales=False)
+    assert all(s.ok for s in steps), [s.reason for s in steps if not s.ok]
+    assert steps[1].reason == "scale: free (first step = 1 unit)"
+    assert abs(np.linalg.norm(steps[1].T_prev_curr[:3, 3]) - 1.0) < 1e-9
+    assert all(s.reason.startswith("scale: free (") for s in steps[2:]), [s.reason for s in steps]
+    ratios = _step_ratios(est, truth)  # first true step is 1 m: ratio = scale factor
+    assert ratios.min() >= 0.9 and ratios.max() <= 1.3, ratios
+    unit, _ = run_mono(MonoOdometry(K, MonoVOConfig(scale_source="unit")), images, truth,
+                       scales=False)
+    unit_ratios = _step_ratios(unit, truth)
+    assert unit_ratios.max() / unit_ratios.min() > 1.9  # the check above can fail
+
+
+def test_mono_free_scale_on_kitti_seq1():
+    """Real images: after one similarity transform (the unknown scale) the free-scale
+    trajectory is within 1.5 % of the path length, and the scale drifts < 30 % in 50 frames."""
+    from slam.metrics import ate
+
+    K, _, gt, lefts, _ = load_kitti_snippet("seq1")
+    est, steps = run_mono(MonoOdometry(K, MonoVOConfig(scale_source="free")), lefts, gt,
+                          scales=False)
+    assert all(s.ok for s in steps)
+    ratios = _step_ratios(est, gt)
+    assert ratios.max() / ratios.min() < 1.3, ratios
+    length = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum()
+    assert ate(est, gt, align="sim3").rmse <= 0.015 * length
+
+
+def test_mono_source_without_ground_truth_uses_free_scale(tmp_path):
+    """The pipeline's default ("auto") picks "free" without GT poses and "gt_speed" with
+    them; an explicit "gt_speed" without GT names the setting and the way out."""
+    from slam.config import MonoRunConfig
+    from slam.datasets.factory import load_sequence
+    from slam.odometry_sources import MonoSource
+
+    seq_dir = shared_path("kitti_stereo_snippets", "seq1")
+    no_gt = load_sequence("folder", seq_dir / "image_l")
+    src = MonoSource(no_gt, MonoRunConfig())
+    assert src.config.scale_source == "free" and src.scale.startswith("free")
+    assert src.step(no_gt[0]).reason == "first frame"
+    assert src.step(no_gt[1]).reason == "scale: free (first step = 1 unit)"
+    with_gt = load_sequence("kitti", seq_dir)
+    assert MonoSource(with_gt, MonoRunConfig()).config.scale_source == "gt_speed"
+    with pytest.raises(ValueError, match="scale_source 'gt_speed' needs ground-truth.*'free'"):
+        MonoSource(no_gt, MonoRunConfig(scale_source="gt_speed"))
+    with pytest.raises(ValueError, match="'external'"):
+        MonoSource(no_gt, MonoRunConfig(scale_source="external"))
