@@ -164,7 +164,7 @@ def test_remove_loop_takes_the_factor_out_of_isam2():
 def test_every_robust_kernel_corrects_the_loop(kind):
     gt, steps = circle()
     loops = [(k, k - 314) for k in range(315, 331, 3)]
-    cfg = GraphConfig(loop_kernel=kind, loop_iterations=5)
+    cfg = GraphConfig(loop_kernel=kind)
     graph, _ = build(gt, steps, loops, cfg)
     model = robust_model(kind, 3.0, gtsam.noiseModel.Gaussian.Covariance(LOOP_COV))
     assert isinstance(model, gtsam.noiseModel.Robust)

@@ -126,6 +126,11 @@ class SyntheticSequence(Sequence):
         return self._gt.copy()
 
     @property
+    def timestamps_invented(self) -> bool:
+        """False: the world is sampled at exactly `fps`, so index / fps are its true times."""
+        return False
+
+    @property
     def phases(self) -> np.ndarray:
         return self.drive.phase.copy()
 
