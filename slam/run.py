@@ -81,9 +81,9 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     if sections:
         # re-check the changed fields (model_copy does not validate)
         config = SlamConfig.model_validate(config.model_copy(update=sections).model_dump())
-    options = {**config.dataset.loader_options(), **loader_options}
+    options = config.dataset.loader_options()
     check_loader_options(kind, options)
-    seq = open_sequence(kind, Path(path), sequence, **options)
+    seq = open_sequence(kind, Path(path), sequence, **{**options, **loader_options})
     if seq.timestamps_invented:
         log.warning("%s: no timestamps (no times.txt, --times or TUM poses): the TUM pose files "
                     "get invented times index / %g Hz (set --fps or --times)", path, seq.fps)

@@ -256,7 +256,8 @@ def _intrinsics(K: np.ndarray) -> list[str]:
 def test_folder_with_cli_intrinsics_matches_the_kitti_loader(tmp_path):
     """The same images as a `folder` dataset, intrinsics and baseline on the command line,
     give the `kitti` loader's trajectory; a config `dataset:` section does too, the
-    command line winning over it."""
+    command line winning over it (that run without the detector: no loop can occur in
+    8 frames, psi = 40 s)."""
     src, mine, K, b = _snippet_folder(tmp_path)
     res = runner.invoke(app, ["run", "kitti", str(src), "--out", str(tmp_path / "kitti"),
                               "--max-frames", SNIPPET_FRAMES])
@@ -273,7 +274,7 @@ def test_folder_with_cli_intrinsics_matches_the_kitti_loader(tmp_path):
                    f"  baseline_m: 0.2\n  right: {mine / 'image_r'}\n")
     res = runner.invoke(app, ["run", "folder", str(mine / "image_l"), "--config", str(cfg),
                               "--baseline", repr(b), "--out", str(tmp_path / "config"),
-                              "--max-frames", SNIPPET_FRAMES, "-q"])
+                              "--max-frames", SNIPPET_FRAMES, "--no-loops", "-q"])
     assert res.exit_code == 0 and res.output == "", res.output
     ref = {n: read_kitti_poses(tmp_path / "kitti" / n)
            for n in ("poses_odometry.txt", "poses_corrected.txt")}
