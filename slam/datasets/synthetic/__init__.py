@@ -29,7 +29,7 @@ LIDAR_BEHIND_CAMERA_M = 0.27  # KITTI: the Velodyne sits ~0.27 m behind camera 0
 class SyntheticConfig(BaseModel):
     """Synthetic town, route and sensors (KITTI-like defaults)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     n_frames: int = Field(600, ge=2)
     seed: int = 0
@@ -124,6 +124,11 @@ class SyntheticSequence(Sequence):
     @property
     def gt_poses(self) -> np.ndarray:
         return self._gt.copy()
+
+    @property
+    def timestamps_invented(self) -> bool:
+        """False: the world is sampled at exactly `fps`, so index / fps are its true times."""
+        return False
 
     @property
     def phases(self) -> np.ndarray:
