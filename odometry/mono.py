@@ -25,6 +25,7 @@ import numpy as np
 
 from odometry.config import MonoVOConfig
 from odometry.geometry import se3_exp, se3_inverse
+from odometry.state import load_mono_state, mono_state
 from odometry.stereo import check_image, detect_corners, track_klt
 from odometry.types import OdometryStep
 
@@ -140,6 +141,13 @@ class MonoOdometry:
         self._gap = 0
         self._started = False
         self._warned_unit = False
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Array-only state (odometry.state); `load_state_dict` restores it exactly."""
+        return mono_state(self)
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        load_mono_state(self, state)
 
     def _step_scale(self, scale: float | None) -> tuple[float, str]:
         """Step length in metres and the reason text naming its source."""

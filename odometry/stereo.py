@@ -53,6 +53,7 @@ from odometry.geometry import (
 )
 from odometry.keyframes import KeyframeWindow, correct_right_x
 from odometry.pnp import PnPError, pnp_ransac, refine_pose, refine_stereo_two_view
+from odometry.state import load_stereo_state, stereo_state
 from odometry.tracking import (
     check_image,
     detect_corners,
@@ -107,6 +108,13 @@ class StereoOdometry:
         self._kf_ids = np.zeros(0, np.int64)
         self._since_kf = 0
         self._cov_since_kf = np.zeros((6, 6))
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Array-only state (odometry.state); `load_state_dict` restores it exactly."""
+        return stereo_state(self)
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        load_stereo_state(self, state)
 
     @property
     def rig_offset(self) -> np.ndarray:

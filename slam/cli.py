@@ -64,6 +64,10 @@ def run(kind: KindArg, path: PathArg, out: OutOpt,
         save_map: Annotated[Path | None, typer.Option(
             "--save-map", help="also write a session map there (for `fildslam relocalise`)")]
         = None,
+        checkpoint_every: Annotated[int | None, typer.Option(
+            "--checkpoint-every", min=1, help="write OUT/checkpoint every N frames")] = None,
+        resume: Annotated[bool, typer.Option(
+            "--resume", help="continue from the last checkpoint in --out")] = False,
         verbose: bool = False) -> None:
     """Run the online pipeline over a sequence and write poses, loops, graph, summary, plots."""
     _setup_logging(verbose)
@@ -74,7 +78,8 @@ def run(kind: KindArg, path: PathArg, out: OutOpt,
     try:
         summary = run_sequence(kind, path, out, config_path=config, sequence=sequence,
                                odometry=odometry, gt_loops_path=gt_loops, max_frames=max_frames,
-                               threads=threads, overwrite=overwrite, save_map=save_map)
+                               threads=threads, overwrite=overwrite, save_map=save_map,
+                               checkpoint_every=checkpoint_every, resume=resume)
     except (DatasetError, RunFolderError, ValueError, FileNotFoundError) as exc:
         _fail(exc)
     from slam.run import format_summary

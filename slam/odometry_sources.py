@@ -6,7 +6,7 @@ of a `Frame`, so the pipeline never branches on the odometry kind.
 
 from __future__ import annotations
 
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
@@ -15,6 +15,11 @@ from slam.backend.simulation import OdometrySimConfig, simulate_odometry
 from slam.datasets.base import Frame, Sequence
 
 OdometryKind = Literal["stereo", "mono", "lidar", "gt-noisy"]
+LIDAR_NO_CHECKPOINT = (
+    "LiDAR odometry cannot be checkpointed: kiss-icp keeps its voxel map, adaptive threshold "
+    "and motion state inside its C++ objects, which cannot be read back exactly (a rebuilt "
+    "map iterates its voxels in another order), so a resumed run would not match the "
+    "uninterrupted one; run LiDAR odometry without --checkpoint-every / --resume")
 
 
 class OdometrySource(Protocol):
@@ -22,8 +27,26 @@ class OdometrySource(Protocol):
 
     def step(self, frame: Frame) -> OdometryStep: ...
 
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Array-only state for a checkpoint (slam/maps/checkpoint.py)."""
+        ...
 
-class StereoSource:
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None: ...
+
+
+class _VOState:
+    """state_dict / load_state_dict of a source whose state is its VO's (`self._vo`)."""
+
+    _vo: Any
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        return self._vo.state_dict()
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        self._vo.load_state_dict(state)
+
+
+class StereoSource(_VOState):
     kind = "stereo"
 
     def __init__(self, sequence: Sequence, config=None):
@@ -40,7 +63,7 @@ class StereoSource:
         return self._vo.step(frame.left, frame.right, frame.index)
 
 
-class MonoSource:
+class MonoSource(_VOState):
     """Monocular VO; with `scale_source="gt_speed"` each step's length is the GT speed.
 
     The scale source used is named in every step's `reason` ("scale: gt_speed", ...).
@@ -75,6 +98,12 @@ class LidarSource:
 
         self._lo = LidarOdometry(config, T_cam_lidar=sequence.calibration.T_cam_lidar)
 
+    def state_dict(self) -> dict[str, np.ndarray]:
+        raise ValueError(LIDAR_NO_CHECKPOINT)
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        raise ValueError(LIDAR_NO_CHECKPOINT)
+
     def step(self, frame: Frame) -> OdometryStep:
         if frame.lidar is None:
             raise ValueError(f"frame {frame.index}: LiDAR odometry needs a scan")
@@ -99,6 +128,14 @@ class GtNoisySource:
             return OdometryStep(index=0, T_prev_curr=np.eye(4), covariance=self._covariance)
         return OdometryStep(index=i, T_prev_curr=self._steps[i - 1], covariance=self._covariance,
                             reason="gt-noisy")
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Stateless: every step was drawn up front from the seed."""
+        return {}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        if state:
+            raise ValueError(f"gt-noisy odometry has no state, got {sorted(state)[:3]}")
 
 
 def make_odometry_source(kind: OdometryKind, sequence: Sequence, config=None) -> OdometrySource:

@@ -17,6 +17,7 @@ same as sequential (the heavy work of OpenCV, torch, OpenVINO and BLAS releases 
 
 from __future__ import annotations
 
+import itertools
 import logging
 import queue
 import threading
@@ -96,6 +97,67 @@ class PipelineResult:
         return [lp for lp in self.loops if lp.skipped]
 
 
+@dataclass
+class GraphLoopInput:
+    """A loop the graph was given at run position `position` (what `PoseGraph.add_loop`
+    received), so a checkpoint can replay the graph's inputs."""
+
+    position: int
+    query_index: int
+    match_index: int
+    T_match_query: np.ndarray
+    covariance: np.ndarray
+    source: str
+
+
+@dataclass
+class RunState:
+    """What `Pipeline.run` has accumulated after its first `done` frames: per-frame records
+    and timings for the outputs, and every input the pose graph received (its odometry and
+    loop measurements, one `update` per frame), which a checkpoint replays into a fresh
+    graph (slam/maps/checkpoint.py)."""
+
+    done: int
+    odometry_poses: np.ndarray  # (n, 4, 4), chained odometry
+    timestamps: np.ndarray
+    timings_ms: dict[str, np.ndarray]
+    loops: list[LoopEvent]
+    detections: list[LoopResult]
+    failed: list[int]
+    frame_index: np.ndarray  # (n,) frame index of each run position (the graph keys)
+    step_T: np.ndarray  # (n, 4, 4) odometry step given to the graph
+    step_cov: np.ndarray  # (n, 6, 6) its covariance
+    graph_loops: list[GraphLoopInput] = field(default_factory=list)
+
+    @classmethod
+    def empty(cls, n: int) -> RunState:
+        return cls(done=0, odometry_poses=np.empty((n, 4, 4)), timestamps=np.empty(n),
+                   timings_ms={s: np.zeros(n) for s in STAGES}, loops=[], detections=[],
+                   failed=[], frame_index=np.zeros(n, np.int64), step_T=np.empty((n, 4, 4)),
+                   step_cov=np.empty((n, 6, 6)))
+
+    def add(self, frame: Frame, record: FrameRecord) -> None:
+        """Append one frame's record (the frame after the last one added)."""
+        i, step = self.done, record.odometry
+        self.timestamps[i] = frame.timestamp
+        self.odometry_poses[i] = self.odometry_poses[i - 1] @ step.T_prev_curr if i else np.eye(4)
+        self.frame_index[i] = frame.index
+        self.step_T[i], self.step_cov[i] = step.T_prev_curr, step.covariance
+        if not step.ok:
+            self.failed.append(i)
+        if record.loop is not None:
+            self.detections.append(record.loop)
+            if record.loop.accepted:
+                self.loops.append(_loop_event(record))
+        lp = record.loop_pose
+        if lp is not None and lp.ok:
+            self.graph_loops.append(GraphLoopInput(i, lp.query_index, lp.match_index,
+                                                   lp.T_match_query, lp.covariance, lp.method))
+        for stage, ms in record.timings_ms.items():
+            self.timings_ms[stage][i] = ms
+        self.done = i + 1
+
+
 FrameCallback = Callable[[FrameRecord], None]
 
 
@@ -121,57 +183,53 @@ class Pipeline:
         self.callbacks = list(callbacks or [])
         self.overlap = overlap
 
-    def run(self) -> PipelineResult:
+    def run(self, state: RunState | None = None, checkpoint_every: int | None = None,
+            on_checkpoint: Callable[[RunState], None] | None = None) -> PipelineResult:
+        """Process the frames after `state.done` (all of them without a state). Every
+        `checkpoint_every` frames the overlapped stages are drained (no stage is ahead of
+        the others) and `on_checkpoint(state)` is called: the place to save a checkpoint."""
         n = self.n_frames
-        odo_poses = np.empty((n, 4, 4))
-        timings = {s: np.zeros(n) for s in STAGES}
-        loops: list[LoopEvent] = []
-        detections: list[LoopResult] = []
-        failed: list[int] = []
-        timestamps = np.empty(n)
-        bar = _progress_bar(n, self.sequence.name) if self.progress else None
+        state = state if state is not None else RunState.empty(n)
+        if state.done > n:
+            raise ValueError(f"the run state is at frame {state.done}, past the last frame {n}")
+        bar = _progress_bar(n, self.sequence.name, state.done) if self.progress else None
         last = time.perf_counter()
-        for i, front in enumerate(self._fronts()):
-            frame = front[0]
-            timestamps[i] = frame.timestamp
-            record = self._back(*front)
-            now = time.perf_counter()
-            record.timings_ms["total"] = 1e3 * (now - last)  # wall time per frame, as delivered
-            last = now
-            odo_poses[i] = odo_poses[i - 1] @ record.odometry.T_prev_curr if i else np.eye(4)
-            if not record.odometry.ok:
-                failed.append(i)
-            if record.loop is not None:
-                detections.append(record.loop)
-                if record.loop.accepted:
-                    loops.append(_loop_event(record))
-            for stage, ms in record.timings_ms.items():
-                timings[stage][i] = ms
-            for callback in self.callbacks:
-                callback(record)
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(loops=sum(lp.accepted for lp in loops), refresh=False)
+        for a, b in _segments(state.done, n, checkpoint_every):
+            for front in self._fronts(a, b):
+                record = self._back(*front)
+                now = time.perf_counter()
+                record.timings_ms["total"] = 1e3 * (now - last)  # wall time per frame
+                last = now
+                state.add(front[0], record)
+                for callback in self.callbacks:
+                    callback(record)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loops=sum(lp.accepted for lp in state.loops),
+                                    refresh=False)
+            if on_checkpoint is not None and b < n:
+                on_checkpoint(state)  # every stage has finished frame b - 1, none is ahead
+                last = time.perf_counter()  # the checkpoint is not a frame's time
         if bar is not None:
             bar.close()
-        self._reconcile(loops)
+        self._reconcile(state.loops)
         return PipelineResult(
             sequence_name=self.sequence.name,
-            odometry_poses=odo_poses,
+            odometry_poses=state.odometry_poses[:n],
             corrected_poses=self.graph.poses(),
             gt_poses=None if self.sequence.gt_poses is None else self.sequence.gt_poses[:n],
-            timestamps=timestamps,
-            loops=loops,
-            detector_results=detections,
-            timings_ms=timings,
-            failed_odometry_frames=failed,
+            timestamps=state.timestamps[:n],
+            loops=state.loops,
+            detector_results=state.detections,
+            timings_ms={k: v[:n] for k, v in state.timings_ms.items()},
+            failed_odometry_frames=state.failed,
         )
 
-    def _fronts(self):
-        """Stages 1 and 2 of every frame, in order: inline, or each in a worker thread at
-        most two frames ahead of the next stage."""
+    def _fronts(self, start: int, stop_at: int):
+        """Stages 1 and 2 of frames start..stop_at-1, in order: inline, or each in a worker
+        thread at most two frames ahead of the next stage (the threads end with the range)."""
         if not self.overlap:
-            for i in range(self.n_frames):
+            for i in range(start, stop_at):
                 yield self._detect(self._sense(i))
             return
         stop = threading.Event()
@@ -199,7 +257,7 @@ class Pipeline:
                 yield item
 
         workers = [
-            threading.Thread(target=stage, args=(lambda: range(self.n_frames), self._sense,
+            threading.Thread(target=stage, args=(lambda: range(start, stop_at), self._sense,
                                                  sensed), name="fildslam-sense", daemon=True),
             threading.Thread(target=stage, args=(lambda: drain(sensed), self._detect, detected),
                              name="fildslam-detect", daemon=True),
@@ -306,7 +364,17 @@ def _loop_event(record: FrameRecord) -> LoopEvent:
                      T_match_query=pose.T_match_query if pose.ok else None)
 
 
-def _progress_bar(total: int, name: str):
+def _segments(start: int, n: int, every: int | None) -> list[tuple[int, int]]:
+    """[start, n) cut at the multiples of `every` (one piece when None)."""
+    if every is None:
+        return [(start, n)] if start < n else []
+    if every < 1:
+        raise ValueError(f"checkpoint_every must be >= 1, got {every}")
+    cuts = [start, *range((start // every + 1) * every, n, every), n]
+    return [(a, b) for a, b in itertools.pairwise(cuts) if a < b]
+
+
+def _progress_bar(total: int, name: str, initial: int = 0):
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=name, unit="frame", dynamic_ncols=True)
+    return tqdm(total=total, initial=initial, desc=name, unit="frame", dynamic_ncols=True)

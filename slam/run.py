@@ -38,17 +38,32 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
                  sequence: str = "00", odometry: str | None = None,
                  gt_loops_path: str | Path | None = None, max_frames: int | None = None,
                  threads: int | None = None, overwrite: bool = False,
-                 save_map: str | Path | None = None, **loader_options) -> dict:
+                 save_map: str | Path | None = None, checkpoint_every: int | None = None,
+                 resume: bool = False, **loader_options) -> dict:
     """Load a sequence, run the pipeline, write every output into `out`; returns the summary.
     `threads` overrides config.run.threads (the process thread budget, slam/threads.py).
     `out` is checked before any work: a folder holding another run is refused unless
     `overwrite` (slam/run_folder.py). `save_map`: write a session map there for
-    relocalisation (slam/maps/session.py)."""
+    relocalisation (slam/maps/session.py). `checkpoint_every`: write OUT/checkpoint every N
+    frames; `resume`: continue from it (slam/maps/checkpoint.py)."""
     from slam.loops import evaluate_results, find_loop_truth, open_sequence
+    from slam.maps.checkpoint import (
+        Checkpointer,
+        check_identity,
+        read_checkpoint,
+        refuse_stale_checkpoint,
+        restore,
+        run_identity,
+    )
+    from slam.odometry_sources import LIDAR_NO_CHECKPOINT
     from slam.run_folder import prepare_run_folder
     from slam.threads import apply_thread_budget, pipeline_threads
 
-    prepare_run_folder(out, overwrite)
+    if checkpoint_every is not None and checkpoint_every < 1:
+        raise ValueError(f"--checkpoint-every must be >= 1, got {checkpoint_every}")
+    if not resume:
+        refuse_stale_checkpoint(out, overwrite)
+        prepare_run_folder(out, overwrite)
     if save_map is not None and Path(save_map).exists() and not Path(save_map).is_dir():
         raise ValueError(f"--save-map {save_map} is a file, not a folder")
 
@@ -64,18 +79,34 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     if updates:
         config = config.model_copy(update={"run": config.run.model_copy(update=updates)})
         SlamConfig.model_validate(config.model_dump())  # re-check the changed fields
+    if (resume or checkpoint_every is not None) and config.run.odometry == "lidar":
+        raise ValueError(LIDAR_NO_CHECKPOINT)
     seq = open_sequence(kind, Path(path), sequence, **loader_options)
+    identity = run_identity(config.model_dump(mode="json"), kind, path, seq) \
+        if resume or checkpoint_every is not None else {}
+    if resume:  # checked before anything in --out is touched
+        ckpt_folder, manifest = read_checkpoint(out)
+        check_identity(manifest, identity, ckpt_folder)
+        prepare_run_folder(out, overwrite=True)  # outputs of the killed run go; checkpoint stays
     gt_loops, _ = find_loop_truth(Path(path), sequence, gt_loops_path, len(seq))
     # before the detector compiles its CNN; half the cores each when the halves overlap
     budget = apply_thread_budget(pipeline_threads(config.run.threads, config.run.overlap))
     pipeline = build_pipeline(seq, config)
-    result = pipeline.run()
+    state = restore(pipeline, ckpt_folder, manifest) if resume else None
+    checkpointer = None
+    if checkpoint_every is not None:
+        checkpointer = Checkpointer(out, pipeline, identity, checkpoint_every)
+    result = pipeline.run(state, checkpoint_every, checkpointer)
     extra = {}
     if gt_loops is not None and pipeline.detector is not None:
         n = len(result.odometry_poses)
         extra = evaluate_results(result.detector_results, gt_loops[:n, :n], config.detector)
         extra = {k: v for k, v in extra.items() if k not in ("n_queries",)}
     extra["thread_budget"] = budget
+    if checkpointer is not None:
+        extra["checkpoints"] = checkpointer.summary()
+    if resume:
+        extra["resumed_from_frame"] = int(manifest["frame"])
     if save_map is not None:
         if pipeline.detector is None or pipeline.detector.database is None:
             raise ValueError("--save-map needs loop detection on (run.detect_loops)")

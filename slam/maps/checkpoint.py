@@ -1,0 +1,299 @@
+"""Pipeline checkpoints: `fildslam run ... --checkpoint-every N` and `--resume`.
+
+Every N frames the pipeline drains its overlapped stages (no stage is ahead of the others,
+`Pipeline.run`) and the state of the run up to that frame is written to OUT/checkpoint/
+(format "fildslam-checkpoint", version CHECKPOINT_VERSION), beside its target and renamed
+into place (`loopclosure.files.atomic_folder`), so a kill at any moment leaves the previous
+checkpoint intact:
+
+    manifest.json   format, version, frame (frames done), the run identity (config, dataset
+                    kind, sequence, frame count and a fingerprint of calibration, timestamps
+                    and the first image) and per file its size and SHA-256
+    detector/       the detector map (`LoopDetector.save`, its own manifest)
+    odometry.npz    the odometry's `state_dict()` (stereo: tracking state, keyframe window,
+                    local-BA points and rig offset, motion prior; mono likewise)
+    run.npz         per frame: chained odometry poses, timestamps, stage timings, and the
+                    pose graph's inputs: odometry steps and covariances, loop measurements
+    records.json    detector answers, loop events (with verdicts), failed frames, loop sources
+
+No pickle anywhere (JSON + `np.load(allow_pickle=False)`). The pose graph is not stored as
+an iSAM2 state: its estimate depends on its whole update history, so `--resume` replays the
+stored inputs (odometry, loops, one update per frame) into a fresh `PoseGraph`, which then
+holds the same factors, loop records, verdicts and outlier-defence state as the interrupted
+run. Resuming with another config or dataset is refused, naming what differs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from loopclosure.files import atomic_folder, file_sha256, read_json_header
+from loopclosure.types import LoopResult
+from slam.pipeline import STAGES, GraphLoopInput, LoopEvent, Pipeline, RunState
+
+CHECKPOINT_FORMAT = "fildslam-checkpoint"
+CHECKPOINT_VERSION = 1
+FOLDER = "checkpoint"
+DELAY_ENV = "FILDSLAM_CHECKPOINT_TEST_DELAY_S"  # tests only: widen the writing window
+_UNCHECKED = ("run.progress", "run.max_frames")  # may change between the runs
+
+
+class CheckpointError(ValueError):
+    """No usable checkpoint: missing, truncated, modified, foreign, or of another run."""
+
+
+# ----- identity ---------------------------------------------------------------------------
+def run_identity(config_dump: dict, kind: str, path: str | Path, sequence) -> dict:
+    """What a checkpoint must match to be resumed: the config (less `_UNCHECKED`) and the
+    input (kind, name, frame count, fingerprint of calibration, timestamps, first frame)."""
+    calib = sequence.calibration
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(calib.K, np.float64).tobytes())
+    h.update(repr(calib.baseline_m).encode())
+    h.update(np.ascontiguousarray(sequence.timestamps, np.float64).tobytes())
+    first = sequence[0] if len(sequence) else None
+    for img in (None if first is None else (first.left, first.right, first.lidar)) or ():
+        if img is not None:
+            h.update(np.ascontiguousarray(img).tobytes())
+    config = json.loads(json.dumps(config_dump))
+    for key in _UNCHECKED:
+        section, name = key.split(".")
+        config.get(section, {}).pop(name, None)
+    return {"config": config,
+            "dataset": {"kind": kind, "sequence": sequence.name, "n_frames": len(sequence),
+                        "fingerprint": h.hexdigest()},
+            "dataset_path": str(Path(path).resolve())}
+
+
+def identity_differences(saved: dict, current: dict) -> list[str]:
+    """Dotted names (with both values) of what differs between two identities; the dataset
+    path is informative only (a moved dataset with the same fingerprint is the same)."""
+    a, b = _flatten({k: v for k, v in saved.items() if k != "dataset_path"}), _flatten(
+        {k: v for k, v in current.items() if k != "dataset_path"})
+    return [f"{k}: checkpoint {_short(a.get(k, '<absent>'))}, now {_short(b.get(k, '<absent>'))}"
+            for k in sorted(set(a) | set(b)) if a.get(k, "<absent>") != b.get(k, "<absent>")]
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out: dict = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _short(v) -> str:
+    s = json.dumps(v)
+    return s if len(s) <= 60 else s[:57] + "..."
+
+
+# ----- writing ------------------------------------------------------------------------------
+class Checkpointer:
+    """`Pipeline.run(on_checkpoint=...)` callback: writes OUT/checkpoint at each call and
+    keeps the write time and size of each (for the run summary)."""
+
+    def __init__(self, out: str | Path, pipeline: Pipeline, identity: dict, every: int):
+        self.out, self.pipeline, self.identity, self.every = Path(out), pipeline, identity, every
+        self.stats: list[dict] = []
+        for p in self.out.glob(f".{FOLDER}.saving-*"):  # left by killed writers, never read
+            shutil.rmtree(p, ignore_errors=True)
+
+    def __call__(self, state: RunState) -> None:
+        t0 = time.perf_counter()
+        folder = save_checkpoint(self.out, self.pipeline, state, self.identity)
+        size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
+        for p in self.out.glob(f".{FOLDER}.old-*"):  # superseded by the one just written
+            shutil.rmtree(p, ignore_errors=True)
+        self.stats.append({"frame": state.done, "write_ms": 1e3 * (time.perf_counter() - t0),
+                           "bytes": size})
+
+    def summary(self) -> dict:
+        s = self.stats
+        return {"every": self.every, "n_written": len(s),
+                "write_ms_mean": float(np.mean([x["write_ms"] for x in s])) if s else None,
+                "write_ms_max": max((x["write_ms"] for x in s), default=None),
+                "bytes_last": s[-1]["bytes"] if s else None,
+                "bytes_per_frame_last": s[-1]["bytes"] / s[-1]["frame"] if s else None}
+
+
+def save_checkpoint(out: str | Path, pipeline: Pipeline, state: RunState,
+                    identity: dict) -> Path:
+    """Write the run's state after `state.done` frames to OUT/checkpoint (atomically)."""
+    folder = Path(out) / FOLDER
+    with atomic_folder(folder) as tmp:
+        det = pipeline.detector
+        if det is not None and det.database is not None:
+            det.save(tmp / "detector")
+        np.savez(tmp / "odometry.npz", **pipeline.odometry.state_dict())
+        n, loops = state.done, state.graph_loops
+        np.savez(tmp / "run.npz", odometry_poses=state.odometry_poses[:n],
+                 timestamps=state.timestamps[:n], frame_index=state.frame_index[:n],
+                 step_T=state.step_T[:n], step_cov=state.step_cov[:n],
+                 **{f"timing.{k}": v[:n] for k, v in state.timings_ms.items()},
+                 loop_position=np.array([g.position for g in loops], np.int64),
+                 loop_query=np.array([g.query_index for g in loops], np.int64),
+                 loop_match=np.array([g.match_index for g in loops], np.int64),
+                 loop_T=np.array([g.T_match_query for g in loops], np.float64).reshape(-1, 4, 4),
+                 loop_cov=np.array([g.covariance for g in loops], np.float64).reshape(-1, 6, 6))
+        records = {"failed": state.failed, "loop_sources": [g.source for g in loops],
+                   "loops": [_event_json(e) for e in state.loops],
+                   "detections": [_detection_json(r) for r in state.detections]}
+        (tmp / "records.json").write_text(json.dumps(records))
+        delay = float(os.environ.get(DELAY_ENV, "0") or 0)
+        if delay > 0:  # tests only: a wide window to kill the process while it writes
+            time.sleep(delay)
+        files = sorted(f for f in tmp.rglob("*") if f.is_file())
+        manifest = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "frame": n,
+                    "identity": identity,
+                    "files": {f.relative_to(tmp).as_posix(): {
+                        "bytes": f.stat().st_size, "sha256": file_sha256(f)} for f in files}}
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    return folder
+
+
+def _event_json(e: LoopEvent) -> dict:
+    d = asdict(e)
+    d["T_match_query"] = None if e.T_match_query is None else np.asarray(e.T_match_query).tolist()
+    return d
+
+
+def _detection_json(r: LoopResult) -> dict:
+    """What the outputs use of a detector answer (keypoints and candidates are not kept)."""
+    return {"query_index": r.query_index, "accepted": r.accepted,
+            "match_index": None if r.match_index is None else int(r.match_index),
+            "similarity": float(r.similarity), "n_inliers": int(r.n_inliers),
+            "reason": r.reason}
+
+
+# ----- reading ------------------------------------------------------------------------------
+def find_checkpoint(out: str | Path) -> Path | None:
+    """OUT/checkpoint, or the complete previous one a kill left between the two renames of
+    `atomic_folder` (.checkpoint.old-PID); None when there is none."""
+    out = Path(out)
+    if (out / FOLDER).is_dir():
+        return out / FOLDER
+    old = sorted(out.glob(f".{FOLDER}.old-*"), key=lambda p: p.stat().st_mtime)
+    return old[-1] if old else None
+
+
+def clear_checkpoints(out: str | Path) -> None:
+    """Delete OUT/checkpoint and what killed writers left (.checkpoint.saving-/old-PID)."""
+    out = Path(out)
+    for p in [out / FOLDER, *out.glob(f".{FOLDER}.saving-*"), *out.glob(f".{FOLDER}.old-*")]:
+        shutil.rmtree(p, ignore_errors=True)
+
+
+def refuse_stale_checkpoint(out: str | Path, overwrite: bool) -> None:
+    """A new run (no --resume) in an OUT that holds a checkpoint: refused unless
+    `overwrite`, which deletes it (so a later --resume cannot pick up the old run)."""
+    folder = find_checkpoint(out)
+    if folder is not None and not overwrite:
+        from slam.run_folder import RunFolderError
+
+        raise RunFolderError(f"--out {out} holds a checkpoint of an earlier run ({folder.name}); "
+                             "pass --resume to continue it or --overwrite to start again")
+    if overwrite:
+        clear_checkpoints(out)
+
+
+def read_checkpoint(out: str | Path) -> tuple[Path, dict]:
+    """(folder, manifest) of the last checkpoint in OUT, every file checked against the
+    manifest's size and SHA-256; CheckpointError naming the bad file."""
+    folder = find_checkpoint(out)
+    if folder is None:
+        raise CheckpointError(f"--resume: {out} holds no checkpoint (run with "
+                              "--checkpoint-every N first)")
+    manifest = read_json_header(folder / "manifest.json", CHECKPOINT_FORMAT, CHECKPOINT_VERSION,
+                                "checkpoint", CheckpointError)
+    files = manifest.get("files")
+    if not isinstance(files, dict) or "run.npz" not in files:
+        raise CheckpointError(f"{folder / 'manifest.json'}: no file list")
+    for name, entry in files.items():
+        f = folder / name
+        if not f.is_file():
+            raise CheckpointError(f"{f}: missing from the checkpoint")
+        if f.stat().st_size != entry.get("bytes") or file_sha256(f) != entry.get("sha256"):
+            raise CheckpointError(f"{f}: size or checksum differs from the manifest "
+                                  "(truncated, modified or from another checkpoint)")
+    return folder, manifest
+
+
+def check_identity(manifest: dict, identity: dict, folder: Path) -> None:
+    """CheckpointError naming every difference between the checkpoint's run and this one."""
+    diff = identity_differences(manifest.get("identity", {}), identity)
+    if diff:
+        raise CheckpointError(
+            f"--resume: the checkpoint in {folder} is of another run; differences: "
+            + "; ".join(diff[:6]) + (f" (+{len(diff) - 6} more)" if len(diff) > 6 else ""))
+
+
+def _npz(path: Path) -> dict[str, np.ndarray]:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except (ValueError, OSError) as exc:
+        raise CheckpointError(f"{path}: cannot be read ({exc})") from exc
+
+
+def restore(pipeline: Pipeline, folder: Path, manifest: dict) -> RunState:
+    """Put the pipeline's stages into the checkpoint's state and return the run state to
+    continue from: odometry state loaded, detector map loaded, graph inputs replayed."""
+    done = int(manifest["frame"])
+    if done > pipeline.n_frames:
+        raise CheckpointError(f"{folder}: checkpoint at frame {done}, but this run stops at "
+                              f"frame {pipeline.n_frames}")
+    pipeline.odometry.load_state_dict(_npz(folder / "odometry.npz"))
+    if pipeline.detector is not None and (folder / "detector").is_dir():
+        from loopclosure.detector import LoopDetector
+
+        old = pipeline.detector
+        pipeline.detector = LoopDetector.load(folder / "detector", extractor=old.extractor,
+                                              image_provider=old.image_provider)
+    run = _npz(folder / "run.npz")
+    try:
+        records = json.loads((folder / "records.json").read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{folder / 'records.json'}: not valid JSON ({exc})") from exc
+    state = RunState.empty(pipeline.n_frames)
+    state.done = done
+    for name, arr in (("odometry_poses", state.odometry_poses), ("timestamps", state.timestamps),
+                      ("frame_index", state.frame_index), ("step_T", state.step_T),
+                      ("step_cov", state.step_cov)):
+        arr[:done] = run[name]
+    for stage in STAGES:
+        state.timings_ms[stage][:done] = run[f"timing.{stage}"]
+    state.failed = [int(i) for i in records["failed"]]
+    state.loops = [LoopEvent(**{**e, "T_match_query": None if e["T_match_query"] is None
+                                else np.array(e["T_match_query"], np.float64)})
+                   for e in records["loops"]]
+    state.detections = [LoopResult(**d) for d in records["detections"]]
+    state.graph_loops = [
+        GraphLoopInput(int(p), int(q), int(m), T, S, src) for p, q, m, T, S, src in zip(
+            run["loop_position"], run["loop_query"], run["loop_match"], run["loop_T"],
+            run["loop_cov"], records["loop_sources"], strict=True)]
+    replay_graph(pipeline.graph, state)
+    return state
+
+
+def replay_graph(graph, state: RunState) -> None:
+    """Give a fresh PoseGraph the inputs of the first `state.done` frames, call for call as
+    `Pipeline._back` gave them (odometry, the frame's loop, one update)."""
+    by_position: dict[int, list[GraphLoopInput]] = {}
+    for g in state.graph_loops:
+        by_position.setdefault(g.position, []).append(g)
+    for i in range(state.done):
+        graph.add_odometry(int(state.frame_index[i]), state.step_T[i], state.step_cov[i])
+        for g in by_position.get(i, []):
+            graph.add_loop(g.query_index, g.match_index, g.T_match_query, g.covariance,
+                           source=g.source)
+        graph.update()
