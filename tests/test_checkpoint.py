@@ -1,0 +1,209 @@
+"""Pipeline checkpoints (slam/maps/checkpoint.py): a run SIGKILLed at random points, also
+while a checkpoint is being written, and resumed each time ends with the poses and loops of
+the uninterrupted run; damaged or foreign checkpoints and other configs are refused."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from slam.config import SlamConfig
+from slam.datasets.factory import load_sequence
+from slam.maps.checkpoint import (
+    DELAY_ENV,
+    FOLDER,
+    CheckpointError,
+    find_checkpoint,
+    read_checkpoint,
+)
+from slam.run import run_sequence
+from slam.run_folder import RunFolderError
+
+REPO = Path(__file__).resolve().parents[1]
+EVERY = 20
+# a 35 s drive at 5 fps: a 29 s lap (144 frames), then ~30 same-direction revisit frames
+WORLD = {"n_frames": 175, "seed": 0, "lidar": False, "width": 320, "height": 96, "fps": 5.0,
+         "revisit_after_s": 20.0, "loop_min_gap_s": 15.0, "same_fraction": 1.0}
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> Path:
+    from slam.datasets.synthetic import make_sequence, write_kitti_layout
+
+    return write_kitti_layout(make_sequence(**WORLD), tmp_path_factory.mktemp("ckpt_world"),
+                              workers=2)
+
+
+@pytest.fixture(scope="module")
+def config_yaml(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("ckpt_cfg") / "run.yaml"
+    path.write_text("run:\n  progress: false\ndetector:\n  psi_s: 15.0\n")
+    return path
+
+
+def _cli(world: Path, out: Path, config: Path, *extra: str, delay: float = 0.0):
+    env = {**os.environ, "PYTHONPATH": str(REPO), DELAY_ENV: str(delay)}
+    cmd = [sys.executable, "-m", "slam.cli", "run", "kitti", str(world), "--out", str(out),
+           "-c", str(config), *extra]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
+                            cwd=REPO)
+
+
+def _checkpoint_frame(out: Path) -> int | None:
+    folder = find_checkpoint(out)
+    try:
+        return None if folder is None else json.loads((folder / "manifest.json").read_text())[
+            "frame"]
+    except (OSError, json.JSONDecodeError, KeyError):  # being renamed right now
+        return None
+
+
+def _wait(proc: subprocess.Popen, ready, what: str, timeout: float = 150.0) -> None:
+    t0 = time.monotonic()
+    while not ready():
+        if proc.poll() is not None:
+            raise AssertionError(f"the run ended before {what}:\n{proc.stdout.read().decode()}")
+        if time.monotonic() - t0 > timeout:
+            proc.kill()
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.005)
+
+
+def _poses(out: Path, name: str) -> np.ndarray:
+    return np.loadtxt(out / name)
+
+
+@pytest.mark.slow
+def test_sigkill_at_random_points_then_resume_gives_the_uninterrupted_run(
+        world, config_yaml, tmp_path):
+    ref = _cli(world, tmp_path / "ref", config_yaml)
+    assert ref.wait(timeout=300) == 0, ref.stdout.read().decode()
+
+    out, rng = tmp_path / "killed", np.random.default_rng(13)
+    # (checkpoint frame, how): kill at a random moment after that checkpoint, or while the
+    # next one is being written (the write is held open DELAY_ENV seconds)
+    plan = [(EVERY, "after"), (2 * EVERY, "writing"), (4 * EVERY, "after"),
+            (6 * EVERY, "writing"), (8 * EVERY, "after")]
+    resumed_from: list[int] = []
+    proc = _cli(world, out, config_yaml, "--checkpoint-every", str(EVERY), delay=0.4)
+    for frame, how in plan:
+        _wait(proc, lambda f=frame: (_checkpoint_frame(out) or 0) >= f, f"checkpoint {frame}")
+        if how == "writing":
+            _wait(proc, lambda: any(out.glob(f".{FOLDER}.saving-*")), "a checkpoint write")
+        else:
+            time.sleep(rng.uniform(0.0, 0.3))  # somewhere in the frames after it
+        writing = any(out.glob(f".{FOLDER}.saving-*"))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        if how == "writing":
+            assert writing  # killed inside the write: the previous checkpoint must do
+        _, manifest = read_checkpoint(out)  # intact after every kill
+        resumed_from.append(manifest["frame"])
+        proc = _cli(world, out, config_yaml, "--checkpoint-every", str(EVERY), "--resume",
+                    delay=0.4)
+    assert proc.wait(timeout=300) == 0, proc.stdout.read().decode()
+    print("resumed from frames", resumed_from)
+    assert resumed_from == sorted(set(resumed_from))  # five different frames
+    assert resumed_from[-1] == 8 * EVERY  # the last resume replays loops into the graph
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["resumed_from_frame"] == resumed_from[-1]
+    for name in ("poses_corrected.txt", "poses_odometry.txt"):
+        np.testing.assert_allclose(_poses(out, name), _poses(tmp_path / "ref", name),
+                                   rtol=0, atol=1e-9)
+    loops = (out / "loops.csv").read_text()
+    assert loops == (tmp_path / "ref" / "loops.csv").read_text()
+    assert loops.count("\n") > 5 and ",1,1,stereo," in loops  # accepted metric loops
+
+
+def _quick(world: Path, out: Path, **kw) -> dict:
+    """A fast in-process run: gt-noisy odometry, no detector, 30 frames."""
+    cfg = SlamConfig()
+    cfg.run.progress = False
+    cfg.run.detect_loops = False
+    cfg = kw.pop("config", cfg)
+    return run_sequence("kitti", world, out, config=cfg, odometry="gt-noisy", max_frames=30,
+                        **kw)
+
+
+def test_resume_without_a_kill_and_bad_checkpoints_are_named(world, tmp_path):
+    out = tmp_path / "run"
+    first = _quick(world, out, checkpoint_every=7)
+    assert first["checkpoints"]["n_written"] == 4  # frames 7, 14, 21, 28
+    ref = _poses(out, "poses_corrected.txt")
+    again = _quick(world, out, checkpoint_every=7, resume=True)
+    assert again["resumed_from_frame"] == 28
+    np.testing.assert_array_equal(_poses(out, "poses_corrected.txt"), ref)
+
+    # another config: refused, naming the difference
+    other = SlamConfig()
+    other.run.progress, other.run.detect_loops = False, False
+    other.graph.loop_batch_frames = 7
+    with pytest.raises(CheckpointError, match="config.graph.loop_batch_frames"):
+        _quick(world, out, config=other, resume=True)
+    # a new run into a folder with a checkpoint: refused without --overwrite
+    with pytest.raises(RunFolderError, match="--resume"):
+        _quick(world, out, checkpoint_every=7)
+
+    run_npz = out / FOLDER / "run.npz"
+    data = run_npz.read_bytes()
+    run_npz.write_bytes(data[: len(data) // 2])  # truncated
+    with pytest.raises(CheckpointError, match="run.npz: size or checksum"):
+        _quick(world, out, resume=True)
+    run_npz.write_bytes(data)
+    manifest = out / FOLDER / "manifest.json"
+    manifest.write_text('{"format": "fildslam-detector-map", "version": 1}')  # foreign
+    with pytest.raises(CheckpointError, match="manifest.json: not a fildslam-checkpoint"):
+        _quick(world, out, resume=True)
+    assert (out / "summary.json").is_file()  # nothing in --out was touched by a refusal
+
+    with pytest.raises(CheckpointError, match="holds no checkpoint"):
+        _quick(world, tmp_path / "empty", resume=True)
+    with pytest.raises(ValueError, match="kiss-icp"):
+        run_sequence("kitti", world, tmp_path / "lidar", odometry="lidar", checkpoint_every=5)
+
+
+def _steps(vo, frames, stereo: bool):
+    return [vo.step(f.left, f.right, f.index) if stereo else vo.step(f.left, f.index, scale=0.9)
+            for f in frames]
+
+
+@pytest.mark.parametrize("kind", ["stereo", "mono"])
+def test_vo_state_dict_round_trip_continues_bit_for_bit(world, tmp_path, kind):
+    from odometry.mono import MonoOdometry
+    from odometry.stereo import StereoOdometry
+
+    seq = load_sequence("kitti", world, sequence="00")
+    frames = [seq[i] for i in range(24)]
+    calib = seq.calibration
+
+    def make():
+        return (StereoOdometry(calib.K, calib.baseline_m) if kind == "stereo"
+                else MonoOdometry(calib.K))
+
+    a = make()
+    _steps(a, frames[:14], kind == "stereo")
+    np.savez(tmp_path / "vo.npz", **a.state_dict())
+    with np.load(tmp_path / "vo.npz", allow_pickle=False) as data:
+        state = {k: data[k] for k in data.files}
+    b = make()
+    b.load_state_dict(state)
+    rest_a = _steps(a, frames[14:], kind == "stereo")
+    rest_b = _steps(b, frames[14:], kind == "stereo")
+    assert any(s.ok and s.n_inliers for s in rest_a)
+    for sa, sb in zip(rest_a, rest_b, strict=True):
+        np.testing.assert_array_equal(sa.T_prev_curr, sb.T_prev_curr)
+        np.testing.assert_array_equal(sa.covariance, sb.covariance)
+        assert (sa.ok, sa.reason, sa.n_inliers) == (sb.ok, sb.reason, sb.n_inliers)
+    c = make()  # a fresh VO continuing from frame 14 without the state diverges
+    fresh = _steps(c, frames[14:], kind == "stereo")
+    assert not np.array_equal(fresh[1].T_prev_curr, rest_a[1].T_prev_curr)
+    with pytest.raises(ValueError, match="missing"):
+        make().load_state_dict({})
