@@ -13,6 +13,11 @@ frame k+1 and the loop pose and graph of frame k-1:
 Each stage keeps its own order and no stage reads another's state, so the results are the
 same as sequential (the heavy work of OpenCV, torch, OpenVINO and BLAS releases the GIL). A detected loop gets its metric pose only when the graph wants it
 (`PoseGraph.wants_loop`: not already tied by an accepted loop nearby).
+
+Checkpoints: `run(state, checkpoint_every, on_checkpoint)` runs the frames in pieces that
+end at the multiples of `checkpoint_every`; the worker threads end with each piece, so at
+its end every stage has finished the same frame and `on_checkpoint` sees a consistent
+state (`RunState` plus the stages' own), which slam/maps/checkpoint.py saves and restores.
 """
 
 from __future__ import annotations

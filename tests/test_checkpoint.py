@@ -84,16 +84,14 @@ def _poses(out: Path, name: str) -> np.ndarray:
 @pytest.mark.slow
 def test_sigkill_at_random_points_then_resume_gives_the_uninterrupted_run(
         world, config_yaml, tmp_path):
-    ref = _cli(world, tmp_path / "ref", config_yaml)
-    assert ref.wait(timeout=300) == 0, ref.stdout.read().decode()
-
+    ref = _cli(world, tmp_path / "ref", config_yaml)  # uninterrupted, beside the killed one
     out, rng = tmp_path / "killed", np.random.default_rng(13)
     # (checkpoint frame, how): kill at a random moment after that checkpoint, or while the
     # next one is being written (the write is held open DELAY_ENV seconds)
     plan = [(EVERY, "after"), (2 * EVERY, "writing"), (4 * EVERY, "after"),
             (6 * EVERY, "writing"), (8 * EVERY, "after")]
     resumed_from: list[int] = []
-    proc = _cli(world, out, config_yaml, "--checkpoint-every", str(EVERY), delay=0.4)
+    proc = _cli(world, out, config_yaml, "--checkpoint-every", str(EVERY), delay=0.25)
     for frame, how in plan:
         _wait(proc, lambda f=frame: (_checkpoint_frame(out) or 0) >= f, f"checkpoint {frame}")
         if how == "writing":
@@ -108,8 +106,9 @@ def test_sigkill_at_random_points_then_resume_gives_the_uninterrupted_run(
         _, manifest = read_checkpoint(out)  # intact after every kill
         resumed_from.append(manifest["frame"])
         proc = _cli(world, out, config_yaml, "--checkpoint-every", str(EVERY), "--resume",
-                    delay=0.4)
+                    delay=0.25)
     assert proc.wait(timeout=300) == 0, proc.stdout.read().decode()
+    assert ref.wait(timeout=300) == 0, ref.stdout.read().decode()
     print("resumed from frames", resumed_from)
     assert resumed_from == sorted(set(resumed_from))  # five different frames
     assert resumed_from[-1] == 8 * EVERY  # the last resume replays loops into the graph
@@ -121,6 +120,10 @@ def test_sigkill_at_random_points_then_resume_gives_the_uninterrupted_run(
     loops = (out / "loops.csv").read_text()
     assert loops == (tmp_path / "ref" / "loops.csv").read_text()
     assert loops.count("\n") > 5 and ",1,1,stereo," in loops  # accepted metric loops
+    hnsw = out / FOLDER / "detector" / "hnsw.bin"  # the detector map is checked too
+    hnsw.write_bytes(hnsw.read_bytes()[:-100])
+    with pytest.raises(CheckpointError, match="detector/hnsw.bin: size or checksum"):
+        read_checkpoint(out)
 
 
 def _quick(world: Path, out: Path, **kw) -> dict:

@@ -21,6 +21,15 @@ an iSAM2 state: its estimate depends on its whole update history, so `--resume` 
 stored inputs (odometry, loops, one update per frame) into a fresh `PoseGraph`, which then
 holds the same factors, loop records, verdicts and outlier-defence state as the interrupted
 run. Resuming with another config or dataset is refused, naming what differs.
+
+The detector map is the one exception to "resumed = uninterrupted" that needs care:
+hnswlib's `load_index` does not restore the random generator that draws each new element's
+graph level. So after writing a checkpoint the running pipeline itself continues with the
+detector loaded back from it: a run with `--checkpoint-every N` and any resumed run built
+from its checkpoints are identical, element for element. Against a run without checkpoints
+the HNSW graph levels of later frames differ, which changes nothing while the search is
+exact (small maps: M = 48 links per element) and may change an approximate search on
+large ones.
 """
 
 from __future__ import annotations
@@ -111,6 +120,8 @@ class Checkpointer:
     def __call__(self, state: RunState) -> None:
         t0 = time.perf_counter()
         folder = save_checkpoint(self.out, self.pipeline, state, self.identity)
+        if (folder / "detector").is_dir():  # go on from exactly what a resume would load
+            _load_detector(self.pipeline, folder / "detector")
         size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
         for p in self.out.glob(f".{FOLDER}.old-*"):  # superseded by the one just written
             shutil.rmtree(p, ignore_errors=True)
@@ -254,11 +265,7 @@ def restore(pipeline: Pipeline, folder: Path, manifest: dict) -> RunState:
                               f"frame {pipeline.n_frames}")
     pipeline.odometry.load_state_dict(_npz(folder / "odometry.npz"))
     if pipeline.detector is not None and (folder / "detector").is_dir():
-        from loopclosure.detector import LoopDetector
-
-        old = pipeline.detector
-        pipeline.detector = LoopDetector.load(folder / "detector", extractor=old.extractor,
-                                              image_provider=old.image_provider)
+        _load_detector(pipeline, folder / "detector")
     run = _npz(folder / "run.npz")
     try:
         records = json.loads((folder / "records.json").read_text())
@@ -283,6 +290,15 @@ def restore(pipeline: Pipeline, folder: Path, manifest: dict) -> RunState:
             run["loop_cov"], records["loop_sources"], strict=True)]
     replay_graph(pipeline.graph, state)
     return state
+
+
+def _load_detector(pipeline: Pipeline, folder: Path) -> None:
+    """Replace the pipeline's detector by the saved one (same CNN, same image provider)."""
+    from loopclosure.detector import LoopDetector
+
+    old = pipeline.detector
+    pipeline.detector = LoopDetector.load(folder, extractor=old.extractor,
+                                          image_provider=old.image_provider)
 
 
 def replay_graph(graph, state: RunState) -> None:
