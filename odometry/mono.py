@@ -28,6 +28,7 @@ import numpy as np
 from odometry.config import SCALE_SIGMA_REL, MonoVOConfig
 from odometry.geometry import se3_exp, se3_inverse
 from odometry.mono_scale import relative_scale, triangulate_depths
+from odometry.state import load_mono_state, mono_state
 from odometry.stereo import check_image, detect_corners, track_klt
 from odometry.types import OdometryStep
 
@@ -145,6 +146,13 @@ class MonoOdometry:
         self._started = False
         self._scaled = False  # 'free' scale: the unit step was taken
         self._warned_unit = False
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Array-only state (odometry.state); `load_state_dict` restores it exactly."""
+        return mono_state(self)
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        load_mono_state(self, state)
 
     def _step_scale(self, scale: float | None) -> tuple[float, str]:
         """Step length in metres and the reason text naming its source."""

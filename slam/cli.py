@@ -142,12 +142,17 @@ def run(kind: KindArg, path: PathArg, out: OutOpt,
         camera: Annotated[Path | None, typer.Option(
             help="folder: camera YAML (Kalibr camchain, OpenCV/ROS, ORB-SLAM)")] = None,
         topic: TopicOpt = None, viz: VizOpt = False, viz_save: VizSaveOpt = None,
+        checkpoint_every: Annotated[int | None, typer.Option(
+            "--checkpoint-every", min=1, help="write OUT/checkpoint every N frames")] = None,
+        resume: Annotated[bool, typer.Option(
+            "--resume", help="continue from the last checkpoint in --out")] = False,
         verbose: VerboseOpt = 0, quiet: QuietOpt = False) -> None:
     """Run the online pipeline over a sequence and write poses, loops, graph, summary, plots.
 
     Your own images: `fildslam run folder LEFT --right RIGHT --fx F --cx CX --cy CY
     --baseline B` (or `--camera cam.yaml`); these also come from the config's `dataset:`
-    section, the options winning. A ROS bag: `fildslam run rosbag BAG [--topic left=/x]`."""
+    section, the options winning. A ROS bag: `fildslam run rosbag BAG [--topic left=/x]`.
+    `--checkpoint-every N` then `--resume` continues a killed run exactly."""
     _setup_logging(verbose, quiet)
     from slam.datasets.base import DatasetError
     from slam.run import run_sequence
@@ -162,6 +167,7 @@ def run(kind: KindArg, path: PathArg, out: OutOpt,
                                observer=_observer(viz, viz_save),
                                dataset={k: v for k, v in given.items() if v is not None},
                                detect_loops=loops, progress=False if quiet else None,
+                               checkpoint_every=checkpoint_every, resume=resume,
                                **_topics(kind, topic))
     except (DatasetError, RunFolderError, ValueError, FileNotFoundError) as exc:
         _fail(exc)

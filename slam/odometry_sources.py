@@ -7,7 +7,7 @@ of a `Frame`, so the pipeline never branches on the odometry kind.
 from __future__ import annotations
 
 import logging
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
@@ -18,6 +18,11 @@ from slam.datasets.base import Frame, Sequence
 log = logging.getLogger(__name__)
 
 OdometryKind = Literal["stereo", "mono", "lidar", "gt-noisy"]
+LIDAR_NO_CHECKPOINT = (
+    "LiDAR odometry cannot be checkpointed: kiss-icp keeps its voxel map, adaptive threshold "
+    "and motion state inside its C++ objects, which cannot be read back exactly (a rebuilt "
+    "map iterates its voxels in another order), so a resumed run would not match the "
+    "uninterrupted one; run LiDAR odometry without --checkpoint-every / --resume")
 
 
 class OdometrySource(Protocol):
@@ -25,8 +30,26 @@ class OdometrySource(Protocol):
 
     def step(self, frame: Frame) -> OdometryStep: ...
 
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Array-only state for a checkpoint (slam/maps/checkpoint.py)."""
+        ...
 
-class StereoSource:
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None: ...
+
+
+class _VOState:
+    """state_dict / load_state_dict of a source whose state is its VO's (`self._vo`)."""
+
+    _vo: Any
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        return self._vo.state_dict()
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        self._vo.load_state_dict(state)
+
+
+class StereoSource(_VOState):
     kind = "stereo"
 
     def __init__(self, sequence: Sequence, config=None):
@@ -61,7 +84,7 @@ SCALE_DESCRIPTIONS = {
 }
 
 
-class MonoSource:
+class MonoSource(_VOState):
     """Monocular VO whose step length comes from `scale_source` (odometry/mono.py).
 
     "auto" (the run config's default) is "gt_speed" when the sequence has ground-truth poses,
@@ -116,6 +139,12 @@ class LidarSource:
 
         self._lo = LidarOdometry(config, T_cam_lidar=sequence.calibration.T_cam_lidar)
 
+    def state_dict(self) -> dict[str, np.ndarray]:
+        raise ValueError(LIDAR_NO_CHECKPOINT)
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        raise ValueError(LIDAR_NO_CHECKPOINT)
+
     def step(self, frame: Frame) -> OdometryStep:
         if frame.lidar is None:
             raise ValueError(f"frame {frame.index}: LiDAR odometry needs a scan")
@@ -140,6 +169,14 @@ class GtNoisySource:
             return OdometryStep(index=0, T_prev_curr=np.eye(4), covariance=self._covariance)
         return OdometryStep(index=i, T_prev_curr=self._steps[i - 1], covariance=self._covariance,
                             reason="gt-noisy")
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Stateless: every step was drawn up front from the seed."""
+        return {}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        if state:
+            raise ValueError(f"gt-noisy odometry has no state, got {sorted(state)[:3]}")
 
 
 def make_odometry_source(kind: OdometryKind, sequence: Sequence, config=None) -> OdometrySource:

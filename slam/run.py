@@ -51,6 +51,7 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
                  command: str = "run", summary_extra: dict | None = None,
                  dataset: dict | None = None,
                  detect_loops: bool | None = None, progress: bool | None = None,
+                 checkpoint_every: int | None = None, resume: bool = False,
                  **loader_options) -> dict:
     """Load a sequence, run the pipeline, write every output into `out`; returns the summary.
     `threads` overrides config.run.threads (the process thread budget, slam/threads.py).
@@ -61,14 +62,28 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     titles and the summary's dataset_name (default: `dataset_title`); command and
     summary_extra go into summary.json (docs/outputs.md). `dataset`: loader options (fx,
     baseline_m, right, ...) over the config's `dataset` section; `detect_loops` / `progress`
-    override `run`."""
+    override `run`. `checkpoint_every`: write OUT/checkpoint every N frames; `resume`:
+    continue from it (slam/maps/checkpoint.py)."""
     from slam.loops import dataset_title, evaluate_results, find_loop_truth, open_sequence
+    from slam.maps.checkpoint import (
+        Checkpointer,
+        check_identity,
+        read_checkpoint,
+        refuse_stale_checkpoint,
+        restore,
+        run_identity,
+    )
+    from slam.odometry_sources import LIDAR_NO_CHECKPOINT
     from slam.run_folder import prepare_run_folder
     from slam.summary import input_paths, run_info
     from slam.threads import apply_thread_budget, pipeline_threads
 
     t_start = time.perf_counter()
-    prepare_run_folder(out, overwrite)
+    if checkpoint_every is not None and checkpoint_every < 1:
+        raise ValueError(f"--checkpoint-every must be >= 1, got {checkpoint_every}")
+    if not resume:
+        refuse_stale_checkpoint(out, overwrite)
+        prepare_run_folder(out, overwrite)
     if save_map is not None and Path(save_map).exists() and not Path(save_map).is_dir():
         raise ValueError(f"--save-map {save_map} is a file, not a folder")
 
@@ -93,20 +108,32 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     if sections:
         # re-check the changed fields (model_copy does not validate)
         config = SlamConfig.model_validate(config.model_copy(update=sections).model_dump())
+    if (resume or checkpoint_every is not None) and config.run.odometry == "lidar":
+        raise ValueError(LIDAR_NO_CHECKPOINT)
     options = config.dataset.loader_options()
     check_loader_options(kind, options)
     seq = open_sequence(kind, Path(path), sequence, **{**options, **loader_options})
     if seq.timestamps_invented:
         log.warning("%s: no timestamps (no times.txt, --times or TUM poses): the TUM pose files "
                     "get invented times index / %g Hz (set --fps or --times)", path, seq.fps)
+    identity = run_identity(config.model_dump(mode="json"), kind, path, seq) \
+        if resume or checkpoint_every is not None else {}
+    if resume:  # checked before anything in --out is touched
+        ckpt_folder, manifest = read_checkpoint(out)
+        check_identity(manifest, identity, ckpt_folder)
+        prepare_run_folder(out, overwrite=True)  # outputs of the killed run go; checkpoint stays
     gt_loops, gt_file = find_loop_truth(Path(path), sequence, gt_loops_path, len(seq))
     # before the detector compiles its CNN; half the cores each when the halves overlap
     budget = apply_thread_budget(pipeline_threads(config.run.threads, config.run.overlap))
     pipeline = build_pipeline(seq, config)
+    state = restore(pipeline, ckpt_folder, manifest) if resume else None
+    checkpointer = None
+    if checkpoint_every is not None:
+        checkpointer = Checkpointer(out, pipeline, identity, checkpoint_every)
     watcher = None if observer is None else observer(pipeline)
     if watcher is not None:
         pipeline.callbacks.append(watcher.on_frame)
-    result = pipeline.run()
+    result = pipeline.run(state, checkpoint_every, checkpointer)
     if watcher is not None:
         watcher.on_finish(result)
     extra = {}
@@ -122,6 +149,10 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     scale = getattr(pipeline.odometry, "scale", None)
     if scale is not None:
         extra["odometry_scale"] = scale
+    if checkpointer is not None:
+        extra["checkpoints"] = checkpointer.summary()
+    if resume:
+        extra["resumed_from_frame"] = int(manifest["frame"])
     if save_map is not None:
         if pipeline.detector is None or pipeline.detector.database is None:
             raise ValueError("--save-map needs loop detection on (run.detect_loops)")
