@@ -23,6 +23,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from loopclosure.features import FeatureConfig
 
+NFA_MIN_INLIERS = 12
+
 RansacMethod = Literal["FM_RANSAC", "FM_LMEDS", "USAC_DEFAULT", "USAC_MAGSAC", "USAC_ACCURATE"]
 
 
@@ -128,6 +130,22 @@ class TemporalConfig(_Strict):
     )
 
 
+class AcceptanceConfig(_Strict):
+    """When a verified candidate counts as a loop (loopclosure/acceptance.py)."""
+
+    rule: Literal["inliers", "nfa"] = Field(
+        "inliers", description="inliers: at least min_inliers (the paper's tau); nfa: the "
+        "a-contrario significance of the inliers given the matches and the image size. "
+        "inliers is kept on the select split: nfa accepts planar look-alikes the synthetic "
+        "towns are full of (docs/RESULTS.md, benchmarks/detector_splits.py)")
+    max_log10_nfa: float = Field(
+        0.0, description="nfa rule: accept when log10 NFA <= this (0 = at most one chance "
+        "match expected, the a-contrario convention; not tuned)")
+    min_inliers: int = Field(
+        NFA_MIN_INLIERS, ge=8, description="nfa rule: inlier floor, also the RANSAC pre-check "
+        "and early-stop reference in place of tau")
+
+
 class DetectorConfig(_Strict):
     """All FILD++ detector parameters; YAML round trip via from_yaml / to_yaml."""
 
@@ -146,6 +164,7 @@ class DetectorConfig(_Strict):
     store: StoreConfig = Field(default_factory=StoreConfig)
     temporal: TemporalConfig = Field(default_factory=TemporalConfig)
     verification: VerificationConfig = Field(default_factory=VerificationConfig)
+    acceptance: AcceptanceConfig = Field(default_factory=AcceptanceConfig)
     local_features: Literal["eager", "lazy"] = Field(
         "eager",
         description="eager: every frame's local pass at its own query (the paper); lazy: only "
@@ -155,6 +174,11 @@ class DetectorConfig(_Strict):
     )
     lazy: LazyConfig = Field(default_factory=LazyConfig)
     seed: int = 0
+
+    def inlier_floor(self) -> int:
+        """tau of the pre-checks: min_inliers (rule inliers) or acceptance.min_inliers."""
+        return self.min_inliers if self.acceptance.rule == "inliers" else \
+            self.acceptance.min_inliers
 
     def window_frames(self, fps: float) -> int:
         """N_non = psi x phi: frames that stay in the FIFO before becoming searchable."""

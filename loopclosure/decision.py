@@ -1,4 +1,4 @@
-"""The detector's per-query decision: the verification threshold tau and the temporal check.
+"""The detector's per-query decision: the acceptance rule (acceptance.py) and the temporal check.
 
 Pure: given the config, the recent query history and one query's verified candidates, it
 returns the LoopResult and the history entry the caller appends when the query commits.
@@ -11,20 +11,49 @@ from __future__ import annotations
 
 import numpy as np
 
+from loopclosure.acceptance import log10_nfa
 from loopclosure.config import DetectorConfig
-from loopclosure.types import LoopResult
+from loopclosure.types import Candidate, LoopResult
 from loopclosure.verification import Verification
 
 
+def image_extent(local) -> tuple[int, int]:
+    """(W, H) covered by a feature set's keypoints: the image size when it is not known
+    (smaller than the image, so the nfa rule is then stricter, never looser)."""
+    kp = np.asarray(local.keypoints, np.float64).reshape(-1, 2)
+    if not len(kp):
+        return 1, 1
+    return int(np.ceil(kp[:, 0].max())) + 1, int(np.ceil(kp[:, 1].max())) + 1
+
+
+def acceptance_test(config: DetectorConfig, best: Candidate, image_size) -> tuple[bool, str]:
+    """(accepted, why not) of the best verified candidate under the configured rule."""
+    acc = config.acceptance
+    if acc.rule == "inliers":
+        tau = config.min_inliers
+        return best.n_inliers >= tau, f"too few inliers ({best.n_inliers} < tau={tau})"
+    if best.n_inliers < acc.min_inliers:
+        return False, f"too few inliers ({best.n_inliers} < {acc.min_inliers})"
+    w, h = image_size
+    nfa = log10_nfa(best.n_matches, best.n_inliers, w, h, config.ransac.threshold_px)
+    return nfa <= acc.max_log10_nfa, (f"not significant ({best.n_inliers} inliers of "
+                                      f"{best.n_matches} matches: log10 NFA {nfa:.1f} > "
+                                      f"{acc.max_log10_nfa:g})")
+
+
 def decide(config: DetectorConfig, history: list[tuple[int, int]], index, hits, candidates,
-           best, ver, match_kp, local, temporal: bool = True
+           best, ver, match_kp, local, temporal: bool = True, image_size=None
            ) -> tuple[LoopResult, tuple[int, int]]:
-    """(LoopResult, (index, match or -1)) of one query."""
-    tau = config.min_inliers
+    """(LoopResult, (index, match or -1)) of one query; image_size (W, H) of the query image
+    for the nfa rule (default: its keypoints' extent)."""
+    tau = config.inlier_floor()
     beta = config.temporal.beta if temporal else 1
     tol = config.temporal.tolerance_frames
     result = LoopResult(query_index=int(index), accepted=False, candidates=candidates)
-    verified = best is not None and best.n_inliers >= tau
+    why_not = ""
+    verified = False
+    if best is not None:
+        verified, why_not = acceptance_test(config, best, image_size or image_extent(local))
     entry = (int(index), best.index if verified else -1)
     chain = history[-(beta - 1):] if beta > 1 else []
     if best is None:
@@ -41,7 +70,7 @@ def decide(config: DetectorConfig, history: list[tuple[int, int]], index, hits, 
     result.n_inliers = best.n_inliers
     _fill_geometry(result, ver, match_kp, local)
     if not verified:
-        result.reason = f"too few inliers ({best.n_inliers} < tau={tau})"
+        result.reason = why_not
         return result, entry
     if len(chain) < beta - 1 or any(m < 0 for _, m in chain):
         result.reason = f"temporal check pending (needs {beta} consecutive verified queries)"

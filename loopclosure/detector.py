@@ -201,11 +201,14 @@ class LoopDetector:
         apply (`accepted` = at least tau inliers). For relocalisation."""
         image = _check_image(image, "query")
         return self.query_features(self.extractor.extract_global(image),
-                                   self.extractor.extract_local(image), exclude)
+                                   self.extractor.extract_local(image), exclude,
+                                   image_size=(int(image.shape[1]), int(image.shape[0])))
 
     def query_features(self, global_desc: np.ndarray, local: LocalFeatures,
-                       exclude: Exclude = None) -> LoopResult:
-        """`query` from precomputed features."""
+                       exclude: Exclude = None,
+                       image_size: tuple[int, int] | None = None) -> LoopResult:
+        """`query` from precomputed features; image_size (W, H) for the nfa rule (default:
+        the keypoints' extent)."""
         t_start = time.perf_counter()
         if self._db is None:
             return LoopResult(query_index=-1, accepted=False, reason="the map is empty")
@@ -217,7 +220,7 @@ class LoopDetector:
                          exclude=exclude)
         candidates, best, ver, match_kp = self._verify(db, local, hits, timings)
         result, _ = self._decide(-1, hits, candidates, best, ver, match_kp, local,
-                                 temporal=False)
+                                 temporal=False, image_size=image_size)
         timings["total"] = (time.perf_counter() - t_start) * 1e3
         result.timings_ms = timings
         return result
@@ -318,7 +321,9 @@ class LoopDetector:
                 local = self._query_local(image, timings)
                 db.store.check(local)
             candidates, best, ver, match_kp = self._verify(db, local, hits, timings)
-            result, entry = self._decide(index, hits, candidates, best, ver, match_kp, local)
+            size = None if image is None else (int(image.shape[1]), int(image.shape[0]))
+            result, entry = self._decide(index, hits, candidates, best, ver, match_kp, local,
+                                         image_size=size)
             result.deferred = sorted(self._deferred_now)
             t3 = time.perf_counter()
             self._commit_frame(db, n_due, index, global_desc, local, t)
@@ -403,7 +408,7 @@ class LoopDetector:
     def _verify(self, db: PlaceDatabase, local: LocalFeatures, hits, timings):
         """Candidates in similarity order with the RANSAC pre-checks (module doc)."""
         cfg = self.config
-        tau = cfg.min_inliers
+        tau = cfg.inlier_floor()
         min_m = cfg.verification.ransac_min_matches or tau
         factor = cfg.verification.early_stop_tau_factor
         stop = None if factor is None else factor * tau
@@ -430,7 +435,7 @@ class LoopDetector:
         return candidates, best, best_ver, best_kp
 
     def _decide(self, index, hits, candidates, best, ver, match_kp, local,
-                temporal: bool = True) -> tuple[LoopResult, tuple[int, int]]:
-        """Verification threshold and temporal check (`loopclosure.decision`)."""
+                temporal: bool = True, image_size=None) -> tuple[LoopResult, tuple[int, int]]:
+        """Acceptance rule and temporal check (`loopclosure.decision`)."""
         return decide(self.config, list(self._history), index, hits, candidates, best, ver,
-                      match_kp, local, temporal)
+                      match_kp, local, temporal, image_size)

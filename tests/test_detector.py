@@ -267,6 +267,23 @@ def test_local_pixel_cap_lowers_the_scale_of_large_images_only():
     assert build_extractor(DetectorConfig().features).local_scale_for((370, 1226)) == 1.4
 
 
+def test_pixel_floors_raise_the_scale_of_small_images_only():
+    from loopclosure.features import FeatureConfig, build_extractor
+
+    cfg = FeatureConfig(local_min_pixels=240_000, global_min_pixels=30_000)
+    ext = build_extractor(cfg)
+    assert ext.local_scale_for((370, 1226)) == cfg.local_scale  # KITTI: above both floors
+    assert ext.global_scale_for((370, 1226)) == cfg.global_scale
+    s = ext.local_scale_for((120, 160))  # vpr_corridor
+    assert abs(120 * 160 * s**2 - 240_000) < 1.0 and s > cfg.local_scale
+    g = ext.global_scale_for((120, 160))
+    assert abs(120 * 160 * g**2 - 30_000) < 1.0
+    _, _, shape = ext.local_maps(np.zeros((120, 160), np.uint8))
+    assert shape[0] * shape[1] >= 240_000 * 0.98
+    default = build_extractor(FeatureConfig())
+    assert default.local_scale_for((120, 160)) == 1.4 and default.global_scale_for((120, 160)) == 0.5
+
+
 @pytest.mark.slow
 def test_realtime_preset_keeps_euroc_pair_and_rejects_non_loop():
     """The realtime preset's price, measured (docs/RESULTS.md): EuRoC img_0/img_1 falls from 32 to

@@ -41,6 +41,13 @@ class FeatureConfig(BaseModel):
         None, ge=1024, description="cap on the local pass's input size in pixels: larger "
         "images get a smaller scale than local_scale, so the pass costs the same at any "
         "resolution (the 'realtime' preset); None = always local_scale (the paper)")
+    local_min_pixels: int | None = Field(
+        None, ge=1024, description="floor on the local pass's input size in pixels: smaller "
+        "images get a larger scale than local_scale, so a 160x120 camera still gives enough "
+        "feature cells to verify (None = always local_scale)")
+    global_min_pixels: int | None = Field(
+        None, ge=256, description="floor on the global pass's input size in pixels: smaller "
+        "images get a larger scale than global_scale (None = always global_scale)")
     global_layer: str | None = None
     local_layer: str | None = None
     pooling: Literal["gap", "gem"] = "gem"

@@ -178,6 +178,8 @@ class FeatureExtractor:
             "global_scale": self.cfg.global_scale, "pooling": self.cfg.pooling,
             "local_method": self.cfg.local_method, "local_layer": self.local_layer,
             "local_scale": self.cfg.local_scale, "local_max_pixels": self.cfg.local_max_pixels,
+            "local_min_pixels": self.cfg.local_min_pixels,
+            "global_min_pixels": self.cfg.global_min_pixels,
             "local_dim": self.local_dim,
             "attention_source": self.attention_source if self.cfg.local_method == "attention"
             else self.cfg.local_method,
@@ -189,12 +191,15 @@ class FeatureExtractor:
 
     def local_scale_for(self, shape: tuple[int, ...]) -> float:
         """The local pass's scale for an image of this (H, W): local_scale, lowered where
-        local_max_pixels caps the resized image's area."""
-        scale, cap = self.cfg.local_scale, self.cfg.local_max_pixels
-        area = float(shape[0]) * float(shape[1])
-        if cap is not None and area * scale**2 > cap:
-            scale = float(np.sqrt(cap / area))
-        return scale
+        local_max_pixels caps the resized image's area, raised where local_min_pixels
+        floors it."""
+        return _bounded_scale(shape, self.cfg.local_scale, self.cfg.local_min_pixels,
+                              self.cfg.local_max_pixels)
+
+    def global_scale_for(self, shape: tuple[int, ...]) -> float:
+        """The global pass's scale: global_scale, raised where global_min_pixels floors the
+        resized image's area."""
+        return _bounded_scale(shape, self.cfg.global_scale, self.cfg.global_min_pixels, None)
 
     # ---------------------------------------------------------------- passes
     def local_maps(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
@@ -207,7 +212,7 @@ class FeatureExtractor:
     def extract_global(self, image: np.ndarray) -> np.ndarray:
         """(D,) float32 L2-normalised global descriptor."""
         grey = validate_image(image)
-        (pooled,) = self.runner.run("global", resize(grey, self.cfg.global_scale))
+        (pooled,) = self.runner.run("global", resize(grey, self.global_scale_for(grey.shape)))
         return l2n(pooled[0].astype(np.float64)).astype(np.float32)
 
     def extract_local(self, image: np.ndarray) -> LocalFeatures:
@@ -294,3 +299,14 @@ def build_extractor(cfg: FeatureConfig | None = None) -> FeatureExtractor:
     backbone.module.to(device)
     heads, heads_file = _resolve_heads(cfg, backbone)
     return FeatureExtractor(cfg, backbone, heads, heads_file, device, runtime)
+
+
+def _bounded_scale(shape: tuple[int, ...], scale: float, floor: int | None,
+                   cap: int | None) -> float:
+    """`scale`, changed so that the resized area lies in [floor, cap] pixels."""
+    area = float(shape[0]) * float(shape[1])
+    if cap is not None and area * scale**2 > cap:
+        scale = float(np.sqrt(cap / area))
+    if floor is not None and area * scale**2 < floor:
+        scale = float(np.sqrt(floor / area))
+    return scale

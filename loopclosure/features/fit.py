@@ -1,19 +1,20 @@
 """Fit the shipped heads: train the attention head and fit PCA, calibrate the score
-threshold, and save everything with metadata. The shipped file came from
+threshold, and save everything with metadata. Only items of the `fit` split
+(loopclosure/splits.py) may be used. The fit-only heads measured in
+benchmarks/results/detector_splits*.json came from
 
-    fildslam synth --frames 400 --seed 1 --no-lidar /tmp/fit_world
+    fildslam synth --frames 600 --seed 1 --no-lidar /tmp/fit_world
     python -m loopclosure.features.fit --data ../shared/data \
-        --drive /tmp/fit_world/sequences/00/image_0 --drive ../shared/data/vpr_corridor/ref \
-        --out loopclosure/weights/efficientnet_lite0_heads.pt
+        --drive synthetic/seed1=/tmp/fit_world/sequences/00/image_0 --out heads_fit.pt
+
+(the shipped file predates the split: loopclosure/weights/README.md).
 
 Training set (a temporary folder of links, nothing copied into the repo): one class per place =
-chunks of `--chunk` consecutive frames of the KITTI snippets seq1/seq2 (left images, real) and
-of each `--drive` folder (every `--drive-stride`-th frame of a traverse that does not revisit a
-place: the first lap of a synthetic town of another seed than the demo's and the tests' seed 0,
-and the vpr_corridor reference traverse). PCA: the KITTI frames and every 4th drive frame.
-Held out: the vpr_corridor queries, the EuRoC pairs and the seed-0 synthetic town. Without the
-corridor references (KITTI + synthetic only) re-ranked vpr recall@1 is 0.802 but EuRoC
-img_0/img_1 falls to 24 inliers, below tau = 30; with them 0.757 and 32.
+chunks of `--chunk` consecutive frames of the fit split's KITTI snippets (left images, real)
+and of each `--drive NAME=FOLDER` (every `--drive-stride`-th frame of the first lap of a
+traverse, frames before `--drive-frames`, so no place repeats). PCA: every 2nd KITTI frame and
+every 2nd training frame of each drive. The item names go into the heads' metadata
+(`fit_items`), which tests/test_splits.py checks against the split.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from loopclosure.features.config import FeatureConfig
 from loopclosure.features.extractor import FeatureExtractor, build_extractor, validate_image
 from loopclosure.features.heads import PCA, Heads, fit_pca_array, save_heads
 from loopclosure.features.train import IMAGE_SUFFIXES, read_grey, train_attention
+from loopclosure.splits import items, split_of
 
 log = logging.getLogger(__name__)
 
@@ -51,34 +53,57 @@ def _link_chunks(files: list[Path], out: Path, prefix: str, chunk: int) -> int:
     return len(files)
 
 
-def _drive_frames(drive: Path, stride: int) -> list[Path]:
-    files = sorted(p for p in drive.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)[::stride]
+KITTI_PREFIX = "kitti_snippets/"
+
+
+def kitti_fit_snippets() -> list[str]:
+    """The KITTI snippet folders (seq1, ...) of the fit split."""
+    return [name[len(KITTI_PREFIX):] for name in items("fit") if name.startswith(KITTI_PREFIX)]
+
+
+def check_fit_items(names: list[str]) -> None:
+    """ValueError naming any item that is not in the fit split."""
+    bad = [n for n in names if split_of(n) != "fit"]
+    if bad:
+        raise ValueError(f"heads may be fitted on fit-split items only; {bad} are not "
+                         "(loopclosure/splits.py)")
+
+
+def _drive_frames(drive: Path, stride: int, max_frames: int | None = None) -> list[Path]:
+    files = sorted(p for p in drive.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    files = files[:max_frames][::stride]
     if len(files) < 2:
         raise ValueError(f"{drive}: need a folder of at least 2 consecutive frames")
     return files
 
 
 def build_place_folder(data: Path, drives: list[Path], out: Path, chunk: int,
-                       drive_stride: int) -> dict:
+                       drive_stride: int, drive_frames: int | None = None) -> dict:
     """Link a class-per-place image folder under `out`; returns a description of it."""
     n = 0
-    for seq in ("seq1", "seq2"):
+    snippets = kitti_fit_snippets()
+    for seq in snippets:
         files = sorted((data / "kitti_stereo_snippets" / seq / "image_l").glob("*.png"))
         n += _link_chunks(files, out, f"kitti_{seq}", chunk)
     for k, drive in enumerate(drives):
-        n += _link_chunks(_drive_frames(drive, drive_stride), out, f"drive{k}", chunk)
+        n += _link_chunks(_drive_frames(drive, drive_stride, drive_frames), out, f"drive{k}",
+                          chunk)
     classes = sorted(p.name for p in out.iterdir())
     return {"classes": len(classes), "images": n, "chunk": chunk,
-            "sources": "kitti_stereo_snippets seq1+seq2 (left)"
+            "sources": f"kitti_stereo_snippets {'+'.join(snippets)} (left)"
                        + "".join(f", {d} every {drive_stride}" for d in drives)}
 
 
-def pca_images(data: Path, drives: list[Path], drive_stride: int) -> tuple[list[np.ndarray], str]:
-    """Every 2nd KITTI snippet left image and every 2nd training frame of each drive."""
-    kitti = [read_grey(f) for s in ("seq1", "seq2")
+def pca_images(data: Path, drives: list[Path], drive_stride: int,
+               drive_frames: int | None = None) -> tuple[list[np.ndarray], str]:
+    """Every 2nd fit-split KITTI snippet left image and every 2nd training frame of each
+    drive."""
+    snippets = kitti_fit_snippets()
+    kitti = [read_grey(f) for s in snippets
              for f in sorted((data / "kitti_stereo_snippets" / s / "image_l").glob("*.png"))[::2]]
-    synth = [read_grey(f) for d in drives for f in _drive_frames(d, drive_stride)[::2]]
-    desc = (f"kitti_stereo_snippets seq1+seq2 image_l every 2nd ({len(kitti)}), "
+    synth = [read_grey(f) for d in drives
+             for f in _drive_frames(d, drive_stride, drive_frames)[::2]]
+    desc = (f"kitti_stereo_snippets {'+'.join(snippets)} image_l every 2nd ({len(kitti)}), "
             f"drive frames every {2 * drive_stride} ({len(synth)})")
     return kitti + synth, desc
 
@@ -91,21 +116,26 @@ def calibrate_threshold(extractor: FeatureExtractor, images: list[np.ndarray],
     return float(np.quantile(np.concatenate(scores), quantile))
 
 
-def fit_heads(data: Path, drives: list[Path], cfg: FeatureConfig, epochs: int, lr: float,
+def fit_heads(data: Path, drives: dict[str, Path], cfg: FeatureConfig, epochs: int, lr: float,
               seed: int, chunk: int, quantile: float, whiten: bool,
-              drive_stride: int = 2) -> Heads:
-    """Train attention, fit PCA on attention-selected features, calibrate the threshold."""
+              drive_stride: int = 2, drive_frames: int | None = None) -> Heads:
+    """Train attention, fit PCA on attention-selected features, calibrate the threshold.
+    `drives`: fit-split item name -> folder of its frames."""
+    fit_items = [KITTI_PREFIX + s for s in kitti_fit_snippets()] + list(drives)
+    check_fit_items(fit_items)
+    drives_named = drives
+    drives = list(drives.values())
     # torch eager: the attention head changes below, nothing is worth exporting.
     ext = build_extractor(cfg.model_copy(update={"heads_path": None, "score_threshold": 0.0,
                                                  "runtime": "torch"}))
     with tempfile.TemporaryDirectory(prefix="fildslam_places_") as tmp:
-        places = build_place_folder(data, drives, Path(tmp), chunk, drive_stride)
+        places = build_place_folder(data, drives, Path(tmp), chunk, drive_stride, drive_frames)
         state = train_attention(ext.backbone, tmp, epochs=epochs, lr=lr, seed=seed,
                                 layer=ext.local_layer, scale=cfg.local_scale)
     from loopclosure.features.extractor import _load_attention
 
     ext.attention = _load_attention(state, ext.backbone.channels[ext.local_layer], "training")
-    images, desc = pca_images(data, drives, drive_stride)
+    images, desc = pca_images(data, drives, drive_stride, drive_frames)
     threshold = calibrate_threshold(ext, images[::3], quantile)
     ext.score_threshold = threshold
     pca = fit_pca(ext, images, dim=cfg.pca_dim, whiten=whiten)
@@ -114,9 +144,10 @@ def fit_heads(data: Path, drives: list[Path], cfg: FeatureConfig, epochs: int, l
         "score_threshold": threshold, "threshold_quantile": quantile,
         "attention_training": {**places, "epochs": epochs, "lr": lr, "seed": seed},
         "pca_images": desc, "pca_dim": cfg.pca_dim, "pca_whiten": whiten,
+        "fit_items": fit_items, "drive_frames": drive_frames,
         "date": datetime.date.today().isoformat(),
         "command": "python -m loopclosure.features.fit"
-                   + "".join(f" --drive {d}" for d in drives),
+                   + "".join(f" --drive {k}={d}" for k, d in drives_named.items()),
     }
     return Heads(attention=state, pca=pca, meta=meta)
 
@@ -125,9 +156,12 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[3] /
                     "shared" / "data")
-    ap.add_argument("--drive", type=Path, action="append", default=[],
-                    help="folder of consecutive frames of a drive without revisits (repeatable)")
+    ap.add_argument("--drive", action="append", default=[],
+                    help="NAME=FOLDER: a fit-split item (loopclosure/splits.py) and its "
+                         "consecutive frames (repeatable)")
     ap.add_argument("--drive-stride", type=int, default=2)
+    ap.add_argument("--drive-frames", type=int, default=400,
+                    help="frames of each drive used (its first lap: no place repeats)")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--backbone", default="efficientnet-lite0")
     ap.add_argument("--checkpoint", type=Path, default=None)
@@ -142,8 +176,14 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     torch.set_num_threads(args.threads)
     cfg = FeatureConfig(backbone=args.backbone, checkpoint=args.checkpoint)
-    heads = fit_heads(args.data, args.drive, cfg, args.epochs, args.lr, args.seed, args.chunk,
-                      args.quantile, args.whiten, args.drive_stride)
+    drives = {}
+    for spec in args.drive:
+        name, eq, folder = spec.partition("=")
+        if not eq:
+            ap.error(f"--drive {spec}: expected NAME=FOLDER, e.g. synthetic/seed1=/tmp/w/image_0")
+        drives[name] = Path(folder)
+    heads = fit_heads(args.data, drives, cfg, args.epochs, args.lr, args.seed, args.chunk,
+                      args.quantile, args.whiten, args.drive_stride, args.drive_frames)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     save_heads(args.out, heads)
     log.info("wrote %s (%.1f kB): threshold %.4g", args.out, args.out.stat().st_size / 1e3,

@@ -174,8 +174,12 @@ def save_checkpoint(out: str | Path, pipeline: Pipeline, state: RunState,
 
 def _event_json(e: LoopEvent) -> dict:
     d = asdict(e)
-    d["T_match_query"] = None if e.T_match_query is None else np.asarray(e.T_match_query).tolist()
+    for key in _EVENT_ARRAYS:  # JSON floats round-trip exactly (repr)
+        d[key] = None if d[key] is None else np.asarray(d[key], np.float64).tolist()
     return d
+
+
+_EVENT_ARRAYS = ("T_match_query", "covariance")
 
 
 def _detection_json(r: LoopResult) -> dict:
@@ -280,8 +284,9 @@ def restore(pipeline: Pipeline, folder: Path, manifest: dict) -> RunState:
     for stage in STAGES:
         state.timings_ms[stage][:done] = run[f"timing.{stage}"]
     state.failed = [int(i) for i in records["failed"]]
-    state.loops = [LoopEvent(**{**e, "T_match_query": None if e["T_match_query"] is None
-                                else np.array(e["T_match_query"], np.float64)})
+    state.loops = [LoopEvent(**{**e, **{k: None if e.get(k) is None
+                                        else np.array(e[k], np.float64)
+                                        for k in _EVENT_ARRAYS}})
                    for e in records["loops"]]
     state.detections = [LoopResult(**d) for d in records["detections"]]
     state.graph_loops = [

@@ -1,0 +1,265 @@
+"""The detector on every declared data set (loopclosure/splits.py): acceptance rules compared.
+
+    .venv/bin/python benchmarks/detector_splits.py [--split select|test|all] [--heads FILE]
+
+For each item the detector runs once with every top-5 candidate verified (inlier counts down
+to 8, no early stop) and the candidates are kept; the acceptance rules are then applied
+offline with the paper's temporal check (beta 2): the fixed inlier count tau (the paper;
+preset `paper`) and the a-contrario rule log10 NFA <= x (loopclosure/acceptance.py). For each
+rule and threshold: precision, recall, and the recall at 100 % precision of the sweep.
+- synthetic/seedN: `fildslam synth --seed N --no-lidar` (600 frames), its GT loop labels,
+  psi 40 s;
+- vpr_corridor/{select,test}: the reference traverse of that half's places (1 s apart), then
+  its queries 1000 s later, labels from
+  ground_truth_new.npy;
+- kitti_snippets/seq2: its 51 frames may only retrieve the 51 of seq1 (other places):
+  negatives only;
+- euroc_pairs: the 2 loop pairs and the 4 non-loop pairs between them, matched directly.
+
+Updates benchmarks/results/detector_splits.json: one entry per heads file (`runs.shipped`,
+`runs.heads_fit`, ...) with each item's split and curves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from loopclosure.acceptance import log10_nfa
+from loopclosure.config import NFA_MIN_INLIERS, DetectorConfig
+from loopclosure.detector import LoopDetector
+from loopclosure.features import build_extractor
+from loopclosure.splits import ITEMS, split_of, vpr_places
+from loopclosure.verification import verify
+from slam.run_folder import atomic_write_text
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+RESULTS = Path(__file__).resolve().parent / "results" / "detector_splits.json"
+DEFAULT_HEADS = (Path(__file__).resolve().parents[1] / "loopclosure" / "weights"
+                 / "efficientnet_lite0_heads.pt")
+TAUS = list(range(8, 121, 2))
+NFAS = [float(x) for x in np.arange(-40, 10.5, 1.0)]
+
+
+def _grey(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise FileNotFoundError(f"{path}: not a readable image")
+    return img
+
+
+def _gather_config(base: DetectorConfig) -> DetectorConfig:
+    """Every candidate verified, inlier counts kept down to 8."""
+    return base.model_copy(update={
+        "min_inliers": 8,
+        "acceptance": base.acceptance.model_copy(update={"rule": "inliers"}),
+        "verification": base.verification.model_copy(
+            update={"ransac_min_matches": 8, "early_stop_tau_factor": None}),
+        "temporal": base.temporal.model_copy(update={"beta": 1})})
+
+
+def _run_sequence(images, times, cfg: DetectorConfig, fps: float) -> list[dict]:
+    det = LoopDetector(_gather_config(cfg), fps=fps)
+    rows = []
+    for i, (img, t) in enumerate(zip(images, times, strict=True)):
+        r = det.process(img, i, timestamp=float(t))
+        rows.append({"query": i, "size": [int(img.shape[1]), int(img.shape[0])],
+                     "candidates": [[int(c.index), float(c.similarity), int(c.n_matches),
+                                     int(c.n_inliers)] for c in r.candidates]})
+    return rows
+
+
+def gather_synthetic(seed: int, cfg: DetectorConfig, work: Path) -> dict:
+    from slam.datasets.factory import load_sequence
+    from slam.datasets.synthetic.write import synth_command
+
+    root = work / f"seed{seed}"
+    if not (root / "poses" / "00.txt").is_file():
+        synth_command(root, frames=600, seed=seed, lidar=False, progress=False)
+    seq = load_sequence("kitti", root, sequence="00")
+    gt = np.load(root / "loops" / "00.npy", allow_pickle=False)
+    rows = _run_sequence([seq[i].left for i in range(len(seq))], seq.timestamps, cfg, seq.fps)
+    return {"rows": rows, "gt_pairs": np.argwhere(gt > 0).tolist(), "n": len(seq)}
+
+
+def gather_vpr(half: str, cfg: DetectorConfig) -> dict:
+    root = DATA / "vpr_corridor"
+    gt = np.load(root / "ground_truth_new.npy", allow_pickle=True)  # known shared file
+    places = vpr_places(half)
+    pos = {p: k for k, p in enumerate(places)}
+    refs = [_grey(root / "ref" / f"{p:07d}.jpg") for p in places]
+    queries = [int(q) for q, r in gt if set(r) & set(places) and int(q) in pos]
+    imgs = refs + [_grey(root / "query" / f"{q:07d}.jpg") for q in queries]
+    times = [float(k) for k in range(len(refs))] + [1000.0 + k for k in range(len(queries))]
+    truth = {int(q): [pos[int(r)] for r in refs_ if int(r) in pos] for q, refs_ in gt}
+    pairs = [[len(refs) + k, m] for k, q in enumerate(queries) for m in truth[q]]
+    rows = _run_sequence(imgs, times, cfg, fps=1.0)
+    return {"rows": rows, "gt_pairs": pairs, "n": len(imgs)}
+
+
+def gather_kitti_negatives(cfg: DetectorConfig) -> dict:
+    f1 = sorted((DATA / "kitti_stereo_snippets" / "seq1" / "image_l").glob("*.png"))
+    f2 = sorted((DATA / "kitti_stereo_snippets" / "seq2" / "image_l").glob("*.png"))
+    imgs = [_grey(f) for f in f1 + f2]
+    kcfg = cfg.model_copy(update={"psi_s": len(f1) / 10.0})
+    rows = _run_sequence(imgs, [i / 10.0 for i in range(len(imgs))], kcfg, fps=10.0)
+    return {"rows": rows[len(f1):], "gt_pairs": [], "n": len(imgs)}
+
+
+def gather_euroc(cfg: DetectorConfig) -> dict:
+    root = DATA / "euroc_loop_pairs"
+    ext = build_extractor(cfg.features)
+    imgs = [_grey(root / f"left_img_{k}.png") for k in range(4)]
+    feats = [ext.extract_local(img) for img in imgs]
+    pairs = []
+    for a, b, true in [(0, 1, 1), (2, 3, 1), (0, 2, 0), (0, 3, 0), (1, 2, 0), (1, 3, 0)]:
+        v = verify(feats[b], feats[a], cfg.matching, cfg.ransac, cfg.seed)
+        pairs.append({"query": b, "match": a, "true": true, "matches": v.n_matches,
+                      "inliers": v.n_inliers, "size": [int(imgs[b].shape[1]),
+                                                       int(imgs[b].shape[0])]})
+    return {"pairs": pairs}
+
+
+def score(rule: str, n: int, k: int, size, threshold_px: float) -> float:
+    """Larger is more confident: inliers, or -log10 NFA (with the rule's inlier floor)."""
+    if rule == "inliers":
+        return float(k)
+    if k < NFA_MIN_INLIERS:
+        return -np.inf
+    return -log10_nfa(n, k, size[0], size[1], threshold_px)
+
+
+def _best(row: dict, rule: str, threshold_px: float) -> tuple[int, float]:
+    """The detector's best candidate (most inliers) and its score under `rule`."""
+    verified = [c for c in row["candidates"] if c[3] > 0]
+    if not verified:
+        return -1, -np.inf
+    idx, _sim, n, k = max(verified, key=lambda c: c[3])
+    return idx, score(rule, n, k, row["size"], threshold_px)
+
+
+def evaluate_sequence(data: dict, rule: str, thresholds: list[float], threshold_px: float,
+                      beta: int = 2, tolerance: int = 5) -> dict:
+    """Precision / recall per threshold with the temporal check, and recall at 100 % P."""
+    gt = {(q, m) for q, m in data["gt_pairs"]}
+    gt_queries = {q for q, _ in gt}
+    best = [_best(r, rule, threshold_px) for r in data["rows"]]
+    out = []
+    for thr in thresholds:
+        ok = [m >= 0 and s >= thr for m, s in best]
+        tp = fp = 0
+        for k, row in enumerate(data["rows"]):
+            chain = range(k - beta + 1, k + 1)
+            if k - beta + 1 < 0 or not all(ok[j] for j in chain):
+                continue
+            ms = [best[j][0] for j in chain]
+            if np.any(np.abs(np.diff(ms)) > tolerance):
+                continue
+            if (row["query"], best[k][0]) in gt:
+                tp += 1
+            else:
+                fp += 1
+        out.append({"threshold": thr, "tp": tp, "fp": fp,
+                    "precision": tp / (tp + fp) if tp + fp else 1.0,
+                    "recall": tp / len(gt_queries) if gt_queries else 0.0})
+    perfect = [o for o in out if o["fp"] == 0]
+    return {"curve": out, "n_gt_queries": len(gt_queries),
+            "recall_at_100_precision": max((o["recall"] for o in perfect), default=0.0),
+            "max_fp": max(o["fp"] for o in out)}
+
+
+def evaluate_pairs(data: dict, rule: str, thresholds: list[float], threshold_px: float) -> dict:
+    out = []
+    for thr in thresholds:
+        acc = [score(rule, p["matches"], p["inliers"], p["size"], threshold_px) >= thr
+               for p in data["pairs"]]
+        tp = sum(a and p["true"] for a, p in zip(acc, data["pairs"], strict=True))
+        fp = sum(a and not p["true"] for a, p in zip(acc, data["pairs"], strict=True))
+        out.append({"threshold": thr, "tp": tp, "fp": fp,
+                    "precision": tp / (tp + fp) if tp + fp else 1.0, "recall": tp / 2})
+    perfect = [o for o in out if o["fp"] == 0]
+    return {"curve": out, "n_gt_queries": 2,
+            "recall_at_100_precision": max((o["recall"] for o in perfect), default=0.0),
+            "max_fp": max(o["fp"] for o in out)}
+
+
+def gather(name: str, cfg: DetectorConfig, work: Path) -> dict:
+    if name.startswith("synthetic/seed"):
+        return gather_synthetic(int(name.removeprefix("synthetic/seed")), cfg, work)
+    if name.startswith("vpr_corridor/"):
+        return gather_vpr(name.split("/")[1], cfg)
+    if name == "kitti_snippets/seq2":
+        return gather_kitti_negatives(cfg)
+    if name == "euroc_pairs":
+        return gather_euroc(cfg)
+    raise KeyError(f"no gatherer for {name}")
+
+
+def evaluate(name: str, data: dict, threshold_px: float) -> dict:
+    fn = evaluate_pairs if "pairs" in data else evaluate_sequence
+    return {"inliers": fn(data, "inliers", TAUS, threshold_px),
+            "nfa": fn(data, "nfa", [-x for x in NFAS], threshold_px)}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--split", choices=["select", "test", "all"], default="all")
+    parser.add_argument("--heads", type=Path, default=None, help="heads file (default: shipped)")
+    parser.add_argument("--label", default=None,
+                        help="name of this run in the results file (default: shipped / the "
+                             "heads file's stem)")
+    parser.add_argument("--work", type=Path, default=Path("/tmp/fildslam_splits"))
+    parser.add_argument("--cache", type=Path, default=None,
+                        help="JSON of gathered candidates to reuse / write")
+    args = parser.parse_args(argv)
+    cfg = DetectorConfig()
+    if args.heads is not None:
+        cfg = cfg.model_copy(update={"features": cfg.features.model_copy(
+            update={"heads_path": args.heads})})
+    names = [i.name for i in ITEMS if i.split != "fit" and args.split in ("all", i.split)]
+    cache = {}
+    if args.cache is not None and args.cache.is_file():
+        cache = json.loads(args.cache.read_text())
+    for name in names:
+        if name not in cache:
+            t0 = time.perf_counter()
+            cache[name] = gather(name, cfg, args.work)
+            print(f"{name}: gathered in {time.perf_counter() - t0:.0f} s", flush=True)
+            if args.cache is not None:
+                atomic_write_text(args.cache, json.dumps(cache))
+    results = {name: evaluate(name, cache[name], cfg.ransac.threshold_px) for name in names}
+    for rule in ("inliers", "nfa"):
+        print(f"\nrule {rule}: recall at 100 % precision per set")
+        for name in names:
+            r = results[name][rule]
+            print(f"  {name:24s} R@100P {r['recall_at_100_precision']:.3f}  "
+                  f"(queries {r['n_gt_queries']}, max fp {r['max_fp']})")
+    import torch
+
+    heads_file = args.heads or Path(cfg.features.heads_path or DEFAULT_HEADS)
+    meta = torch.load(heads_file, weights_only=True)["meta"]
+    label = args.label or ("shipped" if args.heads is None else args.heads.stem)
+    saved = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"runs": {}}
+    run = saved["runs"].get(label, {"results": {}})
+    run.update({"heads": str(heads_file), "heads_fit_items": meta.get("fit_items"),
+                "heads_sources": meta.get("attention_training", {}).get("sources")})
+    run["results"].update({name: {"split": split_of(name), **results[name]} for name in names})
+    saved["runs"][label] = run
+    saved["machine"] = platform.platform()
+    atomic_write_text(RESULTS, json.dumps(saved, indent=1) + "\n")
+    print(f"wrote {RESULTS} ({label})")
+    result = run
+    return result
+
+
+if __name__ == "__main__":
+    main()

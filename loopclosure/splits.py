@@ -1,0 +1,82 @@
+"""The declared fit / select / test split of every data set the detector is built or judged on.
+
+- fit: the attention head and PCA are trained on these (loopclosure.features.fit reads them
+  from here and records them in the heads' metadata);
+- select: every free choice (acceptance rule and its threshold, similarity normalisation,
+  presets) is made on these (benchmarks/detector_splits.py --split select);
+- test: the tests assert on these only, and nothing is fitted or chosen on them.
+
+tests/test_splits.py fails if the shipped heads name a non-fit item, if a choice in
+`SELECTIONS` names a non-select item, or if the split has a gap or an overlap. The back-end
+studies (KITTI ground-truth poses) are outside this file: they choose nothing about the
+detector.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+Split = Literal["fit", "select", "test"]
+
+#: vpr_corridor places (reference indices) of the select half; the rest is test.
+VPR_SELECT_PLACES = range(55)
+
+
+@dataclass(frozen=True)
+class DataItem:
+    """One named set: where it comes from and what it is used for."""
+
+    name: str
+    split: Split
+    what: str
+
+
+ITEMS: tuple[DataItem, ...] = (
+    DataItem("synthetic/seed1", "fit",
+             "synthetic town seed 1, first lap (`fildslam synth --seed 1`): attention + PCA"),
+    DataItem("kitti_snippets/seq1", "fit",
+             "KITTI 06 frames 0-50, left images (real, outdoor): attention + PCA"),
+    DataItem("synthetic/seed3", "select", "synthetic town seed 3, 600 frames, 121 loop queries"),
+    DataItem("synthetic/seed4", "select", "synthetic town seed 4, 600 frames"),
+    DataItem("vpr_corridor/select", "select",
+             "vpr_corridor as a two-traverse sequence, places 0-54 (real, indoor, 160x120)"),
+    DataItem("synthetic/seed0", "test", "synthetic town seed 0 (the demo's and the tests')"),
+    DataItem("synthetic/seed2", "test", "synthetic town seed 2"),
+    DataItem("vpr_corridor/test", "test",
+             "vpr_corridor as a two-traverse sequence, places 55-110 (real, indoor)"),
+    DataItem("euroc_pairs", "test",
+             "EuRoC V1_01 loop pairs img_0-img_1, img_2-img_3 and the non-loop img_0-img_2"),
+    DataItem("kitti_snippets/seq2", "test",
+             "KITTI 01 frames 0-50 (real highway, no revisit): negatives only"),
+)
+
+#: every choice made under this split and the items it was made on (all must be `select`).
+#: Not yet re-made under it (docs/RESULTS.md, "Honest model selection"): the shipped heads
+#: (trained with kitti_snippets/seq2 and the vpr_corridor references), tau = 30, the pooling,
+#: the local layer and the early-stop factor.
+SELECTIONS: dict[str, tuple[str, ...]] = {
+    "detector.acceptance.rule = inliers (nfa: recall at 100 % precision 0 on both towns)":
+        ("synthetic/seed3", "synthetic/seed4", "vpr_corridor/select"),
+}
+
+
+def items(split: Split) -> list[str]:
+    """Names of the items in one split."""
+    return [item.name for item in ITEMS if item.split == split]
+
+
+def split_of(name: str) -> Split:
+    """The split of a named item; KeyError naming it when it is not declared."""
+    for item in ITEMS:
+        if item.name == name:
+            return item.split
+    raise KeyError(f"{name!r} is not a declared data item (loopclosure/splits.py)")
+
+
+def vpr_places(split: Split) -> list[int]:
+    """vpr_corridor reference indices of the select or test half."""
+    if split == "fit":
+        return []
+    selected = set(VPR_SELECT_PLACES)
+    return [i for i in range(111) if (i in selected) == (split == "select")]
