@@ -232,5 +232,9 @@ def dump_config(preset: Annotated[str | None, typer.Option(
     typer.echo(cfg.to_yaml(), nl=False)
 
 
+from slam.sweeps.commands import register as _register_sweeps
+
+_register_sweeps(app)  # `sweep`, `eval-batch` (slam/sweeps/commands.py)
+
 if __name__ == "__main__":
     app()
