@@ -4,6 +4,7 @@ failing cell among good ones; grid-file errors."""
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import signal
@@ -172,7 +173,6 @@ def test_killed_sweep_resumes_without_recomputing(ray_local, short_world, tmp_pa
     assert ate[-1] > ate[0]
 
 
-@pytest.mark.slow
 def test_a_failing_cell_is_reported_and_the_others_finish(ray_local, short_world, tmp_path):
     grid = _run_grid(short_world, [0.01], extra_configs=[
         {"name": "bad", "set": {"gt_noise.trans_sigma": -1.0}}],
@@ -189,8 +189,11 @@ def test_a_failing_cell_is_reported_and_the_others_finish(ray_local, short_world
     assert rows["trans_sigma=0.01__missing"]["status"] == "failed"  # failed inside its task
     assert str(tmp_path / "none") in rows["trans_sigma=0.01__missing"]["error"]
     assert "2 failed" in res.output or "failed cells" in res.output
-    csv_lines = (out / "results.csv").read_text().splitlines()
-    assert len(csv_lines) == 1 + 4
+    with (out / "results.csv").open(newline="") as fh:
+        table = {r["cell"]: r for r in csv.DictReader(fh)}
+    assert set(table) == set(rows) and table["bad__world"]["status"] == "failed"
+    assert "greater than 0" in table["bad__world"]["error"]
+    assert len((out / "results.csv").read_text().splitlines()) == 1 + 4  # one line a cell
 
 
 def test_grid_errors_name_the_file_and_the_field(tmp_path):

@@ -47,7 +47,7 @@ def _text(v: Any) -> str:
         return repr(v)
     if isinstance(v, dict | list | bool):
         return json.dumps(v)
-    return str(v)
+    return " / ".join(ln.strip() for ln in str(v).splitlines() if ln.strip())  # one CSV line
 
 
 def write_table(out: Path, grid: Grid, rows: list[dict], report: dict) -> tuple[Path, Path]:
