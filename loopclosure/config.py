@@ -72,7 +72,12 @@ class StoreConfig(_Strict):
     max_bytes_per_frame: int = Field(
         65536, ge=256, description="cap; the lowest-scored features are dropped to fit"
     )
-    folder: Path | None = Field(None, description="keep the local store on disk in this folder")
+    folder: Path | None = Field(
+        None, description="keep the local store on disk in this folder (append-only, "
+        "memory-mapped, crash-safe: loopclosure/disk_store.py); only candidates are read")
+    fsync: bool = Field(
+        False, description="on disk: fsync before each commit (survives a power loss, not "
+        "only a killed process; slower adds)")
 
 
 class VerificationConfig(_Strict):

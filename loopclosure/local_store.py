@@ -1,4 +1,5 @@
-"""LocalStore: compact local features of past frames, in memory or in an append-only file.
+"""LocalStore: compact local features of past frames, in memory or in an append-only,
+crash-safe, memory-mapped file (`store.folder`; loopclosure/disk_store.py).
 
 Local-feature storage, per feature: keypoints as uint16 of round(2 x): exact for integer and
 half-integer positions, at most 0.25 px rounding otherwise (the CNN extractor's receptive-field
@@ -11,11 +12,10 @@ at `max_bytes_per_frame` (64 KiB) by keeping its highest-scored features: with D
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from loopclosure.config import StoreConfig
+from loopclosure.disk_store import DiskStore
 from loopclosure.types import LocalFeatures
 
 _KP_SCALE = 2.0
@@ -26,28 +26,28 @@ _KP_MAX = 65535 / _KP_SCALE
 class LocalStore:
     """Compact local features of past frames, in memory or in an append-only file on disk."""
 
-    def __init__(self, config: StoreConfig, dim: int = 40):
+    def __init__(self, config: StoreConfig, dim: int = 40, reopen: bool = False):
+        """`config.folder` set: on disk (loopclosure/disk_store.py), a new store unless
+        `reopen`, which recovers the last committed state of the folder's store."""
         self.config = config
         self.dim = dim
         self._desc_dtype = np.dtype(np.float16 if config.dtype == "float16" else np.int8)
         self.bytes_per_feature = 4 + dim * self._desc_dtype.itemsize + 2
         self.max_features = config.max_bytes_per_frame // self.bytes_per_feature
         self._mem: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-        self._offsets: dict[int, tuple[int, int]] = {}
-        self._file: Path | None = None
+        self._disk: DiskStore | None = None
         if config.folder is not None:
-            Path(config.folder).mkdir(parents=True, exist_ok=True)
-            self._file = Path(config.folder) / "local_features.bin"
-            self._file.write_bytes(b"")
+            self._disk = DiskStore(config.folder, dim, self._desc_dtype, reopen=reopen,
+                                   fsync=config.fsync)
 
     def __len__(self) -> int:
-        return len(self._offsets) if self._file is not None else len(self._mem)
+        return len(self._disk) if self._disk is not None else len(self._mem)
 
     def __contains__(self, index: int) -> bool:
-        return index in (self._offsets if self._file is not None else self._mem)
+        return index in (self._disk if self._disk is not None else self._mem)
 
     def ids(self) -> list[int]:
-        return sorted(self._offsets if self._file is not None else self._mem)
+        return self._disk.ids() if self._disk is not None else sorted(self._mem)
 
     def check(self, local: LocalFeatures) -> None:
         """Raise ValueError if `local` cannot be stored (shapes, NaN/inf, keypoint range)."""
@@ -98,29 +98,25 @@ class LocalStore:
         return sum(a.nbytes for a in arrays)
 
     def _put_encoded(self, index: int, kp_q, desc_q, sc) -> None:
-        if self._file is None:
+        if self._disk is None:
             self._mem[index] = (kp_q, desc_q, sc)
-            return
-        with self._file.open("ab") as fh:
-            offset = fh.tell()
-            for arr in (kp_q, desc_q, sc):
-                fh.write(np.ascontiguousarray(arr).tobytes())
-        self._offsets[index] = (offset, kp_q.shape[0])
+        else:
+            self._disk.put(index, kp_q, desc_q, sc)
 
     def _get_encoded(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        if self._file is None:
-            return self._mem[index]
-        offset, n = self._offsets[index]
-        with self._file.open("rb") as fh:
-            fh.seek(offset)
-            kp_q = np.fromfile(fh, dtype=np.uint16, count=2 * n).reshape(n, 2)
-            desc_q = np.fromfile(fh, dtype=self._desc_dtype, count=n * self.dim)
-            sc = np.fromfile(fh, dtype=np.float16, count=n)
-        return kp_q, desc_q.reshape(n, self.dim), sc
+        return self._mem[index] if self._disk is None else self._disk.get(index)
 
     def remove(self, index: int) -> None:
-        """Forget frame `index` (its bytes stay in an on-disk file until the next save)."""
-        (self._offsets if self._file is not None else self._mem).pop(int(index), None)
+        """Forget frame `index` (on disk its bytes stay: the file is append-only)."""
+        if self._disk is None:
+            self._mem.pop(int(index), None)
+        else:
+            self._disk.remove(int(index))
+
+    def close(self) -> None:
+        """Close the on-disk store's files (nothing to do in memory)."""
+        if self._disk is not None:
+            self._disk.close()
 
     def get(self, index: int) -> LocalFeatures:
         if index not in self:
