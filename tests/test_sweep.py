@@ -186,6 +186,7 @@ def test_a_failing_cell_is_reported_and_the_others_finish(ray_local, short_world
     assert rows["trans_sigma=0.01__world"]["ate_odometry_m"] > 0
     assert rows["bad__world"]["status"] == "failed"
     assert "trans_sigma" in rows["bad__world"]["error"]  # pydantic names the field
+    assert rows["bad__world"]["error"].startswith(f"{grid_file}: config 'bad'")
     assert rows["trans_sigma=0.01__missing"]["status"] == "failed"  # failed inside its task
     assert str(tmp_path / "none") in rows["trans_sigma=0.01__missing"]["error"]
     assert "2 failed" in res.output or "failed cells" in res.output
@@ -206,6 +207,10 @@ def test_grid_errors_name_the_file_and_the_field(tmp_path):
         ({"sequences": [{"kind": "kitti", "path": "x", "strid": 2}]}, "sequences.0.strid"),
         ({"sequences": seq, "configs": [{"name": "a"}, {"name": "a"}]}, "repeated: a"),
         ({"sequences": []}, "sequences"),
+        ({"sequences": [{"kind": "kitti", "path": "x", "odometry": "lidar"}]},
+         "sequences.0.odometry': not used in loops mode"),
+        ({"mode": "run", "sequences": [{"kind": "kitti", "path": "x", "stride": 2}]},
+         "sequences.0.stride': not used in run mode"),
     ]
     for i, (grid, expected) in enumerate(cases):
         path = _write_grid(tmp_path / f"g{i}.yaml", grid)

@@ -15,7 +15,9 @@ A grid YAML (every field below; unknown fields are an error naming the file and 
     cpus_per_cell: 1           # Ray CPUs of one cell = its thread budget (slam/threads.py)
 
 Override paths address the whole-run config (`fildslam dump-config`): `detector.*` in loops
-mode, any section in run mode. Paths are checked here (a typo is a grid error); values are
+mode, any section in run mode. A sequence's `max_frames` (and, in run mode, `odometry`)
+override the config's `run` section; `stride` is for loops mode, `odometry` and `options`
+(loader options, e.g. rosbag topics) for run mode. Paths are checked here (a typo is a grid error); values are
 checked per cell (`cell_config`), so one bad value fails its cells only.
 """
 
@@ -244,7 +246,8 @@ def load_grid(path: str | Path) -> Grid:
     sets = _config_sets(spec)
     _unique(path, "configs", [n for n, _ in sets])
     sequences = []
-    for s in spec.sequences:
+    for i, s in enumerate(spec.sequences):
+        _check_mode_fields(path, i, s, spec.mode)
         root = s.path if s.path.is_absolute() else (path.parent / s.path).resolve()
         gt = None if s.gt is None else (s.gt if s.gt.is_absolute() else path.parent / s.gt)
         sequences.append(s.model_copy(update={"path": root, "gt": gt}))
@@ -256,7 +259,8 @@ def load_grid(path: str | Path) -> Grid:
         try:
             config = cell_config(spec.mode, apply_overrides(base, merged))
         except ValidationError as exc:
-            error = f"invalid config value: {exc}"
+            error = (f"{path}: config '{cname}' ({', '.join(merged) or 'no overrides'}): "
+                     f"invalid value: {exc}")
         sname = _sequence_name(seq)
         key = {"mode": spec.mode, "config": config, "overrides": merged,
                "sequence": seq.model_dump(mode="json")}
@@ -266,6 +270,15 @@ def load_grid(path: str | Path) -> Grid:
                           sequence=seq, cpus=spec.cpus_per_cell,
                           spec_hash=digest.hexdigest()[:16]))
     return Grid(path=path, spec=spec, cells=cells)
+
+
+def _check_mode_fields(path: Path, i: int, s: SequenceSpec, mode: str) -> None:
+    """Sequence fields the mode would silently ignore are errors."""
+    ignored = ({"odometry": s.odometry, "options": s.options} if mode == "loops"
+               else {"stride": s.stride != 1})
+    for name, value in ignored.items():
+        if value:
+            raise _fail(path, f"sequences.{i}.{name}", f"not used in {mode} mode")
 
 
 def _unique(path: Path, field: str, names: list[str]) -> None:
