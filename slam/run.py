@@ -141,10 +141,6 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         n = len(result.odometry_poses)
         extra = evaluate_results(result.detector_results, gt_loops[:n, :n], config.detector)
         extra = {k: v for k, v in extra.items() if k not in ("n_queries",)}
-        if "pr_curve" in extra and not extra["pr_curve"].get("precision"):
-            log.warning("no PR plot: the detector found no loop candidate to score in %d "
-                        "frames", n)
-            extra["pr_curve"] = None
     extra["thread_budget"] = budget
     scale = getattr(pipeline.odometry, "scale", None)
     if scale is not None:

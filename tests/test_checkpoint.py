@@ -119,7 +119,11 @@ def test_sigkill_at_random_points_then_resume_gives_the_uninterrupted_run(
                                    rtol=0, atol=1e-9)
     loops = (out / "loops.csv").read_text()
     assert loops == (tmp_path / "ref" / "loops.csv").read_text()
-    assert loops.count("\n") > 5 and ",1,1,stereo," in loops  # accepted metric loops
+    from slam.loop_table import read_loops_csv
+
+    rows = read_loops_csv(out / "loops.csv")  # accepted metric loops among them
+    assert len(rows) > 5 and any(r.graph_accepted and r.method.startswith("stereo")
+                                 for r in rows)
     hnsw = out / FOLDER / "detector" / "hnsw.bin"  # the detector map is checked too
     hnsw.write_bytes(hnsw.read_bytes()[:-100])
     with pytest.raises(CheckpointError, match="detector/hnsw.bin: size or checksum"):

@@ -229,7 +229,7 @@ def test_gt_loops_with_nothing_detected_still_exits_0(tmp_path):
     assert res.exit_code == 0, res.output
     assert "no PR plot" in res.output
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["pr_curve"] is None and summary["n_frames"] == 4
+    assert summary["pr_curve"]["precision"] == [] and summary["n_frames"] == 4
     assert not (out / "pr_curve.png").exists() and (out / "trajectory.png").is_file()
 
 
