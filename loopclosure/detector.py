@@ -118,6 +118,15 @@ class LoopDetector:
 
         return load_detector(folder, extractor=extractor, image_provider=image_provider)
 
+    def new_session(self) -> None:
+        """Start another session on this map (multi-session): the frames still waiting in
+        the non-search window become searchable now (the window is about one session's own
+        recent frames), the temporal history is cleared and the timestamps start afresh."""
+        if self._db is not None:
+            self._db.release(len(self._db.fifo_entries()))
+        self._history.clear()
+        self._last_time = None
+
     @property
     def database(self) -> PlaceDatabase | None:
         return self._db

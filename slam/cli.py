@@ -121,8 +121,10 @@ def run(kind: KindArg, path: PathArg, out: OutOpt,
         threads: ThreadsOpt = None,
         overwrite: OverwriteOpt = False,
         save_map: Annotated[Path | None, typer.Option(
-            "--save-map", help="also write a session map there (for `fildslam relocalise`)")]
-        = None,
+            "--save-map", help="also write a session map there (for `fildslam relocalise`; "
+            "with --map the merged map)")] = None,
+        map_dir: Annotated[Path | None, typer.Option(
+            "--map", help="run as a new session against this session map")] = None,
         loops: Annotated[bool | None, typer.Option(
             "--loops/--no-loops", help="loop detection on/off (default: run.detect_loops)")]
         = None,
@@ -168,7 +170,7 @@ def run(kind: KindArg, path: PathArg, out: OutOpt,
                                dataset={k: v for k, v in given.items() if v is not None},
                                detect_loops=loops, progress=False if quiet else None,
                                checkpoint_every=checkpoint_every, resume=resume,
-                               **_topics(kind, topic))
+                               map_dir=map_dir, **_topics(kind, topic))
     except (DatasetError, RunFolderError, ValueError, FileNotFoundError) as exc:
         _fail(exc)
     if quiet:
@@ -221,16 +223,14 @@ def relocalise(map_dir: Annotated[Path, typer.Argument(help="a session map (run 
     import numpy as np
 
     from loopclosure.map_io import MapError
-    from slam.loops import open_sequence
     from slam.maps.relocalise import read_query_image
     from slam.maps.relocalise import relocalise as relocalise_image
     from slam.maps.session import load_session_map
 
     try:
         session = load_session_map(map_dir)
-        seq = open_sequence(session.kind, session.path, session.sequence)
-        answers = [relocalise_image(session, read_query_image(p), name=str(p), sequence=seq)
-                   for p in images]
+        session.check_sources()
+        answers = [relocalise_image(session, read_query_image(p), name=str(p)) for p in images]
     except (MapError, ValueError, FileNotFoundError) as exc:
         _fail(exc)
     for a in answers:

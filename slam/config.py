@@ -18,6 +18,7 @@ from odometry.config import MonoVOConfig, StereoVOConfig
 from odometry.lidar import LidarOdometryConfig
 from odometry.loop_config import LoopPoseConfig
 from slam.backend.graph_types import GraphConfig
+from slam.backend.sessions import CrossSessionConfig
 from slam.backend.simulation import OdometrySimConfig
 from slam.datasets.base import DatasetError
 
@@ -97,6 +98,9 @@ class SlamConfig(BaseModel):
     gt_noise: OdometrySimConfig = Field(default_factory=OdometrySimConfig)
     loop_pose: LoopPoseConfig = Field(default_factory=LoopPoseConfig)
     graph: GraphConfig = Field(default_factory=GraphConfig)
+    sessions: CrossSessionConfig = Field(
+        default_factory=CrossSessionConfig,
+        description="run --map: cross-session loops and the map's poses (slam/backend/sessions.py)")
 
     def odometry_config(self):
         """The config model of the selected odometry source."""

@@ -11,8 +11,9 @@ frame k+1 and the loop pose and graph of frame k-1:
 2. detect: the CNN local pass, search, matching, RANSAC (`LoopDetector.process_global`);
 3. back: loop pose and graph, in the caller's thread.
 Each stage keeps its own order and no stage reads another's state, so the results are the
-same as sequential (the heavy work of OpenCV, torch, OpenVINO and BLAS releases the GIL). A detected loop gets its metric pose only when the graph wants it
-(`PoseGraph.wants_loop`: not already tied by an accepted loop nearby).
+same as sequential (the heavy work of OpenCV, torch, OpenVINO and BLAS releases the GIL).
+A loop gets its metric pose only when the graph wants it (`PoseGraph.wants_loop`). Frame i's
+detector/graph key is i + `index_offset`, `match_frame(key)` a match's frame and camera.
 
 Checkpoints: `run(state, checkpoint_every, on_checkpoint)` runs the frames in pieces that
 end at the multiples of `checkpoint_every`; the worker threads end with each piece, so at
@@ -198,6 +199,11 @@ class Pipeline:
         self.progress = progress
         self.callbacks = list(callbacks or [])
         self.overlap = overlap
+        self.index_offset = 0
+
+    def match_frame(self, key: int):
+        """(Frame, Calibration) of the frame with detector/graph key `key`."""
+        return self.sequence[key - self.index_offset], self.sequence.calibration
 
     def run(self, state: RunState | None = None, checkpoint_every: int | None = None,
             on_checkpoint: Callable[[RunState], None] | None = None) -> PipelineResult:
@@ -312,7 +318,8 @@ class Pipeline:
         frame, step, global_desc, timings = sensed
         loop = None
         if self.detector is not None:
-            loop = self.detector.process_global(global_desc, frame.left, frame.index,
+            loop = self.detector.process_global(global_desc, frame.left,
+                                                frame.index + self.index_offset,
                                                 global_ms=timings["global"])
         timings = {"odometry": timings["odometry"],
                    "detector": loop.timings_ms["total"] if loop is not None else 0.0}
@@ -322,7 +329,8 @@ class Pipeline:
               timings: dict[str, float]) -> FrameRecord:
         """Loop pose (for the loops the graph wants) and the graph update of one frame."""
         t2 = time.perf_counter()
-        self.graph.add_odometry(frame.index, step.T_prev_curr, step.covariance)
+        self.graph.add_odometry(frame.index + self.index_offset, step.T_prev_curr,
+                                step.covariance)
         record = FrameRecord(index=frame.index, odometry=step, frame=frame, loop=loop)
         wanted = loop is not None and loop.accepted and self.graph.wants_loop(
             loop.query_index, int(loop.match_index))
@@ -340,8 +348,7 @@ class Pipeline:
         return record
 
     def _loop_pose(self, query: Frame, loop: LoopResult) -> LoopPose:
-        match = self.sequence[loop.match_index]
-        calib = self.sequence.calibration
+        match, calib = self.match_frame(int(loop.match_index))
         use_scans = query.lidar is not None and match.lidar is not None
         return estimate_loop_pose(
             loop.query_index, loop.match_index, loop.query_keypoints, loop.match_keypoints,

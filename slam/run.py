@@ -52,7 +52,7 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
                  dataset: dict | None = None,
                  detect_loops: bool | None = None, progress: bool | None = None,
                  checkpoint_every: int | None = None, resume: bool = False,
-                 **loader_options) -> dict:
+                 map_dir: str | Path | None = None, **loader_options) -> dict:
     """Load a sequence, run the pipeline, write every output into `out`; returns the summary.
     `threads` overrides config.run.threads (the process thread budget, slam/threads.py).
     `out` is checked before any work: a folder holding another run is refused unless
@@ -63,7 +63,8 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     summary_extra go into summary.json (docs/outputs.md). `dataset`: loader options (fx,
     baseline_m, right, ...) over the config's `dataset` section; `detect_loops` / `progress`
     override `run`. `checkpoint_every`: write OUT/checkpoint every N frames; `resume`:
-    continue from it (slam/maps/checkpoint.py)."""
+    continue from it (slam/maps/checkpoint.py). `map_dir`: run as a new session against
+    that session map (slam/maps/multisession.py; `save_map` then writes the merged map)."""
     from slam.loops import dataset_title, evaluate_results, find_loop_truth, open_sequence
     from slam.maps.checkpoint import (
         Checkpointer,
@@ -81,6 +82,13 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     t_start = time.perf_counter()
     if checkpoint_every is not None and checkpoint_every < 1:
         raise ValueError(f"--checkpoint-every must be >= 1, got {checkpoint_every}")
+    session = None
+    if map_dir is not None:
+        if resume or checkpoint_every is not None:
+            raise ValueError("--map cannot be combined with --checkpoint-every / --resume")
+        from slam.maps.multisession import open_map
+
+        session = open_map(map_dir)  # its datasets checked before any work
     if not resume:
         refuse_stale_checkpoint(out, overwrite)
         prepare_run_folder(out, overwrite)
@@ -125,7 +133,12 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     gt_loops, gt_file = find_loop_truth(Path(path), sequence, gt_loops_path, len(seq))
     # before the detector compiles its CNN; half the cores each when the halves overlap
     budget = apply_thread_budget(pipeline_threads(config.run.threads, config.run.overlap))
-    pipeline = build_pipeline(seq, config)
+    if session is None:
+        pipeline = build_pipeline(seq, config)
+    else:
+        from slam.maps.multisession import build_session_pipeline, finish_session
+
+        pipeline = build_session_pipeline(seq, config, session)
     state = restore(pipeline, ckpt_folder, manifest) if resume else None
     checkpointer = None
     if checkpoint_every is not None:
@@ -134,9 +147,11 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     if watcher is not None:
         pipeline.callbacks.append(watcher.on_frame)
     result = pipeline.run(state, checkpoint_every, checkpointer)
+    extra = {}
+    if session is not None:
+        result, extra = finish_session(result, pipeline, out)
     if watcher is not None:
         watcher.on_finish(result)
-    extra = {}
     if gt_loops is not None and pipeline.detector is not None:
         n = len(result.odometry_poses)
         extra = evaluate_results(result.detector_results, gt_loops[:n, :n], config.detector)
@@ -158,8 +173,14 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
             raise ValueError("--save-map needs loop detection on (run.detect_loops)")
         from slam.maps.session import save_session_map
 
-        save_session_map(save_map, pipeline.detector, result.corrected_poses, kind, path,
-                         sequence, seq.calibration)
+        if session is None:
+            save_session_map(save_map, pipeline.detector, result.corrected_poses, kind, path,
+                             sequence, seq.calibration)
+        else:
+            from slam.maps.multisession import save_merged_map
+
+            merged = save_merged_map(save_map, pipeline, result, kind, path, sequence)
+            extra["multisession"]["merged_map_has_new_session"] = merged
         extra["session_map"] = str(save_map)
     extra.update(summary_extra or {})
     info = run_info(command, kind, dataset_name or dataset_title(kind, Path(path), seq),

@@ -22,6 +22,7 @@ RUN_OUTPUTS = (
     "poses_odometry_tum.txt", "poses_corrected_tum.txt",
     "trajectory.png", "ate_along_path.png", "timing.png", "pr_curve.png", "pr.png",
     "similarity.png",
+    "poses_map_session.txt", "poses_merged.txt", "loops_cross_session.csv",  # run --map
 )
 _TMP_TAG = ".fildslam-tmp"
 

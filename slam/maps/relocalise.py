@@ -3,7 +3,8 @@
 FILD++ finds the best verified place (query-only: the map is not changed, the temporal
 check does not apply); the loop-pose stage measures T_match_query from the match frame's
 stereo pair with all of its checks; the answer is T_map_query = T_map_match T_match_query.
-The query must come from the map's camera (same K, rectified left image).
+The query must come from the map's camera (same K, rectified left image); in a merged map,
+the camera of the session whose frame matched.
 """
 
 from __future__ import annotations
@@ -49,18 +50,18 @@ def read_query_image(path: str | Path) -> np.ndarray:
 
 def relocalise(session: SessionMap, image: np.ndarray, name: str = "image",
                loop_pose: LoopPoseConfig | None = None, sequence=None) -> Relocalisation:
-    """Best place of `image` in the map and its pose in the map frame, or why none."""
-    from slam.loops import open_sequence
-
+    """Best place of `image` in the map and its pose in the map frame, or why none.
+    `sequence`: the dataset of a one-session map, already open (else the map opens it)."""
     result = session.detector.query(image)
     if result.match_index is None or not result.accepted:
         return Relocalisation(name, False, f"no place found: {result.reason}")
     m = int(result.match_index)
     if sequence is None:
-        sequence = open_sequence(session.kind, session.path, session.sequence)
-    match = sequence[m]
-    lp = estimate_loop_pose(-1, m, result.query_keypoints, result.match_keypoints, session.K,
-                            baseline_m=session.baseline_m, match_left=match.left,
+        match, source = session.frame(m)
+    else:
+        match, source = sequence[m], session.source(m)
+    lp = estimate_loop_pose(-1, m, result.query_keypoints, result.match_keypoints, source.K,
+                            baseline_m=source.baseline_m, match_left=match.left,
                             match_right=match.right, query_left=image, F=result.F,
                             config=loop_pose)
     common = {"match_index": m, "n_inliers": result.n_inliers,

@@ -1,22 +1,29 @@
-"""A session map: what a run leaves for relocalisation, on disk.
+"""A session map: what a run leaves for relocalisation and later sessions, on disk.
 
-Layout of a session-map folder (format "fildslam-session-map", version SESSION_VERSION):
+Layout of a session-map folder (format "fildslam-session-map", version SESSION_VERSION = 2):
 
-    session.json    format, version, the dataset (kind, path, sequence) whose frames the map
-                    holds, the camera (K, baseline, image size), the number of frames
-    poses_map.txt   KITTI-format poses of those frames in the map frame (the run's corrected
-                    trajectory: frame 0 at the origin)
+    session.json    format, version, n_frames and `sources`: per session whose frames the
+                    map holds, its dataset (kind, path, sequence), its first map index and
+                    frame count, and its camera (K, baseline, image size)
+    poses_map.txt   KITTI-format poses of all frames in the map frame (the first session's
+                    corrected trajectory: its frame 0 at the origin; a merged map adds the
+                    later sessions' poses, placed by their cross-session loops)
     detector/       the FILD++ detector map (`loopclosure.map_io`: versioned, checksummed)
 
-Relocalisation needs the match frames' stereo pairs for a metric pose, so the map refers to
-its dataset by path rather than copying the images. The folder is written beside its target
-and renamed into place.
+A map written by `run --save-map` has one source; `run --map MAP --save-map OUT` writes the
+merged map (slam/maps/multisession.py), map index = source first + frame index. Version-1
+maps (one dataset at the top level of session.json) are still read.
+
+Relocalisation and cross-session loops need the match frames' stereo pairs for a metric
+pose, so the map refers to its datasets by path rather than copying the images: a moved or
+deleted dataset is named when a frame is needed (`SessionMap.check_sources` checks them up
+front). The folder is written beside its target and renamed into place.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -26,62 +33,167 @@ from loopclosure.map_io import MapError
 from slam.trajectory import read_kitti_poses, write_kitti_poses
 
 SESSION_FORMAT = "fildslam-session-map"
-SESSION_VERSION = 1
+SESSION_VERSION = 2
+READS = (1, 2)
+
+
+@dataclass
+class MapSource:
+    """One session's dataset inside a map: map indices first .. first + n_frames - 1."""
+
+    kind: str
+    path: Path
+    sequence: str
+    first: int
+    n_frames: int
+    K: np.ndarray
+    baseline_m: float | None
+    image_size: tuple[int, int] | None = None
+
+    def to_json(self) -> dict:
+        return {"kind": self.kind, "path": str(self.path), "sequence": self.sequence,
+                "first": self.first, "n_frames": self.n_frames,
+                "K": np.asarray(self.K).tolist(), "baseline_m": self.baseline_m,
+                "image_size": None if self.image_size is None else list(self.image_size)}
+
+    @classmethod
+    def from_json(cls, d: dict) -> MapSource:
+        size = d.get("image_size")
+        return cls(kind=d["kind"], path=Path(d["path"]), sequence=d["sequence"],
+                   first=int(d.get("first", 0)), n_frames=int(d["n_frames"]),
+                   K=np.asarray(d["K"], np.float64), baseline_m=d["baseline_m"],
+                   image_size=None if size is None else (int(size[0]), int(size[1])))
+
+
+def source_of(kind: str, path: str | Path, sequence: str, first: int, n_frames: int,
+              calibration) -> MapSource:
+    """The MapSource of a dataset run with `calibration` (slam.datasets.base.Calibration)."""
+    return MapSource(kind=kind, path=Path(path).resolve(), sequence=sequence, first=first,
+                     n_frames=n_frames, K=np.asarray(calibration.K, np.float64),
+                     baseline_m=calibration.baseline_m, image_size=calibration.image_size)
 
 
 @dataclass
 class SessionMap:
-    """A loaded session map: its detector, frame poses (map frame) and source dataset."""
+    """A loaded session map: its detector, frame poses (map frame) and source datasets."""
 
+    folder: Path
     detector: object
     poses: np.ndarray
-    kind: str
-    path: Path
-    sequence: str
-    K: np.ndarray
-    baseline_m: float | None
+    sources: list[MapSource]
+    _open: dict = field(default_factory=dict, repr=False)
+
+    # the first source's dataset and camera (a one-session map's)
+    @property
+    def kind(self) -> str:
+        return self.sources[0].kind
+
+    @property
+    def path(self) -> Path:
+        return self.sources[0].path
+
+    @property
+    def sequence(self) -> str:
+        return self.sources[0].sequence
+
+    @property
+    def K(self) -> np.ndarray:
+        return self.sources[0].K
+
+    @property
+    def baseline_m(self) -> float | None:
+        return self.sources[0].baseline_m
+
+    def source(self, index: int) -> MapSource:
+        """The source holding map index `index`."""
+        for s in self.sources:
+            if s.first <= index < s.first + s.n_frames:
+                return s
+        raise IndexError(f"{self.folder}: map index {index} is outside 0..{len(self.poses) - 1}")
+
+    def dataset(self, source: MapSource):
+        """The source's dataset, opened once; a missing or changed dataset is a MapError."""
+        key = source.first
+        if key not in self._open:
+            from slam.datasets.base import DatasetError
+            from slam.loops import open_sequence
+
+            where = (f"{self.folder}: the map's frames {source.first}.."
+                     f"{source.first + source.n_frames - 1} come from the {source.kind} "
+                     f"dataset {source.path}")
+            if not source.path.exists():
+                raise MapError(f"{where}, which is missing; a map needs its datasets' images "
+                               "for metric loop poses (move the data back or rebuild the map)")
+            try:
+                seq = open_sequence(source.kind, source.path, source.sequence)
+            except (DatasetError, FileNotFoundError, ValueError) as exc:
+                raise MapError(f"{where}, which cannot be read: {exc}") from exc
+            if len(seq) < source.n_frames:
+                raise MapError(f"{where}, which now has {len(seq)} frames, not "
+                               f"{source.n_frames}")
+            self._open[key] = seq
+        return self._open[key]
+
+    def frame(self, index: int):
+        """Map frame `index` (slam.datasets.base.Frame of its own dataset) and its source."""
+        s = self.source(int(index))
+        return self.dataset(s)[int(index) - s.first], s
+
+    def check_sources(self) -> None:
+        """Open every source dataset now: a missing one is a MapError naming it."""
+        for s in self.sources:
+            self.dataset(s)
 
 
-def save_session_map(folder: str | Path, detector, poses: np.ndarray, kind: str,
-                     path: str | Path, sequence: str, calibration) -> Path:
-    """Write a session map of a finished run; returns the folder."""
+def save_session_map(folder: str | Path, detector, poses: np.ndarray, kind: str | None = None,
+                     path: str | Path | None = None, sequence: str | None = None,
+                     calibration=None, sources: list[MapSource] | None = None) -> Path:
+    """Write a session map; returns the folder. One session: its dataset (kind, path,
+    sequence, calibration); a merged map: `sources` instead."""
     folder = Path(folder)
+    if sources is None:
+        sources = [source_of(kind, path, sequence, 0, len(poses), calibration)]
+    if sum(s.n_frames for s in sources) != len(poses):
+        raise ValueError(f"{len(poses)} poses for sources of "
+                         f"{sum(s.n_frames for s in sources)} frames")
     with atomic_folder(folder) as tmp:
         detector.save(tmp / "detector")
         write_kitti_poses(tmp / "poses_map.txt", poses)
-        size = calibration.image_size
-        meta = {"format": SESSION_FORMAT, "version": SESSION_VERSION, "kind": kind,
-                "path": str(Path(path).resolve()), "sequence": sequence,
-                "n_frames": len(poses), "K": np.asarray(calibration.K).tolist(),
-                "baseline_m": calibration.baseline_m,
-                "image_size": None if size is None else list(size)}
+        meta = {"format": SESSION_FORMAT, "version": SESSION_VERSION,
+                "n_frames": len(poses), "sources": [s.to_json() for s in sources]}
         (tmp / "session.json").write_text(json.dumps(meta, indent=1))
     return folder
 
 
+def _read_meta(path: Path) -> dict:
+    """session.json of a version this fildslam reads (1 or 2), else a MapError naming it."""
+    try:
+        return read_json_header(path, SESSION_FORMAT, SESSION_VERSION, "session map", MapError)
+    except MapError:
+        meta = json.loads(path.read_text()) if path.is_file() else None
+        if isinstance(meta, dict) and meta.get("format") == SESSION_FORMAT \
+                and meta.get("version") in READS:
+            return meta
+        raise
+
+
 def load_session_map(folder: str | Path, extractor=None) -> SessionMap:
-    """Read a session map; a missing, foreign or damaged file is named (MapError)."""
+    """Read a session map; a missing, foreign or damaged file is named (MapError). The
+    datasets are opened when a frame is first needed (`SessionMap.check_sources`)."""
     from loopclosure.detector import LoopDetector
 
     folder = Path(folder)
-    meta = read_json_header(folder / "session.json", SESSION_FORMAT, SESSION_VERSION,
-                            "session map", MapError)
+    meta = _read_meta(folder / "session.json")
+    try:
+        sources = ([MapSource.from_json(s) for s in meta["sources"]] if meta["version"] >= 2
+                   else [MapSource.from_json({**meta, "first": 0})])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise MapError(f"{folder / 'session.json'}: bad source entry ({exc!r})") from exc
     poses = read_kitti_poses(folder / "poses_map.txt")
-    if len(poses) != meta["n_frames"]:
+    if len(poses) != meta["n_frames"] or sum(s.n_frames for s in sources) != len(poses):
         raise MapError(f"{folder / 'poses_map.txt'}: {len(poses)} poses, session.json says "
                        f"{meta['n_frames']}")
-    source: dict = {}
-
-    def frames(index: int):
-        """Deferred frames of a lazy map, read from the map's own dataset when needed."""
-        if "seq" not in source:
-            from slam.loops import open_sequence
-
-            source["seq"] = open_sequence(meta["kind"], Path(meta["path"]), meta["sequence"])
-        return source["seq"][index].left
-
-    detector = LoopDetector.load(folder / "detector", extractor=extractor,
-                                 image_provider=frames)
-    return SessionMap(detector=detector, poses=poses, kind=meta["kind"], path=Path(meta["path"]),
-                      sequence=meta["sequence"], K=np.asarray(meta["K"], np.float64),
-                      baseline_m=meta["baseline_m"])
+    session = SessionMap(folder=folder, detector=None, poses=poses, sources=sources)
+    session.detector = LoopDetector.load(folder / "detector", extractor=extractor,
+                                         image_provider=lambda i: session.frame(i)[0].left)
+    return session
