@@ -96,15 +96,15 @@ def demo(out: OutOpt = Path("runs/demo"),
          seed: Annotated[int, typer.Option(help="world and noise seed")] = 0,
          overwrite: OverwriteOpt = False,
          viz: VizOpt = False, viz_save: VizSaveOpt = None,
-         verbose: VerboseOpt = 0) -> None:
+         verbose: VerboseOpt = 0, quiet: QuietOpt = False) -> None:
     """The embedded default: render the synthetic town, run everything, report the drift fix."""
-    _setup_logging(verbose)
+    _setup_logging(verbose, quiet)
     from slam.demo import run_demo
     from slam.run_folder import RunFolderError
 
     try:
         run_demo(out, frames=frames, seed=seed, overwrite=overwrite,
-                 observer=_observer(viz, viz_save))
+                 observer=_observer(viz, viz_save), quiet=quiet)
     except RunFolderError as exc:
         _fail(exc)
 

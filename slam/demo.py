@@ -7,6 +7,8 @@ drift correction and the detector's recall at 100 % precision.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import time
 from pathlib import Path
@@ -15,39 +17,47 @@ from slam.config import SlamConfig
 from slam.run import format_summary, run_sequence
 
 
-def ensure_world(root: Path, frames: int, seed: int) -> Path:
+def ensure_world(root: Path, frames: int, seed: int, quiet: bool = False) -> Path:
     """Render the synthetic world into `root` unless the same one is already there."""
     from slam.datasets.synthetic import synth_command
+    from slam.run_folder import atomic_write_text
 
     stamp = root / "synth_params.json"
     params = {"frames": frames, "seed": seed}
     if stamp.is_file() and json.loads(stamp.read_text()) == params:
-        print(f"using the synthetic world already rendered in {root}")
+        if not quiet:
+            print(f"using the synthetic world already rendered in {root}")
         return root
-    synth_command(root, frames=frames, seed=seed)
-    stamp.write_text(json.dumps(params))
+    if quiet:
+        with contextlib.redirect_stdout(io.StringIO()):
+            synth_command(root, frames=frames, seed=seed, progress=False)
+    else:
+        synth_command(root, frames=frames, seed=seed)
+    atomic_write_text(stamp, json.dumps(params))
     return root
 
 
 def run_demo(out: str | Path = "runs/demo", frames: int = 600, seed: int = 0,
-             overwrite: bool = False, observer=None) -> dict:
+             overwrite: bool = False, observer=None, quiet: bool = False) -> dict:
     """Render (or reuse) the world in out/world and run on it; `overwrite` replaces an
     earlier demo's outputs in `out` (refused otherwise, before any rendering); `observer`
-    as in `run_sequence` (the live view)."""
+    as in `run_sequence` (the live view); `quiet`: no progress and no summary printed."""
     from slam.run_folder import prepare_run_folder
 
     out = Path(out)
     t0 = time.perf_counter()
     prepare_run_folder(out, overwrite)
-    world = ensure_world(out / "world", frames, seed)
+    world = ensure_world(out / "world", frames, seed, quiet)
     render_s = round(time.perf_counter() - t0, 3)
     config = SlamConfig()
     summary = run_sequence("kitti", world, out, config=config, sequence="00",
-                           observer=observer,
+                           observer=observer, progress=False if quiet else None,
                            dataset_name=f"synthetic revisit town ({frames} frames, seed {seed})",
                            command="demo", summary_extra={
                                "demo": {"frames": frames, "seed": seed, "world": str(world),
                                         "render_s": render_s}})
+    if quiet:
+        return summary
     print()
     print("fildslam demo: synthetic revisit town, stereo VO + FILD++ + iSAM2")
     print(format_summary(summary))

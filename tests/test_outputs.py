@@ -178,7 +178,8 @@ def test_demo_titles_name_the_world_and_plot_the_camera_ground_plane(
 
     cfg = SlamConfig()
     cfg.run.max_frames, cfg.run.odometry, cfg.run.progress = 40, "gt-noisy", False
-    monkeypatch.setattr(slam.demo, "ensure_world", lambda root, frames, seed: synthetic_small)
+    monkeypatch.setattr(slam.demo, "ensure_world",
+                        lambda root, frames, seed, quiet=False: synthetic_small)
     monkeypatch.setattr(slam.demo, "SlamConfig", lambda: cfg)
     figures: dict[str, object] = {}
     for name in ("plot_trajectories", "plot_timing"):
@@ -196,3 +197,20 @@ def test_demo_titles_name_the_world_and_plot_the_camera_ground_plane(
     assert (ax.get_xlabel(), ax.get_ylabel()) == ("x [m]", "z [m]")
     realtime = [ln for ln in figures["plot_timing"].axes[0].lines if ln.get_gid() == "realtime"]
     assert len(realtime) == 1 and realtime[0].get_ydata()[0] == pytest.approx(100.0)
+
+
+def test_demo_quiet_prints_nothing_and_still_writes(synthetic_small, tmp_path, monkeypatch):
+    import slam.demo
+
+    cfg = SlamConfig()
+    cfg.run.max_frames, cfg.run.odometry = 30, "gt-noisy"
+    monkeypatch.setattr(slam.demo, "ensure_world",
+                        lambda root, frames, seed, quiet=False: synthetic_small)
+    monkeypatch.setattr(slam.demo, "SlamConfig", lambda: cfg)
+    out = tmp_path / "demo"
+    res = CliRunner().invoke(app, ["demo", "--out", str(out), "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert res.output == ""
+    assert json.loads((out / "summary.json").read_text())["n_frames"] == 30
+    res = CliRunner().invoke(app, ["demo", "--out", str(out), "--overwrite"])
+    assert res.exit_code == 0 and "ATE corrected" in res.output
