@@ -121,3 +121,17 @@ class Sequence(ABC):
         if not 0 <= index < n:
             raise IndexError(f"{self.name}: frame {index} out of range 0..{n - 1}")
         return index
+
+
+def yaml_matrix(path: Path, value, rows: int, cols: int, key: str) -> np.ndarray:
+    """A rows x cols float matrix from a YAML value (a list, or OpenCV's {data: [...]});
+    DatasetError naming the file and key when it is not one or holds NaN / inf."""
+    if isinstance(value, dict):
+        value = value.get("data")
+    try:
+        arr = np.asarray(value, dtype=np.float64).reshape(rows, cols)
+    except (TypeError, ValueError):
+        raise DatasetError(path, f"{key} is not a {rows}x{cols} matrix") from None
+    if not np.isfinite(arr).all():
+        raise DatasetError(path, f"{key} has NaN or infinite values")
+    return arr

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from slam.datasets.base import DatasetError
+from slam.datasets.base import DatasetError, yaml_matrix
 
 
 @dataclass(frozen=True)
@@ -51,18 +51,6 @@ def _load(path: Path) -> dict:
     if not isinstance(data, dict):
         raise DatasetError(path, "camera yaml is not a mapping")
     return data
-
-
-def _matrix(path: Path, value, rows: int, cols: int, key: str) -> np.ndarray:
-    if isinstance(value, dict):
-        value = value.get("data")
-    try:
-        arr = np.asarray(value, dtype=np.float64).reshape(rows, cols)
-    except (TypeError, ValueError):
-        raise DatasetError(path, f"{key} is not a {rows}x{cols} matrix") from None
-    if not np.isfinite(arr).all():
-        raise DatasetError(path, f"{key} has NaN or infinite values")
-    return arr
 
 
 def _K(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
@@ -94,7 +82,7 @@ def _kalibr_camera(path: Path, cam: dict, key: str) -> tuple[np.ndarray, tuple[i
     model = str(cam.get("camera_model", "pinhole")).lower()
     if model != "pinhole":
         raise DatasetError(path, f"{key}.camera_model {model!r} is not supported (pinhole only)")
-    fu, fv, pu, pv = _matrix(path, cam["intrinsics"], 1, 4, f"{key}.intrinsics")[0]
+    fu, fv, pu, pv = yaml_matrix(path, cam["intrinsics"], 1, 4, f"{key}.intrinsics")[0]
     _no_distortion(path, cam.get("distortion_coeffs", cam.get("distortion_coefficients")),
                    f"{key}.distortion_coeffs")
     res = cam.get("resolution")
@@ -110,7 +98,7 @@ def _kalibr(path: Path, data: dict) -> CameraFile:
     if isinstance(cam1, dict):
         if "T_cn_cnm1" not in cam1:
             raise DatasetError(path, "cam1 has no T_cn_cnm1 (cam1 from cam0)")
-        T = _matrix(path, cam1["T_cn_cnm1"], 4, 4, "cam1.T_cn_cnm1")
+        T = yaml_matrix(path, cam1["T_cn_cnm1"], 4, 4, "cam1.T_cn_cnm1")
         if np.abs(T[:3, :3] - np.eye(3)).max() > 1e-6 or np.abs(T[1:3, 3]).max() > 1e-6:
             raise DatasetError(path, "cam1.T_cn_cnm1 is not a rectified pair (rotation must be "
                                "the identity, translation along x only)")
@@ -122,16 +110,16 @@ def _opencv(path: Path, data: dict) -> CameraFile:
     size = _size(data, "image_width", "image_height")
     for pk in ("P1", "projection_matrix", "P"):
         if pk in data:
-            P = _matrix(path, data[pk], 3, 4, pk)
+            P = yaml_matrix(path, data[pk], 3, 4, pk)
             baseline = None
             if pk == "P1" and "P2" in data:
-                P2 = _matrix(path, data["P2"], 3, 4, "P2")
+                P2 = yaml_matrix(path, data["P2"], 3, 4, "P2")
                 baseline = float(-P2[0, 3] / P2[0, 0])
             elif abs(P[0, 3]) > 1e-12:
                 baseline = float(-P[0, 3] / P[0, 0])
             return CameraFile(P[:, :3].copy(), baseline, size, f"opencv ({pk})")
     key = next(k for k in ("camera_matrix", "K", "cameraMatrix") if k in data)
-    K = _matrix(path, data[key], 3, 3, key)
+    K = yaml_matrix(path, data[key], 3, 3, key)
     for dk in ("distortion_coefficients", "D", "dist_coeffs", "distCoeffs"):
         _no_distortion(path, data.get(dk), dk)
     return CameraFile(K, None, size, f"opencv ({key})")

@@ -28,7 +28,7 @@ import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation, Slerp
 
-from slam.datasets.base import Calibration, DatasetError
+from slam.datasets.base import Calibration, DatasetError, yaml_matrix
 from slam.datasets.folder import FileSequence
 from slam.datasets.images import natural_key
 
@@ -61,18 +61,6 @@ class CameraModel:
     rate_hz: float
 
 
-def _matrix(path: Path, value, rows: int, cols: int, key: str) -> np.ndarray:
-    if isinstance(value, dict):
-        value = value.get("data")
-    try:
-        arr = np.asarray(value, dtype=np.float64).reshape(rows, cols)
-    except (TypeError, ValueError):
-        raise DatasetError(path, f"{key} is not a {rows}x{cols} matrix") from None
-    if not np.isfinite(arr).all():
-        raise DatasetError(path, f"{key} has NaN or infinite values")
-    return arr
-
-
 def read_sensor_yaml(path: str | Path) -> CameraModel:
     """Parse an EuRoC/Kalibr camera `sensor.yaml` (the `%YAML:1.0` directive is tolerated)."""
     path = Path(path)
@@ -96,11 +84,11 @@ def read_sensor_yaml(path: str | Path) -> CameraModel:
     camera_model = str(data.get("camera_model", "pinhole")).lower()
     if camera_model != "pinhole":
         raise DatasetError(path, f"unsupported camera_model {camera_model!r} (pinhole only)")
-    fu, fv, cu, cv = _matrix(path, data["intrinsics"], 1, 4, "intrinsics")[0]
+    fu, fv, cu, cv = yaml_matrix(path, data["intrinsics"], 1, 4, "intrinsics")[0]
     dist = np.asarray(data["distortion_coefficients"], dtype=np.float64).ravel()
     if dist.size not in (4, 5) or not np.isfinite(dist).all():
         raise DatasetError(path, "distortion_coefficients must be 4 or 5 finite numbers")
-    T_BS = _matrix(path, data["T_BS"], 4, 4, "T_BS")
+    T_BS = yaml_matrix(path, data["T_BS"], 4, 4, "T_BS")
     R = T_BS[:3, :3]
     if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
         raise DatasetError(path, "T_BS rotation is not orthonormal")
