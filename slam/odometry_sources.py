@@ -18,11 +18,9 @@ from slam.datasets.base import Frame, Sequence
 log = logging.getLogger(__name__)
 
 OdometryKind = Literal["stereo", "mono", "lidar", "gt-noisy"]
-LIDAR_NO_CHECKPOINT = (
-    "LiDAR odometry cannot be checkpointed: kiss-icp keeps its voxel map, adaptive threshold "
-    "and motion state inside its C++ objects, which cannot be read back exactly (a rebuilt "
-    "map iterates its voxels in another order), so a resumed run would not match the "
-    "uninterrupted one; run LiDAR odometry without --checkpoint-every / --resume")
+#: a replayed LiDAR odometry may differ from the checkpointed steps by kiss-icp's own
+#: run-to-run jitter (parallel reductions, about 1e-14 m), not more
+LIDAR_REPLAY_TOLERANCE = 1e-9
 
 
 class OdometrySource(Protocol):
@@ -135,20 +133,41 @@ class LidarSource:
     kind = "lidar"
 
     def __init__(self, sequence: Sequence, config=None):
+        self._sequence, self._config = sequence, config
+        self._lo = self._fresh()
+        self._n, self._last = 0, np.eye(4)
+
+    def _fresh(self):
         from odometry.lidar import LidarOdometry
 
-        self._lo = LidarOdometry(config, T_cam_lidar=sequence.calibration.T_cam_lidar)
+        return LidarOdometry(self._config, T_cam_lidar=self._sequence.calibration.T_cam_lidar)
 
     def state_dict(self) -> dict[str, np.ndarray]:
-        raise ValueError(LIDAR_NO_CHECKPOINT)
+        """Frames stepped so far and the last step: kiss-icp keeps its voxel map and motion
+        state in C++ objects that cannot be read back, so a resume replays the scans."""
+        return {"replay_frames": np.array(self._n), "last_T": self._last.copy()}
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
-        raise ValueError(LIDAR_NO_CHECKPOINT)
+        """Rebuild kiss-icp's state by stepping through the first `replay_frames` scans again;
+        ValueError when the replay does not reproduce the checkpointed last step."""
+        n, last = int(state["replay_frames"]), np.asarray(state["last_T"], np.float64)
+        self._lo, self._n, self._last = self._fresh(), 0, np.eye(4)
+        for i in range(n):
+            try:
+                self.step(self._sequence[i])
+            except ValueError:  # the frame failed the first time too (the pipeline logged it)
+                self._n = i + 1
+        if not np.allclose(self._last, last, rtol=0.0, atol=LIDAR_REPLAY_TOLERANCE):
+            raise ValueError(f"LiDAR odometry replay of {n} frames does not reproduce the "
+                             f"checkpoint (last step differs by "
+                             f"{np.abs(self._last - last).max():.2e}); the scans changed?")
 
     def step(self, frame: Frame) -> OdometryStep:
         if frame.lidar is None:
             raise ValueError(f"frame {frame.index}: LiDAR odometry needs a scan")
-        return self._lo.step(frame.lidar, frame.index)
+        out = self._lo.step(frame.lidar, frame.index)
+        self._n, self._last = frame.index + 1, np.asarray(out.T_prev_curr, np.float64)
+        return out
 
 
 class GtNoisySource:

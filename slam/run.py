@@ -74,7 +74,6 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         restore,
         run_identity,
     )
-    from slam.odometry_sources import LIDAR_NO_CHECKPOINT
     from slam.run_folder import prepare_run_folder
     from slam.summary import input_paths, run_info
     from slam.threads import apply_thread_budget, pipeline_threads
@@ -116,8 +115,6 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     if sections:
         # re-check the changed fields (model_copy does not validate)
         config = SlamConfig.model_validate(config.model_copy(update=sections).model_dump())
-    if (resume or checkpoint_every is not None) and config.run.odometry == "lidar":
-        raise ValueError(LIDAR_NO_CHECKPOINT)
     options = config.dataset.loader_options()
     check_loader_options(kind, options)
     seq = open_sequence(kind, Path(path), sequence, **{**options, **loader_options})

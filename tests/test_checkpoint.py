@@ -173,8 +173,31 @@ def test_resume_without_a_kill_and_bad_checkpoints_are_named(world, tmp_path):
 
     with pytest.raises(CheckpointError, match="holds no checkpoint"):
         _quick(world, tmp_path / "empty", resume=True)
-    with pytest.raises(ValueError, match="kiss-icp"):
-        run_sequence("kitti", world, tmp_path / "lidar", odometry="lidar", checkpoint_every=5)
+
+
+def test_lidar_odometry_resumes_by_replaying_its_scans(tmp_path):
+    """kiss-icp's state cannot be read back: a resume replays the scans, and the run then
+    matches the uninterrupted one (to 1e-9: kiss-icp itself jitters by ~1e-14 run to run)."""
+    from slam.datasets.synthetic import make_sequence, write_kitti_layout
+
+    world = write_kitti_layout(make_sequence(n_frames=30, seed=0, width=320, height=96,
+                                             fps=5.0, lidar_azimuth_steps=450),
+                               tmp_path / "lidar_world", workers=2)
+    cfg = SlamConfig()
+    cfg.run.progress, cfg.run.detect_loops = False, False
+
+    def lidar(out, **kw):
+        return run_sequence("kitti", world, out, config=cfg, odometry="lidar", **kw)
+
+    lidar(tmp_path / "ref")
+    lidar(tmp_path / "run", checkpoint_every=10, max_frames=24)  # "killed" after frame 20
+    summary = lidar(tmp_path / "run", checkpoint_every=10, resume=True)
+    assert summary["resumed_from_frame"] == 20
+    for name in ("poses_odometry.txt", "poses_corrected.txt"):
+        np.testing.assert_allclose(_poses(tmp_path / "run", name),
+                                   _poses(tmp_path / "ref", name), rtol=0, atol=1e-9)
+    state = np.load(tmp_path / "run" / FOLDER / "odometry.npz", allow_pickle=False)
+    assert int(state["replay_frames"]) == 20  # no checkpoint at the last frame
 
 
 def _steps(vo, frames, stereo: bool):
