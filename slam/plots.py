@@ -267,7 +267,7 @@ def plot_pr_summary(path: str | Path | None, summary: dict, label: str, title: s
     if pr is None:
         return None
     if not pr["precision"]:
-        log.warning("no PR plot (%s): no loop candidate was detected, so the PR curve is "
+        log.warning("no PR plot (%s): no loop was detected, so the PR curve is "
                     "empty", "PR plot" if path is None else Path(path).name)
         return None
     n_det = summary.get("true_positives", 0) + summary.get("false_positives", 0)

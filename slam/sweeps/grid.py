@@ -41,7 +41,7 @@ class GridError(ValueError):
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class SequenceSpec(_Strict):
@@ -91,7 +91,7 @@ class GridFile(_Strict):
     plot: PlotSpec = Field(default_factory=PlotSpec)
 
 
-class Cell(BaseModel):
+class Cell(_Strict):
     """One (configuration, sequence) of the sweep, ready to run."""
 
     name: str
@@ -106,7 +106,7 @@ class Cell(BaseModel):
     spec_hash: str
 
 
-class Grid(BaseModel):
+class Grid(_Strict):
     """A loaded grid: its file, the parsed fields and the expanded cells."""
 
     path: Path
