@@ -70,3 +70,16 @@ def synthetic_kitti(tmp_path_factory) -> Path:
 def synthetic_small(tmp_path_factory) -> Path:
     """Like `synthetic_kitti` but short and without LiDAR (SYNTHETIC_SMALL_OPTIONS)."""
     return _write_synthetic(tmp_path_factory, "synthetic_small", SYNTHETIC_SMALL_OPTIONS)
+
+
+SYNTHETIC_TINY_OPTIONS = {"n_frames": 175, "seed": 0, "lidar": False, "width": 320,
+                          "height": 96, "fps": 5.0, "revisit_after_s": 20.0,
+                          "loop_min_gap_s": 15.0, "same_fraction": 1.0}
+"""The session world `synthetic_tiny`: a 35 s drive at 5 fps and 320x96 (a 29 s lap of 144
+frames, then ~30 same-direction revisit frames); run the detector with psi <= 15 s."""
+
+
+@pytest.fixture(scope="session")
+def synthetic_tiny(tmp_path_factory) -> Path:
+    """The smallest world with accepted loops, for tests that run a pipeline several times."""
+    return _write_synthetic(tmp_path_factory, "synthetic_tiny", SYNTHETIC_TINY_OPTIONS)

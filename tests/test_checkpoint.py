@@ -29,17 +29,12 @@ from slam.run_folder import RunFolderError
 
 REPO = Path(__file__).resolve().parents[1]
 EVERY = 20
-# a 35 s drive at 5 fps: a 29 s lap (144 frames), then ~30 same-direction revisit frames
-WORLD = {"n_frames": 175, "seed": 0, "lidar": False, "width": 320, "height": 96, "fps": 5.0,
-         "revisit_after_s": 20.0, "loop_min_gap_s": 15.0, "same_fraction": 1.0}
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory) -> Path:
-    from slam.datasets.synthetic import make_sequence, write_kitti_layout
-
-    return write_kitti_layout(make_sequence(**WORLD), tmp_path_factory.mktemp("ckpt_world"),
-                              workers=2)
+def world(synthetic_tiny) -> Path:
+    """conftest's synthetic_tiny: a 29 s lap (144 frames at 5 fps), then ~30 revisit frames."""
+    return synthetic_tiny
 
 
 @pytest.fixture(scope="module")

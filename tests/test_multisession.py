@@ -53,7 +53,35 @@ def _config() -> SlamConfig:
 
 
 @pytest.fixture(scope="module")
-def two_sessions(synthetic_small, tmp_path_factory):
+def cnn_memo():
+    """The three runs below see the same frames: each frame's CNN features are computed once
+    (keyed by the image bytes; the extractor is deterministic, so results are unchanged)."""
+    import hashlib
+
+    from loopclosure.features.extractor import FeatureExtractor
+
+    memo: dict = {}
+    originals = {name: getattr(FeatureExtractor, name)
+                 for name in ("extract_global", "extract_local")}
+
+    def cached(name):
+        def method(self, image):
+            img = np.ascontiguousarray(image)
+            key = (name, self.cfg.model_dump_json(), img.shape,
+                   hashlib.blake2b(img.tobytes(), digest_size=16).digest())
+            if key not in memo:
+                memo[key] = originals[name](self, image)
+            return memo[key]
+        return method
+
+    with pytest.MonkeyPatch.context() as mp:
+        for name in originals:
+            mp.setattr(FeatureExtractor, name, cached(name))
+        yield memo
+
+
+@pytest.fixture(scope="module")
+def two_sessions(synthetic_small, tmp_path_factory, cnn_memo):
     """The whole sequence as one session, the first SPLIT frames as a map, the rest run
     against it with --save-map."""
     out = tmp_path_factory.mktemp("multisession")

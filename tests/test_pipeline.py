@@ -178,8 +178,7 @@ def test_overlapped_pipeline_gives_the_sequential_result(synthetic_small, small_
     np.testing.assert_allclose(par_run.odometry_poses, seq_run.odometry_poses, atol=1e-12)
 
 
-@pytest.mark.slow
-def test_embedding_example_gives_the_pipeline_result(synthetic_small, small_sequential_run):
+def test_embedding_example_gives_the_pipeline_result(synthetic_tiny):
     """examples/embed.py (the README's detector -> loop pose -> graph loop, by hand) gives the
     Pipeline's trajectory on a stereo-only world: the library pieces compose as documented."""
     import sys
@@ -188,8 +187,16 @@ def test_embedding_example_gives_the_pipeline_result(synthetic_small, small_sequ
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
     import embed
 
-    cfg, result = small_sequential_run
-    odometry, corrected, n_loops = embed.correct(synthetic_small, detector_config=cfg.detector)
+    from loopclosure.detector import LoopDetector
+
+    cfg = SlamConfig()
+    cfg.detector.psi_s = 15.0
+    seq = load_sequence("kitti", synthetic_tiny, sequence="00")
+    pipe = Pipeline(seq, make_odometry_source("stereo", seq, cfg.stereo_vo),
+                    LoopDetector(cfg.detector, fps=seq.fps), PoseGraph(cfg.graph),
+                    loop_pose_config=cfg.loop_pose, overlap=False)
+    result = pipe.run()
+    odometry, corrected, n_loops = embed.correct(synthetic_tiny, detector_config=cfg.detector)
     assert n_loops == len(result.accepted_loops) >= 3
     np.testing.assert_allclose(odometry, result.odometry_poses, atol=1e-9)
     np.testing.assert_allclose(corrected, result.corrected_poses, atol=1e-9)

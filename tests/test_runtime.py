@@ -34,6 +34,20 @@ def reference():
 
 
 @pytest.fixture(scope="module")
+def reference_outputs(reference):
+    """torch's outputs per (image, scale, pass), computed once for every runtime compared."""
+    memo: dict = {}
+
+    def run(key, pas, image):
+        if (key, pas) not in memo:
+            memo[key, pas] = (reference.runner.run(pas, image) if pas in ("global", "local")
+                              else getattr(reference, pas)(image))
+        return memo[key, pas]
+
+    return run
+
+
+@pytest.fixture(scope="module")
 def fast(cache_dir):
     return {rt: build_extractor(FeatureConfig(runtime=rt, cache_dir=cache_dir)) for rt in FAST}
 
@@ -83,7 +97,7 @@ def assert_local_equal(ref: LocalFeatures, got: LocalFeatures) -> None:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("rt", FAST)
-def test_fast_runtime_equals_torch(rt, fast, reference, images):
+def test_fast_runtime_equals_torch(rt, fast, reference, reference_outputs, images):
     ext = fast[rt]
     assert ext.describe()["runtime"] == rt and ext.describe()["device"] == "cpu"
     shapes = set()
@@ -92,12 +106,12 @@ def test_fast_runtime_equals_torch(rt, fast, reference, images):
             small = resize(img, scale)
             shapes.add(small.shape)
             for pas in ("global", "local"):  # pooled; features and scores
-                for want, got in zip(reference.runner.run(pas, small), ext.runner.run(pas, small),
-                                     strict=True):
+                for want, got in zip(reference_outputs((name, scale), pas, small),
+                                     ext.runner.run(pas, small), strict=True):
                     assert rel_err(want, got) <= RTOL, (name, scale, pas)
-        g_ref, g = reference.extract_global(img), ext.extract_global(img)
+        g_ref, g = reference_outputs(name, "extract_global", img), ext.extract_global(img)
         assert np.abs(g_ref - g).max() <= RTOL, name  # unit vectors: absolute = relative
-        assert_local_equal(reference.extract_local(img), ext.extract_local(img))
+        assert_local_equal(reference_outputs(name, "extract_local", img), ext.extract_local(img))
     assert len(shapes) == 15 and any(h % 2 for h, _ in shapes) and any(w % 2 for _, w in shapes)
     img = images["kitti06_1226x370"]  # deterministic
     a, b = ext.extract_local(img), ext.extract_local(img)
