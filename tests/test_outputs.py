@@ -1,7 +1,7 @@
 """What `run`, `loops`, `demo` and `PoseGraph.write_loops` leave behind: one loops.csv schema,
 summary.json keys that docs/outputs.md documents, and plots that follow the dataset.
 
-The two CLI runs share one synthetic world (`synthetic_small`: a lap, then revisits) with
+The two CLI runs share one synthetic world (`synthetic_tiny`: a lap, then revisits) with
 psi = 15 s (its loop truth uses a 15 s gap) and gt-noisy odometry to keep them short.
 """
 
@@ -27,7 +27,7 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def runs(synthetic_small, tmp_path_factory) -> dict[str, Path]:
+def runs(synthetic_tiny, tmp_path_factory) -> dict[str, Path]:
     tmp = tmp_path_factory.mktemp("outputs")
     cfg = SlamConfig()
     cfg.detector.psi_s = 15.0
@@ -35,10 +35,10 @@ def runs(synthetic_small, tmp_path_factory) -> dict[str, Path]:
     (tmp / "slam.yaml").write_text(cfg.to_yaml())
     cfg.detector.to_yaml(tmp / "detector.yaml")
     out = {"run": tmp / "run", "loops": tmp / "loops"}
-    res = runner.invoke(app, ["run", "kitti", str(synthetic_small), "--out", str(out["run"]),
+    res = runner.invoke(app, ["run", "kitti", str(synthetic_tiny), "--out", str(out["run"]),
                               "--odometry", "gt-noisy", "--config", str(tmp / "slam.yaml")])
     assert res.exit_code == 0, res.output
-    res = runner.invoke(app, ["loops", "kitti", str(synthetic_small), "--out",
+    res = runner.invoke(app, ["loops", "kitti", str(synthetic_tiny), "--out",
                               str(out["loops"]), "--config", str(tmp / "detector.yaml"),
                               "--stride", "3"])
     assert res.exit_code == 0, res.output
@@ -135,7 +135,7 @@ def keys_to_check(summary: dict) -> set[str]:
     return keys
 
 
-def test_summary_keys_are_documented_and_identify_the_run(runs, synthetic_small):
+def test_summary_keys_are_documented_and_identify_the_run(runs, synthetic_tiny):
     docs = documented(DOCS.read_text())
     for command, out in runs.items():
         summary = json.loads((out / "summary.json").read_text())
@@ -143,8 +143,8 @@ def test_summary_keys_are_documented_and_identify_the_run(runs, synthetic_small)
         assert not missing, f"{command} summary keys not in docs/outputs.md: {missing}"
         assert summary["command"] == command and summary["dataset_kind"] == "kitti"
         assert summary["fildslam_version"] and summary["wall_time_s"] > 0
-        assert summary["fps"] == pytest.approx(10.0) and summary["n_frames"] == 360
-        assert summary["inputs"]["path"] == str(synthetic_small.resolve())
+        assert summary["fps"] == pytest.approx(5.0) and summary["n_frames"] == 175
+        assert summary["inputs"]["path"] == str(synthetic_tiny.resolve())
         assert summary["inputs"]["gt_loops"].endswith("00.npy")
         assert summary["dataset_name"].startswith("synthetic world")
         for name in summary["plots"]:

@@ -380,13 +380,17 @@ def test_kitti_covariance_is_calibrated_against_ground_truth(kitti_runs):
 
 
 @pytest.fixture(scope="module")
-def synthetic_600():
-    """The seed-0 synthetic town, 600 frames, stereo only (rendered lazily, once)."""
-    from slam.datasets.synthetic import make_sequence
+def synthetic_600(tmp_path_factory):
+    """The seed-0 synthetic town, 600 frames, stereo only (rendered once, by 2 workers, into
+    lossless PNGs and read back: the same pixels as rendering in memory)."""
+    from slam.datasets.factory import load_sequence
+    from slam.datasets.synthetic import make_sequence, write_kitti_layout
 
-    seq = make_sequence(n_frames=600, seed=0, lidar=False)
+    root = write_kitti_layout(make_sequence(n_frames=600, seed=0, lidar=False),
+                              tmp_path_factory.mktemp("synthetic_600"), workers=2)
+    seq = load_sequence("kitti", root, sequence="00")
     frames = [seq[i] for i in range(len(seq))]
-    return (seq.calibration.K, seq.calibration.baseline_m, np.array([f.gt_pose for f in frames]),
+    return (seq.calibration.K, seq.calibration.baseline_m, seq.gt_poses,
             [f.left for f in frames], [f.right for f in frames])
 
 
