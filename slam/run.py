@@ -167,8 +167,8 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         from slam.maps.session import save_session_map
 
         if session is None:
-            save_session_map(save_map, pipeline.detector, result.corrected_poses, kind, path,
-                             sequence, seq.calibration)
+            save_session_map(save_map, pipeline.detector, result.corrected_poses,
+                             pipeline.graph.edges(), kind, path, sequence, seq.calibration)
         else:
             from slam.maps.multisession import save_merged_map
 

@@ -50,11 +50,47 @@ same-direction revisit frames; loop truth uses a 15 s minimum gap (run the detec
 psi <= 15 s on it)."""
 
 
+def _shared_tmp(tmp_path_factory) -> Path:
+    """A folder common to every worker of this test run (pytest-xdist workers each have
+    their own basetemp below the run's one); the basetemp itself without xdist."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
 def _write_synthetic(tmp_path_factory, name: str, options: dict) -> Path:
+    """Render a world once per test run: the first worker that asks renders it under a lock,
+    the others wait and read the same files (rendering is deterministic per seed)."""
+    import fcntl
+    import json
+
     from slam.datasets.synthetic import make_sequence, write_kitti_layout
 
-    out = tmp_path_factory.mktemp(name)
-    return write_kitti_layout(make_sequence(**options), out, workers=2)
+    shared = _shared_tmp(tmp_path_factory) / "worlds"
+    shared.mkdir(exist_ok=True)
+    out, done = shared / name, shared / f"{name}.done"
+    with open(shared / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if done.exists() and json.loads(done.read_text()) == options:
+            return out
+        if out.exists():  # a worker died while rendering: start again
+            import shutil
+            shutil.rmtree(out)
+        out.mkdir()
+        write_kitti_layout(make_sequence(**options), out, workers=2)
+        done.write_text(json.dumps(options))
+    return out
+
+
+def pytest_configure(config) -> None:
+    """Under pytest-xdist (`make test` runs `-n 2`) each worker is pinned to its own core, so
+    the thread budget of every library (slam/threads.py reads the affinity) is one thread
+    per worker and two workers never oversubscribe the cores."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker and hasattr(os, "sched_setaffinity"):
+        cores = sorted(os.sched_getaffinity(0))
+        count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+        if len(cores) >= count > 1:
+            os.sched_setaffinity(0, {cores[int(worker.removeprefix("gw")) % len(cores)]})
 
 
 @pytest.fixture(scope="session")

@@ -5,7 +5,6 @@ two sessions; a map whose dataset is gone."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 
@@ -19,6 +18,7 @@ from slam.backend.sessions import max_clique
 from slam.cli import app
 from slam.config import SlamConfig
 from slam.datasets.factory import load_sequence
+from slam.datasets.kitti import link_kitti_slice
 from slam.maps.relocalise import relocalise
 from slam.maps.session import load_session_map, save_session_map
 from slam.metrics import ate
@@ -26,23 +26,13 @@ from slam.run import run_sequence
 from slam.trajectory import read_kitti_poses
 
 runner = CliRunner()
-SPLIT = 300  # synthetic_small: a ~29 s lap (to ~frame 290) and the start of its revisit
 
 
-def kitti_slice(root: Path, out: Path, start: int, stop: int) -> Path:
-    """A KITTI-layout sequence 00 of frames start..stop-1 of `root`'s (images linked)."""
-    src, dst = root / "sequences" / "00", out / "sequences" / "00"
-    for cam in ("image_0", "image_1"):
-        (dst / cam).mkdir(parents=True)
-        for k, i in enumerate(range(start, stop)):
-            os.symlink(src / cam / f"{i:06d}.png", dst / cam / f"{k:06d}.png")
-    shutil.copy(src / "calib.txt", dst / "calib.txt")
-    for name, target in (("sequences/00/times.txt", dst / "times.txt"),
-                         ("poses/00.txt", out / "poses" / "00.txt")):
-        rows = (root / name).read_text().splitlines()[start:stop]
-        target.parent.mkdir(parents=True, exist_ok=True)
-        target.write_text("\n".join(rows) + "\n")
-    return out
+def first_lap(world: Path) -> int:
+    """Frames of the world's first lap (its circuit phase, from synthetic.json): the map of
+    the two-session test; the rest of the sequence is its revisit."""
+    meta = json.loads((Path(world) / "sequences" / "00" / "synthetic.json").read_text())
+    return int(meta["circuit_frames"])
 
 
 def _config() -> SlamConfig:
@@ -82,22 +72,23 @@ def cnn_memo():
 
 @pytest.fixture(scope="module")
 def two_sessions(synthetic_small, tmp_path_factory, cnn_memo):
-    """The whole sequence as one session, the first SPLIT frames as a map, the rest run
-    against it with --save-map."""
+    """The whole sequence as one session, the first lap as a map, the rest run against it
+    with --save-map."""
     out = tmp_path_factory.mktemp("multisession")
+    split = first_lap(synthetic_small)
     single = run_sequence("kitti", synthetic_small, out / "single", config=_config(),
                           odometry="gt-noisy")
     run_sequence("kitti", synthetic_small, out / "first", config=_config(),
-                 odometry="gt-noisy", max_frames=SPLIT, save_map=out / "map")
-    part = kitti_slice(Path(synthetic_small), out / "part2", SPLIT, 360)
+                 odometry="gt-noisy", max_frames=split, save_map=out / "map")
+    part = link_kitti_slice(Path(synthetic_small), out / "part2", split, 360)
     second = run_sequence("kitti", part, out / "second", config=_config(), odometry="gt-noisy",
                           map_dir=out / "map", save_map=out / "merged")
-    return out, single, second
+    return out, single, second, split
 
 
 @pytest.mark.slow
 def test_second_session_is_placed_on_the_map(two_sessions, synthetic_small):
-    out, single, second = two_sessions
+    out, single, second, split = two_sessions
     ms = second["multisession"]
     print(json.dumps({k: v for k, v in ms.items() if k != "T_map_session"}))
     assert ms["linked"] and ms["poses_frame"] == "map"
@@ -109,32 +100,41 @@ def test_second_session_is_placed_on_the_map(two_sessions, synthetic_small):
             if r["graph_status"] == "accepted"]
     assert len(rows) == ms["cross_loops_accepted"]
     for r in rows:
-        q, m = SPLIT + int(r["query"]), int(r["match"])
-        assert m < SPLIT
+        q, m = split + int(r["query"]), int(r["match"])
+        assert m < split
         T_true = np.linalg.inv(gt[m]) @ gt[q]
         assert np.linalg.norm(T_true[:3, 3] - [float(r[f"T_mq_{k}3"]) for k in range(3)]) < 0.3, r
     # both sessions together, in the map frame, against the truth in one frame
     merged = read_kitti_poses(out / "second" / "poses_merged.txt")
     assert len(merged) == 360
     corrected = read_kitti_poses(out / "second" / "poses_corrected.txt")
-    np.testing.assert_allclose(merged[SPLIT:], corrected, atol=1e-9)
+    np.testing.assert_allclose(merged[split:], corrected, atol=1e-9)
     merged_ate = ate(merged, gt, align="se3").rmse
     single_ate = single["ate_corrected_m"]
     print(f"ATE merged {merged_ate:.3f} m, single session {single_ate:.3f} m")
     assert merged_ate <= 1.10 * single_ate
     # the second session in the map frame without any alignment: the map's frame is frame 0
-    second_err = np.linalg.norm(corrected[:, :3, 3] - gt[SPLIT:, :3, 3], axis=1)
+    second_err = np.linalg.norm(corrected[:, :3, 3] - gt[split:, :3, 3], axis=1)
     assert second_err.max() < 1.0
 
 
 @pytest.mark.slow
 def test_merged_map_holds_both_sessions(two_sessions, synthetic_small):
-    out, _, _ = two_sessions
+    out, _, second, split = two_sessions
     merged = load_session_map(out / "merged")
-    assert [s.first for s in merged.sources] == [0, SPLIT]
-    assert [s.n_frames for s in merged.sources] == [SPLIT, 360 - SPLIT]
+    assert [s.first for s in merged.sources] == [0, split]
+    assert [s.n_frames for s in merged.sources] == [split, 360 - split]
     assert len(merged.poses) == 360
-    frame, source = merged.frame(SPLIT + 5)
+    # its graph: both sessions' odometry chains, their own loops and the accepted
+    # cross-session loops (map frame -> new frame), in merged-map indices
+    first_map = load_session_map(out / "map")
+    kinds = [e.kind for e in merged.edges]
+    assert kinds.count("odometry") == 358
+    assert kinds.count("cross") == second["multisession"]["cross_loops_accepted"]
+    assert all(e.i < split <= e.j for e in merged.edges if e.kind == "cross")
+    assert kinds.count("loop") >= sum(e.kind == "loop" for e in first_map.edges) >= 1
+    assert all(e.j < split for e in first_map.edges)
+    frame, source = merged.frame(split + 5)
     assert source.path == (out / "part2").resolve() and frame.index == 5
     # a revisit frame relocalises in the merged map, in the map frame
     seq = load_sequence("kitti", synthetic_small, sequence="00")
@@ -142,6 +142,27 @@ def test_merged_map_holds_both_sessions(two_sessions, synthetic_small):
     assert answer.found, answer.reason
     gt = np.linalg.inv(seq.gt_poses[0]) @ seq.gt_poses
     assert np.linalg.norm(np.asarray(answer.T_map_query)[:3, 3] - gt[330][:3, 3]) < 1.0
+
+
+@pytest.mark.slow
+def test_damaged_map_graph_is_named(two_sessions, tmp_path):
+    out = two_sessions[0]
+    shutil.copytree(out / "map", tmp_path / "map")
+    graph = tmp_path / "map" / "graph.npz"
+    graph.write_bytes(graph.read_bytes()[:-100])
+    with pytest.raises(MapError, match="graph.npz.*truncated"):
+        load_session_map(tmp_path / "map")
+    graph.unlink()
+    with pytest.raises(MapError, match="graph.npz: missing"):
+        load_session_map(tmp_path / "map")
+    # a version-2 map (saved without its graph) still loads; a session on it ties the map's
+    # poses by per-metre sigmas (slam.backend.sessions.chain_edges)
+    meta_file = tmp_path / "map" / "session.json"
+    meta = json.loads(meta_file.read_text())
+    meta["version"] = 2
+    del meta["graph"]
+    meta_file.write_text(json.dumps(meta))
+    assert load_session_map(tmp_path / "map").edges is None
 
 
 def _csv(path: Path) -> list[dict[str, str]]:
@@ -189,8 +210,8 @@ def test_map_whose_dataset_is_gone_is_named(tmp_path):
     detector = LoopDetector(Cfg().detector, fps=seq.fps)
     for i in range(len(seq)):
         detector.add(seq[i].left, i)
-    save_session_map(tmp_path / "map", detector, np.stack([np.eye(4)] * len(seq)), "kitti",
-                     data, "00", seq.calibration)
+    save_session_map(tmp_path / "map", detector, np.stack([np.eye(4)] * len(seq)), [],
+                     "kitti", data, "00", seq.calibration)
     shutil.rmtree(data)
     res = runner.invoke(app, ["run", "kitti", str(shared_path("kitti_stereo_snippets", "seq2")),
                               "--out", str(tmp_path / "o"), "--map", str(tmp_path / "map")])

@@ -381,13 +381,14 @@ def test_kitti_covariance_is_calibrated_against_ground_truth(kitti_runs):
 
 @pytest.fixture(scope="module")
 def synthetic_600(tmp_path_factory):
-    """The seed-0 synthetic town, 600 frames, stereo only (rendered once, by 2 workers, into
+    """The seed-0 synthetic town, 600 frames, stereo only (rendered once per test run into
     lossless PNGs and read back: the same pixels as rendering in memory)."""
-    from slam.datasets.factory import load_sequence
-    from slam.datasets.synthetic import make_sequence, write_kitti_layout
+    from conftest import _write_synthetic
 
-    root = write_kitti_layout(make_sequence(n_frames=600, seed=0, lidar=False),
-                              tmp_path_factory.mktemp("synthetic_600"), workers=2)
+    from slam.datasets.factory import load_sequence
+
+    root = _write_synthetic(tmp_path_factory, "synthetic_600",
+                            {"n_frames": 600, "seed": 0, "lidar": False})
     seq = load_sequence("kitti", root, sequence="00")
     frames = [seq[i] for i in range(len(seq))]
     return (seq.calibration.K, seq.calibration.baseline_m, seq.gt_poses,

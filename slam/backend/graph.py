@@ -28,7 +28,9 @@ from odometry.geometry import se3_inverse, se3_log
 from slam.backend.defence import LoopDefence
 from slam.backend.drift import OdometryChain
 from slam.backend.graph_types import (
+    FRAME_KEY_LIMIT,
     GraphConfig,
+    GraphEdge,
     LoopDecision,
     LoopRecord,
     check_covariance,
@@ -207,6 +209,22 @@ class PoseGraph:
             if k not in self._removed:
                 graph.add(factor if robust else base)
         return graph
+
+    def edges(self) -> list[GraphEdge]:
+        """The active relative-pose factors between frames (odometry, accepted loops) with
+        their Gaussian covariances: what a saved map keeps of this graph."""
+        self.update(force=True)
+        out = []
+        for k, (_, base) in enumerate(self._factors):
+            if k in self._removed or not isinstance(base, gtsam.BetweenFactorPose3):
+                continue
+            a, b = (int(x) for x in base.keys())  # noqa: SIM118
+            if max(a, b) >= FRAME_KEY_LIMIT:
+                continue
+            out.append(GraphEdge(a, b, base.measured().matrix(),
+                                 np.asarray(base.noiseModel().covariance()),
+                                 "odometry" if self._owners[k] is None else "loop"))
+        return out
 
     def estimate(self) -> gtsam.Values:
         self.update(force=True)

@@ -74,6 +74,30 @@ class LoopRecord:
     factor_index: int | None = None
 
 
+EDGE_KINDS = ("odometry", "loop", "cross")
+FRAME_KEY_LIMIT = 1 << 56
+"""Keys below this are frame indices; gtsam symbols (a session anchor, a map's poses) lie
+above it (their character sits in the top byte)."""
+
+
+@dataclass(frozen=True)
+class GraphEdge:
+    """One relative-pose constraint of a pose graph as inserted (its Gaussian model): the
+    measured pose T_i_j of frame j in frame i and its 6x6 covariance (rotation first, the
+    GTSAM Pose3 order); kind "odometry", "loop" or "cross" (a cross-session loop). A saved
+    session map keeps its graph as these (slam/maps/session.py)."""
+
+    i: int
+    j: int
+    T_ij: np.ndarray
+    covariance: np.ndarray
+    kind: str
+
+    def factor(self, key_i: int, key_j: int) -> gtsam.BetweenFactorPose3:
+        return gtsam.BetweenFactorPose3(key_i, key_j, gtsam.Pose3(self.T_ij),
+                                        gtsam.noiseModel.Gaussian.Covariance(self.covariance))
+
+
 @dataclass
 class LoopDecision:
     """The answer of `add_loop` at the time the loop arrived (it may change later)."""

@@ -10,7 +10,12 @@ relation is unknown) and enters the graph only when the first group of cross-ses
 is accepted, initialised from them. A cross-session loop Z = T_a_b (map frame a, new frame b)
 says that the map pose of b is P_b = M_a Z, i.e. a BetweenFactorPose3(ANCHOR, b) with
 measurement P_b: A^-1 X_b = T_map_session X_b is b's pose in the map frame. Several such
-loops also bend the new chain onto the map, as loops do within a session.
+loops also bend the new chain onto the map, as loops do within a session. That is
+`map: fixed`; the default `map: chain` makes the map's poses variables too (keys
+`map_key(i)`), tied together by the map's own graph as it was saved (`GraphEdge`s: the first
+session's odometry factors and accepted loops, with their covariances), so that the merged
+graph holds what both sessions' graphs held: a cross-session loop is then a
+BetweenFactorPose3(map_key(a), b).
 
 Consistency. The odometry-path PCM cannot test a cross-session loop (no path joins the
 sessions). Two cross-session loops (a_i, b_i), (a_j, b_j) are consistent when the cycle
@@ -37,6 +42,7 @@ from slam.backend.drift import path_covariance
 from slam.backend.graph import PoseGraph
 from slam.backend.graph_types import (
     GraphConfig,
+    GraphEdge,
     LoopDecision,
     LoopRecord,
     check_covariance,
@@ -65,14 +71,17 @@ class CrossSessionConfig(BaseModel):
                            "link the sessions (and to accept any)")
     map: Literal["chain", "fixed"] = Field(
         "chain", description="chain: the map's poses become variables tied to the map frame "
-        "at its first pose and to the saved trajectory's shape by relative factors, so the "
-        "cross-session loops also correct the map; fixed: the saved poses are constants")
-    map_rot_deg_per_m: float = Field(0.05, gt=0, description="chain: rotation sigma of a "
-                                     "map step per metre")
-    map_trans_per_m: float = Field(0.015, gt=0, description="chain: translation sigma of a "
-                                   "map step per metre")
-    map_step_floor_m: float = Field(0.002, gt=0, description="chain: least translation "
-                                    "sigma of a map step (rotation: this / 10 rad)")
+        "at its first pose and to each other by the map's own graph (its odometry and loop "
+        "factors, saved with it), so the cross-session loops also correct the map; fixed: "
+        "the saved poses are constants")
+    map_rot_deg_per_m: float = Field(0.05, gt=0, description="chain, map saved without its "
+                                     "graph (version < 3): rotation sigma of a map step per "
+                                     "metre")
+    map_trans_per_m: float = Field(0.015, gt=0, description="chain, map saved without its "
+                                   "graph: translation sigma of a map step per metre")
+    map_step_floor_m: float = Field(0.002, gt=0, description="chain, map saved without its "
+                                    "graph: least translation sigma of a map step "
+                                    "(rotation: this / 10 rad)")
     map_floor_m: float = Field(0.05, ge=0, description="position sigma of the saved map's "
                                "poses, added to every map leg")
 
@@ -102,6 +111,21 @@ def max_clique(nodes: list[int], adjacent: dict[int, set[int]], prefer: set[int]
     return best[0]
 
 
+def chain_edges(poses: np.ndarray, cfg: CrossSessionConfig) -> list[GraphEdge]:
+    """The steps of a saved trajectory as odometry edges with sigmas per metre travelled
+    (`map_trans_per_m`, `map_rot_deg_per_m`, floored): the map's shape when the map was
+    saved without its graph (session maps before version 3)."""
+    edges = []
+    for i in range(len(poses) - 1):
+        step = se3_inverse(poses[i]) @ poses[i + 1]
+        d = float(np.linalg.norm(step[:3, 3]))
+        t = max(cfg.map_trans_per_m * d, cfg.map_step_floor_m)
+        r = max(np.radians(cfg.map_rot_deg_per_m) * d, cfg.map_step_floor_m / 10)
+        edges.append(GraphEdge(i, i + 1, step, np.diag([r * r] * 3 + [t * t] * 3),
+                               "odometry"))
+    return edges
+
+
 def _params(cfg: GraphConfig) -> gtsam.ISAM2Params:
     """The graph's iSAM2 settings, with the per-dimension thresholds for the anchor too."""
     params = isam2_params(cfg)
@@ -119,12 +143,16 @@ class SessionGraph(PoseGraph):
     are the map frames 0..N-1 in the map frame, the new session's keys start at N."""
 
     def __init__(self, map_poses: np.ndarray, config: GraphConfig | None = None,
-                 cross: CrossSessionConfig | None = None) -> None:
+                 cross: CrossSessionConfig | None = None,
+                 map_edges: list[GraphEdge] | None = None) -> None:
         super().__init__(config)
         self._isam = gtsam.ISAM2(_params(self.config))
         self.map_poses = np.asarray(map_poses, np.float64)
         self.offset = len(self.map_poses)
         self.cross = cross or CrossSessionConfig()
+        self.map_has_graph = map_edges is not None
+        self.map_edges = (list(map_edges) if map_edges is not None
+                          else chain_edges(self.map_poses, self.cross))
         steps = np.linalg.norm(np.diff(self.map_poses[:, :3, 3], axis=0), axis=1)
         self._map_s = np.concatenate([[0.0], np.cumsum(steps)])
         self._cross_records: list[LoopRecord] = []
@@ -294,21 +322,25 @@ class SessionGraph(PoseGraph):
 
     def _add_map_chain(self, A: np.ndarray) -> None:
         """The map's poses as variables: A M_i initially; the first tied to the map frame
-        (through the anchor, with the graph's prior sigmas), each step to the saved one."""
-        cfg, M = self.cross, self.map_poses
+        (through the anchor, with the graph's prior sigmas), the rest by the map's own graph
+        (its odometry and loops, saved with it) or, for a map saved without one, by
+        `chain_edges`."""
+        M = self.map_poses
         for i, T in enumerate(M):
             self._new_values.insert(map_key(i), gtsam.Pose3(A @ T))
         sig = [self.config.prior_rot_sigma] * 3 + [self.config.prior_trans_sigma] * 3
         self._add(gtsam.BetweenFactorPose3(ANCHOR, map_key(0), gtsam.Pose3(M[0]),
                                            gtsam.noiseModel.Diagonal.Sigmas(np.array(sig))))
-        for i in range(len(M) - 1):
-            step = se3_inverse(M[i]) @ M[i + 1]
-            d = float(np.linalg.norm(step[:3, 3]))
-            t = max(cfg.map_trans_per_m * d, cfg.map_step_floor_m)
-            r = max(np.radians(cfg.map_rot_deg_per_m) * d, cfg.map_step_floor_m / 10)
-            model = gtsam.noiseModel.Diagonal.Sigmas(np.array([r] * 3 + [t] * 3))
-            self._add(gtsam.BetweenFactorPose3(map_key(i), map_key(i + 1), gtsam.Pose3(step),
-                                               model))
+        for e in self.map_edges:
+            self._add(e.factor(map_key(e.i), map_key(e.j)))
+
+    def edges(self) -> list[GraphEdge]:
+        """Both sessions' constraints in merged-map indices (map frame i, new frame offset +
+        i): the map's edges, the new session's own, and the accepted cross-session loops."""
+        cross = [GraphEdge(r.match_index, r.query_index, r.T_match_query, r.covariance,
+                           "cross")
+                 for r in (self._cross_records[i] for i in sorted(self._group))]
+        return self.map_edges + super().edges() + cross
 
     def _add(self, factor) -> None:
         self._pending.append((factor, factor, None))

@@ -15,6 +15,8 @@ x_i = x_0 + t_i with t_i = K^-1 P_i[:, 3]. For the colour pair (cameras 2, 3)
 from __future__ import annotations
 
 import logging
+import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -228,3 +230,23 @@ def load_kitti(
         poses=poses,
         timestamps=stamps,
     )
+
+
+def link_kitti_slice(root: str | Path, out: str | Path, start: int, stop: int,
+                     sequence: str = "00") -> Path:
+    """A KITTI-layout copy of frames start..stop-1 of `root`'s sequence (stereo images as
+    symbolic links, calib, times and poses rows cut) as sequence `sequence` of `out`: one
+    recording split into sessions (multi-session tests and benchmarks)."""
+    root, out = Path(root), Path(out)
+    src, dst = root / "sequences" / sequence, out / "sequences" / sequence
+    for cam in ("image_0", "image_1"):
+        (dst / cam).mkdir(parents=True)
+        for k, i in enumerate(range(start, stop)):
+            os.symlink(src / cam / f"{i:06d}.png", dst / cam / f"{k:06d}.png")
+    shutil.copy(src / "calib.txt", dst / "calib.txt")
+    for name, target in ((f"sequences/{sequence}/times.txt", dst / "times.txt"),
+                         (f"poses/{sequence}.txt", out / "poses" / f"{sequence}.txt")):
+        rows = (root / name).read_text().splitlines()[start:stop]
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_text("\n".join(rows) + "\n")
+    return out

@@ -89,7 +89,7 @@ def build_session_pipeline(sequence: Sequence, config, session: SessionMap
                                          else sequence[i - offset].left)
     detector.new_session()
     odometry = make_odometry_source(config.run.odometry, sequence, config.odometry_config())
-    graph = SessionGraph(session.poses, config.graph, config.sessions)
+    graph = SessionGraph(session.poses, config.graph, config.sessions, session.edges)
     return SessionPipeline(session, sequence, odometry, detector, graph,
                            loop_pose_config=config.loop_pose, max_frames=config.run.max_frames,
                            progress=config.run.progress, overlap=config.run.overlap)
@@ -180,9 +180,10 @@ def save_merged_map(folder: str | Path, pipeline: SessionPipeline, local: Pipeli
         for i in range(offset, offset + n):
             if detector.database is not None and i in detector.database:
                 detector.remove(i)
-        save_session_map(folder, detector, session.poses, sources=session.sources)
+        save_session_map(folder, detector, session.poses, graph.map_edges,
+                         sources=session.sources)
         return False
     new = source_of(kind, path, sequence, offset, n, pipeline.sequence.calibration)
     poses = np.concatenate([graph.map_poses_estimate(), local.corrected_poses])
-    save_session_map(folder, detector, poses, sources=[*session.sources, new])
+    save_session_map(folder, detector, poses, graph.edges(), sources=[*session.sources, new])
     return True

@@ -1,18 +1,24 @@
 """A session map: what a run leaves for relocalisation and later sessions, on disk.
 
-Layout of a session-map folder (format "fildslam-session-map", version SESSION_VERSION = 2):
+Layout of a session-map folder (format "fildslam-session-map", version SESSION_VERSION = 3):
 
     session.json    format, version, n_frames and `sources`: per session whose frames the
                     map holds, its dataset (kind, path, sequence), its first map index and
-                    frame count, and its camera (K, baseline, image size)
+                    frame count, and its camera (K, baseline, image size); `graph`: the
+                    edge count, byte size and SHA-256 of graph.npz
     poses_map.txt   KITTI-format poses of all frames in the map frame (the first session's
                     corrected trajectory: its frame 0 at the origin; a merged map adds the
                     later sessions' poses, placed by their cross-session loops)
+    graph.npz       the map's pose graph (no pickle): per edge `i`, `j` (map indices),
+                    `T_ij` (4x4), `covariance` (6x6, rotation first) and `kind` (0 odometry,
+                    1 loop, 2 cross-session loop): what a later session optimises the map's
+                    poses with (`slam.backend.sessions`)
     detector/       the FILD++ detector map (`loopclosure.map_io`: versioned, checksummed)
 
 A map written by `run --save-map` has one source; `run --map MAP --save-map OUT` writes the
 merged map (slam/maps/multisession.py), map index = source first + frame index. Version-1
-maps (one dataset at the top level of session.json) are still read.
+maps (one dataset at the top level of session.json) and version-2 maps (no graph.npz: a
+later session ties their poses by `slam.backend.sessions.chain_edges`) are still read.
 
 Relocalisation and cross-session loops need the match frames' stereo pairs for a metric
 pose, so the map refers to its datasets by path rather than copying the images: a moved or
@@ -28,13 +34,20 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.files import atomic_folder, read_json_header
+from loopclosure.files import atomic_folder, file_sha256, read_json_header
 from loopclosure.map_io import MapError
+from slam.backend.graph_types import (
+    EDGE_KINDS,
+    GraphEdge,
+    check_covariance,
+    check_pose,
+)
 from slam.trajectory import read_kitti_poses, write_kitti_poses
 
 SESSION_FORMAT = "fildslam-session-map"
-SESSION_VERSION = 2
-READS = (1, 2)
+SESSION_VERSION = 3
+READS = (1, 2, 3)
+GRAPH_FILE = "graph.npz"
 
 
 @dataclass
@@ -81,6 +94,7 @@ class SessionMap:
     detector: object
     poses: np.ndarray
     sources: list[MapSource]
+    edges: list[GraphEdge] | None = None  # None: a map saved before version 3
     _open: dict = field(default_factory=dict, repr=False)
 
     # the first source's dataset and camera (a one-session map's)
@@ -145,28 +159,90 @@ class SessionMap:
             self.dataset(s)
 
 
-def save_session_map(folder: str | Path, detector, poses: np.ndarray, kind: str | None = None,
-                     path: str | Path | None = None, sequence: str | None = None,
-                     calibration=None, sources: list[MapSource] | None = None) -> Path:
-    """Write a session map; returns the folder. One session: its dataset (kind, path,
-    sequence, calibration); a merged map: `sources` instead."""
+def save_session_map(folder: str | Path, detector, poses: np.ndarray, edges: list[GraphEdge],
+                     kind: str | None = None, path: str | Path | None = None,
+                     sequence: str | None = None, calibration=None,
+                     sources: list[MapSource] | None = None) -> Path:
+    """Write a session map; returns the folder. `edges`: the map's pose graph in map
+    indices (`PoseGraph.edges()`). One session: its dataset (kind, path, sequence,
+    calibration); a merged map: `sources` instead."""
     folder = Path(folder)
     if sources is None:
         sources = [source_of(kind, path, sequence, 0, len(poses), calibration)]
     if sum(s.n_frames for s in sources) != len(poses):
         raise ValueError(f"{len(poses)} poses for sources of "
                          f"{sum(s.n_frames for s in sources)} frames")
+    bad = [(e.i, e.j) for e in edges if not (0 <= e.i < len(poses) and 0 <= e.j < len(poses))]
+    if bad:
+        raise ValueError(f"graph edges {bad[:3]} join frames outside 0..{len(poses) - 1}")
     with atomic_folder(folder) as tmp:
         detector.save(tmp / "detector")
         write_kitti_poses(tmp / "poses_map.txt", poses)
+        _write_edges(tmp / GRAPH_FILE, edges)
         meta = {"format": SESSION_FORMAT, "version": SESSION_VERSION,
-                "n_frames": len(poses), "sources": [s.to_json() for s in sources]}
+                "n_frames": len(poses), "sources": [s.to_json() for s in sources],
+                "graph": {"file": GRAPH_FILE, "edges": len(edges),
+                          "bytes": (tmp / GRAPH_FILE).stat().st_size,
+                          "sha256": file_sha256(tmp / GRAPH_FILE)}}
         (tmp / "session.json").write_text(json.dumps(meta, indent=1))
     return folder
 
 
+def _write_edges(path: Path, edges: list[GraphEdge]) -> None:
+    with path.open("wb") as fh:
+        np.savez(fh, i=np.array([e.i for e in edges], np.int64).reshape(-1),
+                 j=np.array([e.j for e in edges], np.int64).reshape(-1),
+                 T_ij=np.array([e.T_ij for e in edges], np.float64).reshape(-1, 4, 4),
+                 covariance=np.array([e.covariance for e in edges],
+                                     np.float64).reshape(-1, 6, 6),
+                 kind=np.array([EDGE_KINDS.index(e.kind) for e in edges],
+                               np.int8).reshape(-1))
+
+
+def _read_edges(folder: Path, meta: dict, n_frames: int) -> list[GraphEdge]:
+    """graph.npz as session.json describes it, every edge checked; else a MapError naming
+    the file and the fault."""
+    path = folder / GRAPH_FILE
+    info = meta.get("graph")
+    if not isinstance(info, dict) or not {"edges", "bytes", "sha256"} <= info.keys():
+        raise MapError(f"{folder / 'session.json'}: no valid `graph` entry (version 3 maps "
+                       "describe their graph.npz)")
+    if not path.is_file():
+        raise MapError(f"{path}: missing (the map's pose graph)")
+    if path.stat().st_size != info["bytes"] or file_sha256(path) != info["sha256"]:
+        raise MapError(f"{path}: size or SHA-256 differs from session.json (truncated or "
+                       "replaced)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in ("i", "j", "T_ij", "covariance", "kind")}
+    except (OSError, ValueError, KeyError) as exc:
+        raise MapError(f"{path}: not a readable graph file ({exc})") from exc
+    n = len(arrays["i"])
+    shapes = {"i": (n,), "j": (n,), "T_ij": (n, 4, 4), "covariance": (n, 6, 6), "kind": (n,)}
+    for key, shape in shapes.items():
+        if arrays[key].shape != shape:
+            raise MapError(f"{path}: `{key}` has shape {arrays[key].shape}, expected {shape}")
+    if n != info["edges"]:
+        raise MapError(f"{path}: {n} edges, session.json says {info['edges']}")
+    i, j, kind = arrays["i"], arrays["j"], arrays["kind"]
+    if n and (min(i.min(), j.min()) < 0 or max(i.max(), j.max()) >= n_frames):
+        raise MapError(f"{path}: an edge joins a frame outside 0..{n_frames - 1}")
+    if n and not (0 <= kind.min() and kind.max() < len(EDGE_KINDS)):
+        raise MapError(f"{path}: unknown edge kind (expected 0..{len(EDGE_KINDS) - 1})")
+    edges = []
+    for k in range(n):
+        name = f"{path} edge {k} ({i[k]}->{j[k]})"
+        try:
+            T = check_pose(arrays["T_ij"][k], name)
+            cov = check_covariance(arrays["covariance"][k], name)
+        except ValueError as exc:
+            raise MapError(str(exc)) from exc
+        edges.append(GraphEdge(int(i[k]), int(j[k]), T, cov, EDGE_KINDS[kind[k]]))
+    return edges
+
+
 def _read_meta(path: Path) -> dict:
-    """session.json of a version this fildslam reads (1 or 2), else a MapError naming it."""
+    """session.json of a version this fildslam reads (READS), else a MapError naming it."""
     try:
         return read_json_header(path, SESSION_FORMAT, SESSION_VERSION, "session map", MapError)
     except MapError:
@@ -193,7 +269,9 @@ def load_session_map(folder: str | Path, extractor=None) -> SessionMap:
     if len(poses) != meta["n_frames"] or sum(s.n_frames for s in sources) != len(poses):
         raise MapError(f"{folder / 'poses_map.txt'}: {len(poses)} poses, session.json says "
                        f"{meta['n_frames']}")
-    session = SessionMap(folder=folder, detector=None, poses=poses, sources=sources)
+    edges = _read_edges(folder, meta, len(poses)) if meta["version"] >= 3 else None
+    session = SessionMap(folder=folder, detector=None, poses=poses, sources=sources,
+                         edges=edges)
     session.detector = LoopDetector.load(folder / "detector", extractor=extractor,
                                          image_provider=lambda i: session.frame(i)[0].left)
     return session
