@@ -24,8 +24,10 @@ $(DEV): $(RUNTIME)
 demo: $(RUNTIME)
 	$(BIN)/fildslam demo --out runs/demo --overwrite
 
+# One pytest-xdist worker per core (each pinned to its core: tests/conftest.py), a test file
+# per worker at a time so that module fixtures are built once.
 test: $(DEV)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --dist loadfile
 
 lint: $(DEV)
 	$(BIN)/ruff check slam loopclosure odometry tests benchmarks examples

@@ -10,7 +10,10 @@ the full pipeline runs with the default config (stereo VO + FILD++ + loop pose +
   relative pose (`slam.backend.graph_io.exact_loop_oracle`): the floor of any back end given
   this odometry and these loop pairs;
 - the same floor with the odometry covariances replaced by isotropic ones over a grid of
-  rotation / translation sigmas (does another odometry weighting lower the floor?).
+  rotation / translation sigmas (does another odometry weighting lower the floor?);
+- `dense exact`: the run's odometry with an exact loop at every revisit frame (nearest
+  ground-truth frame beyond the detector's window, within 3 / 8 m): what closing every
+  revisit, not only the detected loops, would allow.
 Reports ATE (SE3-aligned RMSE) of each and the corrected / odometry ratio of each.
 
 Writes benchmarks/results/demo_floor.json.
@@ -41,6 +44,7 @@ from slam.trajectory import read_kitti_poses
 RESULTS = Path(__file__).resolve().parent / "results" / "demo_floor.json"
 ROT_SIGMAS = (1e-4, 4.5e-4, 2e-3, 1e-2)  # rad per step
 TRANS_SIGMAS = (1e-3, 9e-3, 3e-2)  # m per step
+DENSE_RADII_M = (3.0, 8.0)  # revisit radius of the dense exact-loop floor
 
 
 def _batch_lm(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values) -> np.ndarray:
@@ -68,6 +72,30 @@ def _isotropic_floor(g2o: Path, gt: np.ndarray, rot: float, trans: float) -> flo
     return ate(_batch_lm(rebuilt, initial), gt).rmse
 
 
+def _dense_exact_floor(g2o: Path, gt: np.ndarray, gap_frames: int, radius_m: float
+                       ) -> tuple[float, int]:
+    """The run's odometry factors plus an exact loop from every frame to its nearest
+    ground-truth neighbour at least `gap_frames` earlier and within `radius_m` (every revisit
+    frame closed, the detector's window kept): (ATE, loops)."""
+    graph, initial = gtsam.readG2o(str(g2o), True)
+    rebuilt = gtsam.NonlinearFactorGraph()
+    for k in range(graph.size()):
+        f = graph.at(k)
+        a, b = (int(x) for x in f.keys())  # noqa: SIM118
+        if abs(b - a) == 1:
+            rebuilt.add(f)
+    xyz, n_loops = gt[:, :3, 3], 0
+    for j in range(gap_frames, len(gt)):
+        d = np.linalg.norm(xyz[:j - gap_frames + 1] - xyz[j], axis=1)
+        i = int(np.argmin(d))
+        if d[i] <= radius_m:
+            rebuilt.add(gtsam.BetweenFactorPose3(
+                i, j, gtsam.Pose3(np.linalg.inv(gt[i]) @ gt[j]),
+                gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)))
+            n_loops += 1
+    return ate(_batch_lm(rebuilt, initial), gt).rmse, n_loops
+
+
 def measure(seed: int, frames: int, work: Path) -> dict:
     world = ensure_world(work / f"world_{seed}", frames, seed)
     out = work / f"run_{seed}"
@@ -83,9 +111,15 @@ def measure(seed: int, frames: int, work: Path) -> dict:
         "ate_batch_lm_m": ate(_batch_lm(graph, initial), gt).rmse,
         "ate_exact_loops_m": ate(exact_loop_oracle(g2o, gt), gt).rmse,
         "n_loops_accepted": summary["n_loops_accepted"],
+        "dense_exact_loops": {},
         "isotropic_floor_m": {f"{r:g}/{t:g}": _isotropic_floor(g2o, gt, r, t)
                               for r in ROT_SIGMAS for t in TRANS_SIGMAS},
     }
+    gap = round(SlamConfig().detector.psi_s * summary["fps"])
+    for radius in DENSE_RADII_M:
+        floor, n_loops = _dense_exact_floor(g2o, gt, gap, radius)
+        row["dense_exact_loops"][f"{radius:g} m"] = {"ate_m": floor, "loops": n_loops,
+                                                     "ratio": floor / odo}
     row["ratio_corrected"] = row["ate_corrected_m"] / odo
     row["ratio_exact_loops"] = row["ate_exact_loops_m"] / odo
     row["ratio_best_isotropic_floor"] = min(row["isotropic_floor_m"].values()) / odo
@@ -105,7 +139,9 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{r['seed']:>4} {r['ate_odometry_m']:>9.4f} {r['ate_corrected_m']:>9.4f} "
               f"{r['ate_batch_lm_m']:>9.4f} {r['ate_exact_loops_m']:>9.4f} "
               f"{min(r['isotropic_floor_m'].values()):>9.4f} "
-              f"{100 * r['ratio_corrected']:>5.1f}% {100 * r['ratio_exact_loops']:>5.1f}%")
+              f"{100 * r['ratio_corrected']:>5.1f}% {100 * r['ratio_exact_loops']:>5.1f}%"
+              + "".join(f"  dense {k}: {100 * v['ratio']:.1f}% ({v['loops']} loops)"
+                        for k, v in r["dense_exact_loops"].items()))
     result = {"machine": platform.platform(), "rows": rows}
     atomic_write_text(RESULTS, json.dumps(result, indent=2) + "\n")
     print(f"wrote {RESULTS}")

@@ -10,7 +10,8 @@ their own real local features; the 111 real corridor queries then measure recall
 planted places (top-1 in the query's ground truth), against the exact nearest neighbour over
 the same places (what an exact index would give) and against the references alone.
 `--fit corridor` draws the distractors from a model of the corridor references themselves
-instead (distractors from the same environment as the queries: a much harder setting).
+instead (distractors from the same environment as the queries: a much harder setting). `--ef-sweep EF...` searches
+the built index again with each ef (HNSW's search-time beam; insertion is unaffected).
 
 Reported per size: add ms (store put + HNSW insert, mean / p95), search ms (top 5; mean / p95
 over the real queries and model-drawn ones), candidate-load ms (the top 5's local features
@@ -45,6 +46,7 @@ from loop_detection import DescriptorModel, stats
 
 from loopclosure.config import DetectorConfig, StoreConfig
 from loopclosure.database import PlaceDatabase
+from loopclosure.splits import vpr_places
 from loopclosure.types import LocalFeatures
 from slam.run_folder import atomic_write_text
 
@@ -128,7 +130,7 @@ def cut_locals(pool: list[LocalFeatures], n_features: int | None) -> list[LocalF
 def build_and_measure(n_places: int, real: dict, distractors: dict, store_dir: Path, *,
                       seed: int = 0, distractor_features: int | None = None,
                       timing_queries: int = 1000, chunk: int = 256, ef_search: int = 40,
-                      progress: bool = True) -> dict:
+                      ef_sweep: tuple[int, ...] = (), progress: bool = True) -> dict:
     """Build an n_places database (the real corridor references planted among distractors
     from a model fitted to `distractors`' real descriptors, which lend their real local
     features, cut to `distractor_features` when given) with the local store in
@@ -182,22 +184,40 @@ def build_and_measure(n_places: int, real: dict, distractors: dict, store_dir: P
     def hit(q: int, place: int) -> bool:
         return place in ref_at and ref_at[place] in truth[q]
 
-    search_ms, load_ms, top1, top5 = [], [], [], []
-    for q in range(len(q_glob)):
-        t0 = time.perf_counter()
-        hits = db.search(q_glob[q], TOP_N)
-        t1 = time.perf_counter()
-        for place, _ in hits:  # the lazy part: only these frames' local features are read
-            db.local(place)
-        t2 = time.perf_counter()
-        search_ms.append((t1 - t0) * 1e3)
-        load_ms.append((t2 - t1) * 1e3)
-        top1.append(hit(q, hits[0][0]))
-        top5.append(any(hit(q, p) for p, _ in hits))
-    for vec in next(distractor_chunks(model, timing_queries, chunk=timing_queries)):
-        t0 = time.perf_counter()
-        db.search(vec, TOP_N)
-        search_ms.append((time.perf_counter() - t0) * 1e3)
+    timing = next(distractor_chunks(model, timing_queries, chunk=timing_queries))
+
+    def searches(load: bool) -> tuple[list, list, list, list]:
+        search_ms, load_ms, top1, top5 = [], [], [], []
+        for q in range(len(q_glob)):
+            t0 = time.perf_counter()
+            hits = db.search(q_glob[q], TOP_N)
+            t1 = time.perf_counter()
+            for place, _ in hits if load else ():  # only these frames' features are read
+                db.local(place)
+            t2 = time.perf_counter()
+            search_ms.append((t1 - t0) * 1e3)
+            load_ms.append((t2 - t1) * 1e3)
+            top1.append(hit(q, hits[0][0]))
+            top5.append(any(hit(q, p) for p, _ in hits))
+        for vec in timing:
+            t0 = time.perf_counter()
+            db.search(vec, TOP_N)
+            search_ms.append((time.perf_counter() - t0) * 1e3)
+        return search_ms, load_ms, top1, top5
+
+    search_ms, load_ms, top1, top5 = searches(load=True)
+    sweep = []
+    # the corridor's declared halves (loopclosure/splits.py): choose ef on select, read test
+    query_splits = {split: [q for q in range(len(q_glob)) if q in set(vpr_places(split))]
+                    for split in ("select", "test")}
+    for ef in ef_sweep:  # the same index searched with another ef (set_ef: search only)
+        db._index.set_ef(ef)
+        s_ms, _, t1, t5 = searches(load=False)
+        sweep.append({"ef_search": ef, "search_ms": stats(s_ms),
+                      "recall_at_1": float(np.mean(t1)), "recall_at_5": float(np.mean(t5)),
+                      **{f"recall_at_1_{split}": float(np.mean([t1[q] for q in queries]))
+                         for split, queries in query_splits.items()}})
+    db._index.set_ef(ef_search)
     exact1 = float(np.mean([hit(q, int(exact_top[q])) for q in range(len(q_glob))]))
     refs_only = r_glob @ q_glob.T
     alone = float(np.mean([int(refs_only[:, q].argmax()) in truth[q]
@@ -220,6 +240,7 @@ def build_and_measure(n_places: int, real: dict, distractors: dict, store_dir: P
         "recall_at_1_exact_search": exact1, "recall_at_1_references_alone": alone,
         "n_queries_real": len(q_glob), "n_planted": n_ref,
         "planted_local_features_read_back": planted_ok,
+        "ef_sweep": sweep,
         "model": {"fitted_to": distractors["name"], "n_real": len(fit), "ar_a": model.a,
                   "consecutive_similarity_real": float(np.median(sims))},
     }
@@ -233,6 +254,9 @@ def main() -> None:
     ap.add_argument("--distractor-features", type=int, default=None,
                     help="cut the distractors' real local features to this many")
     ap.add_argument("--ef-search", type=int, default=40, help="HNSW ef at search (paper 40)")
+    ap.add_argument("--ef-sweep", type=int, nargs="*", default=[],
+                    help="after the build, also search the same index with these ef values "
+                         "(search ms, recall@1/@5 per ef)")
     ap.add_argument("--fit", choices=("kitti", "corridor"), default="kitti",
                     help="real descriptors the distractor model is fitted to")
     args = ap.parse_args()
@@ -252,6 +276,7 @@ def main() -> None:
         print(f"[scale] {n} places ...", flush=True)
         folder = base / f"store_{n}"
         row = build_and_measure(n, real, distractors, folder, ef_search=args.ef_search,
+                                ef_sweep=tuple(args.ef_sweep),
                                 distractor_features=args.distractor_features)
         row.update(fit=args.fit, distractor_features=args.distractor_features,
                    load_avg=os.getloadavg())
@@ -260,7 +285,8 @@ def main() -> None:
         print(json.dumps({k: row[k] for k in ("add_ms", "search_ms", "candidate_load_ms_top5",
                                                "ram_beyond_index_bytes_per_place",
                                                "disk_bytes_per_place", "recall_at_1",
-                                               "recall_at_1_exact_search")}), flush=True)
+                                               "recall_at_1_exact_search", "ef_sweep")}),
+              flush=True)
         sizes = sorted((k for k in rows if k[1:] == ("kitti", 40, None)), key=lambda k: k[0])
         out = {"machine": {"platform": platform.platform(), "python": sys.version.split()[0],
                            "cpu_count": os.cpu_count(),

@@ -119,3 +119,11 @@ frames, then ~30 same-direction revisit frames); run the detector with psi <= 15
 def synthetic_tiny(tmp_path_factory) -> Path:
     """The smallest world with accepted loops, for tests that run a pipeline several times."""
     return _write_synthetic(tmp_path_factory, "synthetic_tiny", SYNTHETIC_TINY_OPTIONS)
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """Files that hold slow tests run first (each file's own order kept): under xdist
+    (`--dist loadfile`, a file stays on one worker) the long files start early and the short
+    ones fill in the end."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow_files)
