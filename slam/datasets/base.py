@@ -135,3 +135,35 @@ def yaml_matrix(path: Path, value, rows: int, cols: int, key: str) -> np.ndarray
     if not np.isfinite(arr).all():
         raise DatasetError(path, f"{key} has NaN or infinite values")
     return arr
+
+
+def read_opencv_yaml(path: str | Path, what: str = "camera yaml") -> dict:
+    """A YAML mapping as OpenCV, Kalibr and ORB-SLAM write them (the `%YAML:1.0` directive
+    and tags such as `!!opencv-matrix` tolerated, read as plain data; safe loading only);
+    DatasetError naming the file when it is missing, not YAML or not a mapping."""
+    import yaml
+
+    class TolerantLoader(yaml.SafeLoader):
+        pass
+
+    def construct_any(loader: yaml.SafeLoader, node: yaml.Node):
+        if isinstance(node, yaml.MappingNode):
+            return loader.construct_mapping(node, deep=True)
+        if isinstance(node, yaml.SequenceNode):
+            return loader.construct_sequence(node, deep=True)
+        return loader.construct_scalar(node)
+
+    TolerantLoader.add_constructor(None, construct_any)
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, f"{what} not found" if not path.exists()
+                           else f"{what} path is not a file")
+    text = "\n".join(ln for ln in path.read_text().splitlines()
+                     if not ln.lstrip().startswith("%YAML"))
+    try:
+        data = yaml.load(text, Loader=TolerantLoader)
+    except yaml.YAMLError as exc:
+        raise DatasetError(path, f"not valid YAML ({exc})") from None
+    if not isinstance(data, dict):
+        raise DatasetError(path, f"{what} is not a mapping")
+    return data

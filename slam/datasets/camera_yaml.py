@@ -21,9 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 
-from slam.datasets.base import DatasetError, yaml_matrix
+from slam.datasets.base import DatasetError, read_opencv_yaml, yaml_matrix
 
 
 @dataclass(frozen=True)
@@ -34,23 +33,6 @@ class CameraFile:
     baseline_m: float | None
     image_size: tuple[int, int] | None
     style: str
-
-
-def _load(path: Path) -> dict:
-    from slam.datasets.euroc import _TolerantLoader
-
-    if not path.is_file():
-        raise DatasetError(path, "camera yaml not found" if not path.exists()
-                           else "camera yaml path is not a file")
-    text = "\n".join(ln for ln in path.read_text().splitlines()
-                     if not ln.lstrip().startswith("%YAML"))
-    try:
-        data = yaml.load(text, Loader=_TolerantLoader)
-    except yaml.YAMLError as exc:
-        raise DatasetError(path, f"not valid YAML ({exc})") from None
-    if not isinstance(data, dict):
-        raise DatasetError(path, "camera yaml is not a mapping")
-    return data
 
 
 def _K(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
@@ -147,7 +129,7 @@ def _orbslam(path: Path, data: dict, prefix: str) -> CameraFile:
 def read_camera_yaml(path: str | Path) -> CameraFile:
     """Intrinsics (and baseline) of a Kalibr, OpenCV/ROS or ORB-SLAM camera YAML."""
     path = Path(path)
-    data = _load(path)
+    data = read_opencv_yaml(path)
     if "cam0" in data:
         cam = _kalibr(path, data)
     elif "intrinsics" in data:

@@ -25,29 +25,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import yaml
 from scipy.spatial.transform import Rotation, Slerp
 
-from slam.datasets.base import Calibration, DatasetError, yaml_matrix
+from slam.datasets.base import Calibration, DatasetError, read_opencv_yaml, yaml_matrix
 from slam.datasets.folder import FileSequence
 from slam.datasets.images import natural_key
 
 log = logging.getLogger(__name__)
-
-
-class _TolerantLoader(yaml.SafeLoader):
-    """SafeLoader that accepts OpenCV/Kalibr tags (e.g. `!!opencv-matrix`) as plain data."""
-
-
-def _construct_any(loader: yaml.SafeLoader, node: yaml.Node):
-    if isinstance(node, yaml.MappingNode):
-        return loader.construct_mapping(node, deep=True)
-    if isinstance(node, yaml.SequenceNode):
-        return loader.construct_sequence(node, deep=True)
-    return loader.construct_scalar(node)
-
-
-_TolerantLoader.add_constructor(None, _construct_any)
 
 
 @dataclass(frozen=True)
@@ -64,17 +48,7 @@ class CameraModel:
 def read_sensor_yaml(path: str | Path) -> CameraModel:
     """Parse an EuRoC/Kalibr camera `sensor.yaml` (the `%YAML:1.0` directive is tolerated)."""
     path = Path(path)
-    if not path.is_file():
-        raise DatasetError(path, "camera yaml not found")
-    text = "\n".join(
-        ln for ln in path.read_text().splitlines() if not ln.lstrip().startswith("%YAML")
-    )
-    try:
-        data = yaml.load(text, Loader=_TolerantLoader)
-    except yaml.YAMLError as exc:
-        raise DatasetError(path, f"not valid YAML ({exc})") from None
-    if not isinstance(data, dict):
-        raise DatasetError(path, "camera yaml is not a mapping")
+    data = read_opencv_yaml(path)
     for key in ("intrinsics", "distortion_coefficients", "T_BS", "resolution"):
         if key not in data:
             raise DatasetError(path, f"missing key {key!r}")
