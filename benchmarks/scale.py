@@ -294,7 +294,9 @@ def main() -> None:
                            / 2**30},
                "rows": [rows[k] for k in sorted(rows, key=str)],
                "targets_at_largest": (_targets(rows[sizes[-1]], rows[sizes[0]])
-                                      if sizes else None)}
+                                      if sizes else None),
+               "targets_at_largest_per_ef": (_sweep_targets(rows[sizes[-1]], rows[sizes[0]])
+                                             if sizes else None)}
         atomic_write_text(RESULTS, json.dumps(out, indent=2))
     print(f"wrote {RESULTS}")
 
@@ -314,6 +316,19 @@ def _targets(row: dict, small: dict) -> dict:
                 row["ram_beyond_index_bytes_per_place"] <= 2048,
             "recall@1 within 1 % of the smallest size":
                 abs(row["recall_at_1"] - small["recall_at_1"]) <= 0.01}
+
+
+def _sweep_targets(row: dict, small: dict) -> list[dict]:
+    """The same targets for each ef of the largest row's sweep (add and RAM do not depend on
+    the search ef); recall against the smallest size at its own ef (the row's)."""
+    out = []
+    for r in row.get("ef_sweep", []):
+        merged = {**row, "search_ms": r["search_ms"], "recall_at_1": r["recall_at_1"]}
+        out.append({"ef_search": r["ef_search"], "search_ms_mean": r["search_ms"]["mean"],
+                    "recall_at_1": r["recall_at_1"],
+                    "recall_at_1_test": r.get("recall_at_1_test"),
+                    **_targets(merged, small)})
+    return out
 
 
 if __name__ == "__main__":

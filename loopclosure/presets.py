@@ -10,6 +10,10 @@
   at 0.7 against 0.949 at 1.4 on KITTI 00), below-cap images (640x192) are unchanged. The
   cap was set by speed alone (>= 10 Hz end to end on the KITTI snippets,
   benchmarks/realtime.py); what it costs in inliers is measured, not tuned (docs/RESULTS.md).
+- "large-map": HNSW `ef_search` 80 for maps of 10^5-10^6 places: the largest ef of the
+  sweep {40, 56, 80, 112, 160} whose mean search stays within the 2 ms budget at 1 M places
+  (chosen on timing alone; benchmarks/scale.py --ef-sweep, docs/RESULTS.md "Scale" gives the
+  recall it buys). Pair it with `store.folder` to keep the local features on disk.
 - "sift": SIFT local features (128-d) instead of attention features; int8 local store with a
   128 KiB per-frame budget so all 1000 SIFT features are kept.
 - "xfeat": XFeat local features (64-d), int8 store.
@@ -43,6 +47,10 @@ def _realtime() -> DetectorConfig:
     return DetectorConfig.model_validate({"features": {"local_max_pixels": 250_000}})
 
 
+def _large_map() -> DetectorConfig:
+    return DetectorConfig.model_validate({"hnsw": {"ef_search": 80}})
+
+
 def _sift() -> DetectorConfig:
     return DetectorConfig.model_validate(
         {
@@ -64,6 +72,7 @@ PRESETS: dict[str, Callable[[], DetectorConfig]] = {
     "magsac": _magsac,
     "fast": _fast,
     "realtime": _realtime,
+    "large-map": _large_map,
     "sift": _sift,
     "xfeat": _xfeat,
 }
