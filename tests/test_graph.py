@@ -88,6 +88,30 @@ def test_true_loops_are_accepted_and_remove_the_drift():
     assert decisions[loops[-1]].accepted
 
 
+def test_edges_are_the_inserted_odometry_and_accepted_loops():
+    """What a saved map keeps of the graph: every odometry step with the covariance its
+    factor carries (reported + per-metre floor) and every accepted loop as given."""
+    from slam.backend.graph_types import odometry_covariance
+
+    gt, steps = circle(n=40)
+    loops = [(k, k - 30) for k in range(31, 40, 3)]
+    graph, _ = build(gt, steps, loops)
+    edges = graph.edges()
+    odo = [e for e in edges if e.kind == "odometry"]
+    assert [(e.i, e.j) for e in odo] == [(k, k + 1) for k in range(40)]
+    for e, step in zip(odo, steps, strict=True):
+        np.testing.assert_allclose(e.T_ij, step, atol=1e-12)
+        np.testing.assert_allclose(e.covariance, odometry_covariance(ODO_COV, step,
+                                                                     graph.config), rtol=1e-9)
+    accepted = {(r.match_index, r.query_index): r for r in graph.loops()
+                if r.status == "accepted"}
+    loop_edges = {(e.i, e.j): e for e in edges if e.kind == "loop"}
+    assert loop_edges.keys() == accepted.keys() and accepted
+    for key, e in loop_edges.items():
+        np.testing.assert_allclose(e.T_ij, accepted[key].T_match_query, atol=1e-12)
+        np.testing.assert_allclose(e.covariance, LOOP_COV, rtol=1e-9)
+
+
 def test_gate_against_the_corrected_map_catches_what_pairwise_tests_cannot_see():
     """Three laps: lap 2 closes on lap 1, lap 3 on lap 2. A pair of mutually consistent loops
     from lap 3 straight to lap 1, 6 m off, has only 300 m odometry legs to every other loop,
