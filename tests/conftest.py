@@ -82,7 +82,7 @@ def _write_synthetic(tmp_path_factory, name: str, options: dict) -> Path:
 
 
 def pytest_configure(config) -> None:
-    """Under pytest-xdist (`make test` runs `-n 2`) each worker is pinned to its own core, so
+    """Under pytest-xdist (`make test` runs `-n auto`) each worker is pinned to its own core, so
     the thread budget of every library (slam/threads.py reads the affinity) is one thread
     per worker and two workers never oversubscribe the cores."""
     worker = os.environ.get("PYTEST_XDIST_WORKER")

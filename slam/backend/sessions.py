@@ -150,7 +150,10 @@ class SessionGraph(PoseGraph):
         self.map_poses = np.asarray(map_poses, np.float64)
         self.offset = len(self.map_poses)
         self.cross = cross or CrossSessionConfig()
-        self.map_has_graph = map_edges is not None
+        if map_edges is None and self.cross.map == "chain":
+            log.info("the map was saved without its pose graph (session map version < 3): "
+                     "its poses are tied by per-metre sigmas (sessions.map_trans_per_m, "
+                     "map_rot_deg_per_m)")
         self.map_edges = (list(map_edges) if map_edges is not None
                           else chain_edges(self.map_poses, self.cross))
         steps = np.linalg.norm(np.diff(self.map_poses[:, :3, 3], axis=0), axis=1)
