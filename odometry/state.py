@@ -36,21 +36,43 @@ def require(d: State, names: tuple[str, ...], what: str) -> None:
             raise ValueError(f"{what} state: entry {name!r} is missing")
 
 
+def save_fields(vo, arrays: tuple[str, ...], scalars: tuple[str, ...]) -> State:
+    """The named attributes of `vo` (arrays, then scalars) plus its `_shape`."""
+    d: State = {}
+    for name in arrays + scalars:
+        put(d, name, getattr(vo, name))
+    put(d, "_shape", vo._shape)
+    return d
+
+
+def load_fields(vo, d: State, arrays: dict[str, type | None], scalars: dict[str, type],
+                what: str) -> None:
+    """Set the named attributes of `vo` from `d`: arrays with their dtype (None: as stored),
+    scalars converted by their type (bool / int / float), and `_shape` as a tuple."""
+    require(d, tuple(arrays) + tuple(scalars), what)
+    for name, dtype in arrays.items():
+        setattr(vo, name, get(d, name, dtype))
+    for name, kind in scalars.items():
+        setattr(vo, name, kind(get(d, name, scalar=True)))
+    shape = get(d, "_shape")
+    vo._shape = None if shape is None else tuple(int(s) for s in shape)
+
+
 # ----- stereo VO (odometry.stereo.StereoOdometry) --------------------------------------------
-_STEREO_ARRAYS = ("_pts", "_ids", "_X", "_disp", "_disp_c", "_velocity", "_T_w_ref",
-                  "_T_w_out", "_D", "_kf_ids", "_cov_since_kf")
-_STEREO_SCALARS = ("_started", "_next_id", "_gap", "_since_kf")
+_STEREO_ARRAYS: dict[str, type | None] = {
+    "_pts": np.float32, "_ids": np.int64, "_X": np.float64, "_disp": np.float64,
+    "_disp_c": np.float64, "_velocity": np.float64, "_T_w_ref": np.float64,
+    "_T_w_out": np.float64, "_D": np.float64, "_kf_ids": np.int64,
+    "_cov_since_kf": np.float64}
+_STEREO_OPTIONAL: dict[str, type | None] = {  # may be absent (None)
+    "_pyr": None, "_right": None, "_kf_T_w": np.float64}
+_STEREO_SCALARS = {"_started": bool, "_next_id": int, "_gap": int, "_since_kf": int}
 
 
 def stereo_state(vo) -> State:
     """Tracking state, keyframe window and motion prior of a StereoOdometry."""
-    d: State = {}
-    for name in _STEREO_ARRAYS + _STEREO_SCALARS:
-        put(d, name, getattr(vo, name))
-    put(d, "_shape", vo._shape)
-    put(d, "_pyr", vo._pyr)
-    put(d, "_right", vo._right)
-    put(d, "_kf_T_w", vo._kf_T_w)
+    d = save_fields(vo, tuple(_STEREO_ARRAYS) + tuple(_STEREO_OPTIONAL),
+                    tuple(_STEREO_SCALARS))
     put(d, "out_is_ref", vo._T_w_out is vo._T_w_ref)
     for k, v in window_state(vo.window).items():
         d["window." + k] = v
@@ -59,17 +81,10 @@ def stereo_state(vo) -> State:
 
 def load_stereo_state(vo, d: State) -> None:
     """Put a StereoOdometry into the state `stereo_state` returned."""
-    require(d, _STEREO_ARRAYS + _STEREO_SCALARS + ("out_is_ref",), "stereo VO")
-    dtypes = {"_pts": np.float32, "_ids": np.int64, "_kf_ids": np.int64}
-    for name in _STEREO_ARRAYS:
-        setattr(vo, name, get(d, name, dtypes.get(name, np.float64)))
-    vo._started = bool(get(d, "_started", scalar=True))
-    for name in ("_next_id", "_gap", "_since_kf"):
-        setattr(vo, name, int(get(d, name, scalar=True)))
-    shape = get(d, "_shape")
-    vo._shape = None if shape is None else tuple(int(s) for s in shape)
-    vo._pyr, vo._right = get(d, "_pyr"), get(d, "_right")
-    vo._kf_T_w = get(d, "_kf_T_w", np.float64)
+    require(d, ("out_is_ref",), "stereo VO")
+    load_fields(vo, d, _STEREO_ARRAYS, _STEREO_SCALARS, "stereo VO")
+    for name, dtype in _STEREO_OPTIONAL.items():
+        setattr(vo, name, get(d, name, dtype))
     if bool(get(d, "out_is_ref", scalar=True)):
         vo._T_w_out = vo._T_w_ref
     load_window_state(vo.window, {k[7:]: v for k, v in d.items() if k.startswith("window.")})
@@ -111,33 +126,21 @@ def load_window_state(window, d: State) -> None:
 
 
 # ----- mono VO (odometry.mono.MonoOdometry) --------------------------------------------------
-_MONO_ARRAYS = ("_pts", "_depth", "_velocity", "_T_ref_last")
-_MONO_SCALARS = ("_scale", "_gap_scale", "_gap", "_started", "_scaled", "_warned_unit")
+_MONO_ARRAYS: dict[str, type | None] = {
+    "_pts": np.float32, "_depth": np.float64, "_velocity": np.float64,
+    "_T_ref_last": np.float64}
+_MONO_SCALARS = {"_scale": float, "_gap_scale": float, "_gap": int, "_started": bool,
+                 "_scaled": bool, "_warned_unit": bool}
 
 
 def mono_state(vo) -> State:
     """Tracking state and motion prior of a MonoOdometry."""
-    d: State = {}
-    for name in _MONO_ARRAYS + _MONO_SCALARS:
-        put(d, name, getattr(vo, name))
-    put(d, "_shape", vo._shape)
+    d = save_fields(vo, tuple(_MONO_ARRAYS), tuple(_MONO_SCALARS))
     put(d, "_prev", vo._prev)
     return d
 
 
 def load_mono_state(vo, d: State) -> None:
     """Put a MonoOdometry into the state `mono_state` returned."""
-    require(d, _MONO_ARRAYS + _MONO_SCALARS, "mono VO")
-    vo._pts = get(d, "_pts", np.float32)
-    vo._depth = get(d, "_depth", np.float64)
-    vo._velocity = get(d, "_velocity", np.float64)
-    vo._T_ref_last = get(d, "_T_ref_last", np.float64)
-    vo._scale = float(get(d, "_scale", scalar=True))
-    vo._gap_scale = float(get(d, "_gap_scale", scalar=True))
-    vo._gap = int(get(d, "_gap", scalar=True))
-    vo._started = bool(get(d, "_started", scalar=True))
-    vo._scaled = bool(get(d, "_scaled", scalar=True))
-    vo._warned_unit = bool(get(d, "_warned_unit", scalar=True))
-    shape = get(d, "_shape")
-    vo._shape = None if shape is None else tuple(int(s) for s in shape)
+    load_fields(vo, d, _MONO_ARRAYS, _MONO_SCALARS, "mono VO")
     vo._prev = get(d, "_prev")
