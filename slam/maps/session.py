@@ -29,6 +29,7 @@ front). The folder is written beside its target and renamed into place.
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -215,7 +216,7 @@ def _read_edges(folder: Path, meta: dict, n_frames: int) -> list[GraphEdge]:
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in ("i", "j", "T_ij", "covariance", "kind")}
-    except (OSError, ValueError, KeyError) as exc:
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
         raise MapError(f"{path}: not a readable graph file ({exc})") from exc
     n = len(arrays["i"])
     shapes = {"i": (n,), "j": (n,), "T_ij": (n, 4, 4), "covariance": (n, 6, 6), "kind": (n,)}
