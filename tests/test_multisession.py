@@ -152,12 +152,21 @@ def test_damaged_map_graph_is_named(two_sessions, tmp_path):
     graph.write_bytes(graph.read_bytes()[:-100])
     with pytest.raises(MapError, match="graph.npz.*truncated"):
         load_session_map(tmp_path / "map")
+    # a broken zip that session.json vouches for (both replaced): named, no traceback
+    from loopclosure.files import file_sha256
+
+    meta_file = tmp_path / "map" / "session.json"
+    graph.write_bytes(b"PK\x03\x04" + bytes(40))
+    meta = json.loads(meta_file.read_text())
+    meta["graph"].update(bytes=44, sha256=file_sha256(graph))
+    meta_file.write_text(json.dumps(meta))
+    with pytest.raises(MapError, match="graph.npz: not a readable graph file"):
+        load_session_map(tmp_path / "map")
     graph.unlink()
     with pytest.raises(MapError, match="graph.npz: missing"):
         load_session_map(tmp_path / "map")
     # a version-2 map (saved without its graph) still loads; a session on it ties the map's
     # poses by per-metre sigmas (slam.backend.sessions.chain_edges)
-    meta_file = tmp_path / "map" / "session.json"
     meta = json.loads(meta_file.read_text())
     meta["version"] = 2
     del meta["graph"]
