@@ -60,16 +60,23 @@ def _isotropic_floor(g2o: Path, gt: np.ndarray, rot: float, trans: float) -> flo
     graph, initial = gtsam.readG2o(str(g2o), True)
     noise = gtsam.noiseModel.Diagonal.Sigmas(np.r_[[rot] * 3, [trans] * 3])
     rebuilt = gtsam.NonlinearFactorGraph()
-    for k in range(graph.size()):
-        f = graph.at(k)
-        a, b = (int(x) for x in f.keys())  # noqa: SIM118
-        if abs(b - a) == 1:
+    for a, b, f, odometry in _edges(graph):
+        if odometry:
             rebuilt.add(gtsam.BetweenFactorPose3(a, b, f.measured(), noise))
         else:
             rebuilt.add(gtsam.BetweenFactorPose3(
                 a, b, gtsam.Pose3(np.linalg.inv(gt[a]) @ gt[b]),
                 gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)))
     return ate(_batch_lm(rebuilt, initial), gt).rmse
+
+
+def _edges(graph: gtsam.NonlinearFactorGraph):
+    """(a, b, factor, is_odometry) per between factor of a read g2o graph (odometry: the
+    consecutive-frame steps)."""
+    for k in range(graph.size()):
+        f = graph.at(k)
+        a, b = (int(x) for x in f.keys())  # noqa: SIM118
+        yield a, b, f, abs(b - a) == 1
 
 
 def _dense_exact_floor(g2o: Path, gt: np.ndarray, gap_frames: int, radius_m: float
@@ -79,10 +86,8 @@ def _dense_exact_floor(g2o: Path, gt: np.ndarray, gap_frames: int, radius_m: flo
     frame closed, the detector's window kept): (ATE, loops)."""
     graph, initial = gtsam.readG2o(str(g2o), True)
     rebuilt = gtsam.NonlinearFactorGraph()
-    for k in range(graph.size()):
-        f = graph.at(k)
-        a, b = (int(x) for x in f.keys())  # noqa: SIM118
-        if abs(b - a) == 1:
+    for _, _, f, odometry in _edges(graph):
+        if odometry:
             rebuilt.add(f)
     xyz, n_loops = gt[:, :3, 3], 0
     for j in range(gap_frames, len(gt)):

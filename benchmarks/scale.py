@@ -208,7 +208,7 @@ def build_and_measure(n_places: int, real: dict, distractors: dict, store_dir: P
     search_ms, load_ms, top1, top5 = searches(load=True)
     sweep = []
     # the corridor's declared halves (loopclosure/splits.py): choose ef on select, read test
-    query_splits = {split: [q for q in range(len(q_glob)) if q in set(vpr_places(split))]
+    query_splits = {split: sorted(set(vpr_places(split)) & set(range(len(q_glob))))
                     for split in ("select", "test")}
     for ef in ef_sweep:  # the same index searched with another ef (set_ef: search only)
         db._index.set_ef(ef)

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 
 @dataclass(frozen=True)
@@ -137,23 +138,25 @@ def yaml_matrix(path: Path, value, rows: int, cols: int, key: str) -> np.ndarray
     return arr
 
 
+class _TolerantLoader(yaml.SafeLoader):
+    """SafeLoader that reads OpenCV / Kalibr tags (e.g. `!!opencv-matrix`) as plain data."""
+
+
+def _construct_any(loader: yaml.SafeLoader, node: yaml.Node):
+    if isinstance(node, yaml.MappingNode):
+        return loader.construct_mapping(node, deep=True)
+    if isinstance(node, yaml.SequenceNode):
+        return loader.construct_sequence(node, deep=True)
+    return loader.construct_scalar(node)
+
+
+_TolerantLoader.add_constructor(None, _construct_any)
+
+
 def read_opencv_yaml(path: str | Path, what: str = "camera yaml") -> dict:
     """A YAML mapping as OpenCV, Kalibr and ORB-SLAM write them (the `%YAML:1.0` directive
     and tags such as `!!opencv-matrix` tolerated, read as plain data; safe loading only);
     DatasetError naming the file when it is missing, not YAML or not a mapping."""
-    import yaml
-
-    class TolerantLoader(yaml.SafeLoader):
-        pass
-
-    def construct_any(loader: yaml.SafeLoader, node: yaml.Node):
-        if isinstance(node, yaml.MappingNode):
-            return loader.construct_mapping(node, deep=True)
-        if isinstance(node, yaml.SequenceNode):
-            return loader.construct_sequence(node, deep=True)
-        return loader.construct_scalar(node)
-
-    TolerantLoader.add_constructor(None, construct_any)
     path = Path(path)
     if not path.is_file():
         raise DatasetError(path, f"{what} not found" if not path.exists()
@@ -161,7 +164,7 @@ def read_opencv_yaml(path: str | Path, what: str = "camera yaml") -> dict:
     text = "\n".join(ln for ln in path.read_text().splitlines()
                      if not ln.lstrip().startswith("%YAML"))
     try:
-        data = yaml.load(text, Loader=TolerantLoader)
+        data = yaml.load(text, Loader=_TolerantLoader)
     except yaml.YAMLError as exc:
         raise DatasetError(path, f"not valid YAML ({exc})") from None
     if not isinstance(data, dict):
