@@ -166,11 +166,14 @@ class DescriptorModel:
 
 
 POLICIES = {
-    "paper": {"verification": {"ransac_min_matches": 8, "early_stop_tau_factor": None}},
+    "paper": {"verification": {"ransac_min_matches": 8, "early_stop_tau_factor": None,
+                               "screen_fraction": None}},
+    "no_screen": {"verification": {"screen_fraction": None}},
     "default": {},
 }
 """Verification policies timed on the same queries: the paper's (every candidate matched,
-RANSAC from 8 matches) and the default (RANSAC only where it can matter, early stop)."""
+RANSAC from 8 matches), the default without row screening, and the default (RANSAC only where
+it can matter, early stop, row screening)."""
 
 
 def scaling_run(globals_real, locals_real, n_frames: int, verify_every: int, seed=0) -> dict:

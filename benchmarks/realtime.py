@@ -68,7 +68,7 @@ def worker(spec: dict) -> dict:
     from slam.config import SlamConfig
     from slam.datasets.factory import load_sequence
     from slam.run import build_pipeline
-    from slam.threads import apply_thread_budget, pipeline_threads
+    from slam.threads import apply_thread_budget, pipeline_cnn_threads, pipeline_threads
 
     data = SlamConfig().model_dump(mode="json")
     data["run"]["progress"] = False
@@ -82,7 +82,8 @@ def worker(spec: dict) -> dict:
         set_field(data, key, value)
     config = SlamConfig.model_validate(data)
     seq = load_sequence("kitti", spec["path"], sequence=spec["sequence"])
-    budget = apply_thread_budget(pipeline_threads(config.run.threads, config.run.overlap))
+    budget = apply_thread_budget(pipeline_threads(config.run.threads, config.run.overlap),
+                                 pipeline_cnn_threads(config.run.cnn_threads, config.run.threads))
     t_build = time.perf_counter()
     if spec["warm_up"]:  # export / compile the CNN for this image size outside the timing
         build_pipeline(seq, config).detector.process(seq[0].left, 0)
@@ -135,6 +136,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="config override, e.g. detector.local_features=lazy")
     parser.add_argument("--worker", type=str, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--sets", nargs="+", default=["kitti", "synthetic"],
+                        choices=["kitti", "synthetic"], help="data sets to run")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
     if args.worker:
@@ -142,12 +145,13 @@ def main(argv: list[str] | None = None) -> dict:
         return {}
     with tempfile.TemporaryDirectory() as tmp:
         world = args.world
-        if world is None:
+        if world is None and "synthetic" in args.sets:
             print(f"rendering a {args.synthetic_frames}-frame synthetic world ...", flush=True)
             world = synthetic_world(args.synthetic_frames, Path(tmp) / "world")
         sets = [("kitti seq1", DATA / "kitti_stereo_snippets" / "seq1", "00", args.kitti_psi),
                 ("kitti seq2", DATA / "kitti_stereo_snippets" / "seq2", "00", args.kitti_psi),
                 ("synthetic", world, "00", None)]
+        sets = [s for s in sets if s[0].split()[0] in args.sets]
         runs = []
         for name, path, sequence, psi in sets:
             for runtime in args.runtimes:

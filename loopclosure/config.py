@@ -92,6 +92,22 @@ class VerificationConfig(_Strict):
         "tau (fewer matches cannot give tau inliers, so decisions are unchanged; inlier counts "
         "below tau are then not computed: set 8 for PR sweeps below tau)",
     )
+    screen_fraction: float | None = Field(
+        0.3,
+        gt=0.0,
+        le=1.0,
+        description="match a seeded random sample of this fraction of the query's features "
+        "first and stop when it shows the candidate is unlikely to reach the matches it needs "
+        "(verification.screened_ratio_match); None matches every row (the paper). Picked on "
+        "match time alone (benchmarks/match_screen.py): the loss is bounded by screen_alpha",
+    )
+    screen_alpha: float = Field(
+        1e-3,
+        gt=0.0,
+        lt=0.5,
+        description="screening: the most probability with which a candidate that has the "
+        "matches it needs is dropped (a hypergeometric tail, data-independent; not tuned)",
+    )
     early_stop_tau_factor: float | None = Field(
         3.0,
         ge=1.0,

@@ -9,6 +9,9 @@ Verification walks the candidates in global-similarity order. RANSAC runs only w
 matter: a candidate needs >= `ransac_min_matches` (default tau) ratio-test matches, and more
 matches than the best candidate so far has inliers (inliers <= matches, and ties keep the
 earlier candidate), so the kept candidate and every decision equal those of verifying all.
+Row screening (`screen_fraction`) first matches a seeded sample of the query's features and
+drops a candidate whose sample shows it is unlikely to reach those matches: one that would
+have reached them is dropped with probability <= `screen_alpha` (verification.py).
 `early_stop_tau_factor` also stops matching once a candidate has that many times tau inliers
 (None verifies all n, as the paper).
 
@@ -421,6 +424,8 @@ class LoopDetector:
         min_m = cfg.verification.ransac_min_matches or tau
         factor = cfg.verification.early_stop_tau_factor
         stop = None if factor is None else factor * tau
+        frac = cfg.verification.screen_fraction
+        screen = None if frac is None else (frac, cfg.verification.screen_alpha)
         self._deferred_now = set()
         candidates, best, best_ver, best_kp = [], None, None, None
         for cand_index, similarity in hits:
@@ -433,7 +438,8 @@ class LoopDetector:
             t3 = time.perf_counter()
             stored = db.local(cand_index)
             timings["match"] += (time.perf_counter() - t3) * 1e3
-            ver = verify(local, stored, cfg.matching, cfg.ransac, cfg.seed, min_matches=need)
+            ver = verify(local, stored, cfg.matching, cfg.ransac, cfg.seed, min_matches=need,
+                         screen=screen)
             timings["match"] += ver.match_ms
             timings["ransac"] += ver.ransac_ms
             status = f"ransac skipped: {ver.ransac_skipped}" if ver.ransac_skipped else "verified"

@@ -10,14 +10,25 @@ measured (benchmarks/match_kernels.py: int8 x int8 -> int32 via torch._int_mm, b
 AMX): an exact 2-NN still needs the two passes over the 1M-entry result and float re-checks
 of the rows whose ratio test the quantisation could flip, which left little of the gain end
 to end (the figures are in benchmarks/results/match_kernels.json); the time is saved
-instead by matching fewer candidates (detector.py).
+instead by matching fewer candidates (detector.py) and by screening each candidate on a sample
+of the query's rows first (`screened_ratio_match`).
+
+Screening: the ratio test of a query row depends only on that row's similarities, so the
+matches of a random subset of rows are exactly the full result's matches on those rows. A
+candidate is only worth the remaining rows if it can have >= `need` matches (fewer cannot
+give the inliers that would change the decision). If it had `need` matches, the count falling
+in a uniformly random sample of n of the N rows is hypergeometric (N, need, n), so rejecting
+when the sample holds fewer than its alpha quantile drops such a candidate with probability
+<= alpha, whatever the data. The sample is a fixed seeded permutation (deterministic runs).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -106,6 +117,65 @@ def ratio_match(
     return np.stack([q, best], axis=1).astype(np.int64)
 
 
+@lru_cache(maxsize=64)
+def screen_rows(n_rows: int, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(sampled rows, remaining rows), both sorted: a seeded uniform subset of the rows."""
+    n_sample = max(1, min(n_rows, math.ceil(fraction * n_rows)))
+    perm = np.random.default_rng(seed).permutation(n_rows)
+    return np.sort(perm[:n_sample]), np.sort(perm[n_sample:])
+
+
+@lru_cache(maxsize=4096)
+def min_sample_passes(n_rows: int, n_sample: int, need: int, alpha: float) -> int:
+    """Smallest count c with P(X < c) <= alpha, X ~ Hypergeometric(n_rows, need, n_sample).
+
+    A sample holding fewer than c matches rejects the candidate (module doc); 0 never rejects.
+    """
+    need = min(int(need), n_rows)
+    total = math.comb(n_rows, n_sample)
+    cdf, c = 0.0, 0
+    while c <= min(need, n_sample):
+        cdf += math.comb(need, c) * math.comb(n_rows - need, n_sample - c) / total
+        if cdf > alpha:
+            return c
+        c += 1
+    return c
+
+
+def screened_ratio_match(
+    desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, mutual: bool, need: int,
+    fraction: float, alpha: float, seed: int = 0,
+) -> tuple[np.ndarray, str]:
+    """`ratio_match`, unless a row sample shows the pair cannot reach `need` matches.
+
+    Returns (pairs, why screened out or ""). Screened out: the sample's pairs only. Otherwise
+    the pairs equal `ratio_match`'s exactly (same rows, same order).
+    """
+    desc_q = np.asarray(desc_q, np.float32)
+    desc_m = np.asarray(desc_m, np.float32)
+    _check_pair(desc_q, desc_m)
+    n = desc_q.shape[0]
+    if n == 0 or desc_m.shape[0] < 2:
+        return np.zeros((0, 2), np.int64), ""
+    rows, rest = screen_rows(n, float(fraction), int(seed))
+    if len(rest) == 0:
+        return ratio_match(desc_q, desc_m, ratio, mutual), ""
+    sim_s = desc_q[rows] @ desc_m.T
+    q_s, best_s = _top2_pairs(sim_s, ratio, mutual=False)
+    floor = min_sample_passes(n, len(rows), need, float(alpha))
+    if len(q_s) < floor:
+        pairs = np.stack([rows[q_s], best_s], axis=1).astype(np.int64)
+        return pairs, (f"screened: {len(q_s)} of {len(rows)} sampled rows match (< {floor} "
+                       f"for {need} matches)")
+    if mutual:  # the column check needs every row: the full product
+        return ratio_match(desc_q, desc_m, ratio, mutual=True), ""
+    q_r, best_r = _top2_pairs(desc_q[rest] @ desc_m.T, ratio, mutual=False)
+    q_all = np.concatenate([rows[q_s], rest[q_r]])
+    b_all = np.concatenate([best_s, best_r])
+    order = np.argsort(q_all, kind="stable")
+    return np.stack([q_all[order], b_all[order]], axis=1).astype(np.int64), ""
+
+
 # ------------------------------------------------------------------------- RANSAC
 
 
@@ -168,14 +238,27 @@ def verify(
     ransac: RansacConfig,
     seed: int = 0,
     min_matches: int = MIN_POINTS_F,
+    screen: tuple[float, float] | None = None,
 ) -> Verification:
     """Ratio-test matching then RANSAC F between a query and one candidate.
 
     RANSAC runs only with >= max(min_matches, 8) matches (the detector's pre-checks).
+    screen = (row fraction, alpha): first match a row sample and stop there when it shows
+    fewer than min_matches matches are likely (`screened_ratio_match`; then no RANSAC).
     """
     t0 = time.perf_counter()
-    pairs = ratio_match(query.descriptors, match.descriptors, matching.ratio, matching.mutual)
+    if screen is None or min_matches <= MIN_POINTS_F:
+        pairs, why = ratio_match(query.descriptors, match.descriptors, matching.ratio,
+                                 matching.mutual), ""
+    else:
+        pairs, why = screened_ratio_match(query.descriptors, match.descriptors, matching.ratio,
+                                          matching.mutual, min_matches, screen[0], screen[1],
+                                          seed)
     t1 = time.perf_counter()
+    if why:
+        ver = Verification(pairs, np.zeros(len(pairs), bool), None, (t1 - t0) * 1e3, 0.0)
+        ver.ransac_skipped = why
+        return ver
     return _geometry(pairs, query.keypoints, match.keypoints, ransac, seed, t0, t1, min_matches)
 
 

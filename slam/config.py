@@ -41,6 +41,10 @@ class RunConfig(BaseModel):
         None, ge=1, description="thread budget of every library (torch, OpenVINO / ONNX "
         "Runtime, OpenCV, BLAS; slam/threads.py); None = all available cores, or half of them "
         "with overlap on")
+    cnn_threads: int | None = Field(
+        None, ge=1, description="threads of the OpenVINO / ONNX Runtime CNN (torch eager keeps "
+        "`threads`); None = `threads` when that is set, else all available cores even with "
+        "overlap on: the CNN is the pipeline's slowest stage (slam/threads.py)")
 
 
 class MonoRunConfig(MonoVOConfig):

@@ -76,7 +76,7 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     )
     from slam.run_folder import prepare_run_folder
     from slam.summary import input_paths, run_info
-    from slam.threads import apply_thread_budget, pipeline_threads
+    from slam.threads import apply_thread_budget, pipeline_cnn_threads, pipeline_threads
 
     t_start = time.perf_counter()
     if checkpoint_every is not None and checkpoint_every < 1:
@@ -128,8 +128,10 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         check_identity(manifest, identity, ckpt_folder)
         prepare_run_folder(out, overwrite=True)  # outputs of the killed run go; checkpoint stays
     gt_loops, gt_file = find_loop_truth(Path(path), sequence, gt_loops_path, len(seq))
-    # before the detector compiles its CNN; half the cores each when the halves overlap
-    budget = apply_thread_budget(pipeline_threads(config.run.threads, config.run.overlap))
+    # before the detector compiles its CNN; half the cores each when the halves overlap,
+    # the fast CNN runtime all of them (slam/threads.py)
+    budget = apply_thread_budget(pipeline_threads(config.run.threads, config.run.overlap),
+                                 pipeline_cnn_threads(config.run.cnn_threads, config.run.threads))
     if session is None:
         pipeline = build_pipeline(seq, config)
     else:

@@ -9,6 +9,12 @@ spinning after its work, a competing process), which makes the timings swing. Th
 effect is in benchmarks/features.py (the "thread_budget" rows of
 benchmarks/results/features.json).
 
+The fast CNN runtimes (OpenVINO, ONNX Runtime) may get their own count (`cnn_threads`): in
+the overlapped pipeline the detector's CNN pass is the slowest stage, and giving it both cores
+while every other library keeps one measured faster on 2 cores (KITTI size 5.2-5.7 -> 5.7-6.7
+Hz; benchmarks/realtime.py, `--set run.cnn_threads=1` for the other side), whereas sizing every
+library to both cores oversubscribes them (13 against 19 Hz at 640x192).
+
 Call `apply_thread_budget(n)` once at the entry point (slam/run.py, slam/loops.py and the CLI
 do), before building the detector: OpenVINO fixes its thread count when a model is compiled.
 """
@@ -51,11 +57,21 @@ def pipeline_threads(threads: int | None, overlap: bool) -> int:
     return max(1, cores // 2) if overlap else cores
 
 
-def apply_thread_budget(threads: int | None = None) -> dict:
-    """Set every library's thread count to `threads` (None: all available cores); return what
-    was set, per library (recorded in run summaries)."""
+def pipeline_cnn_threads(cnn_threads: int | None, threads: int | None) -> int:
+    """Threads of the fast CNN runtime in the pipeline: `cnn_threads` if given, else
+    `threads` if given, else all available cores (module doc: the CNN is the slowest stage)."""
+    if cnn_threads is not None:
+        return resolve_threads(cnn_threads)
+    return resolve_threads(threads)
+
+
+def apply_thread_budget(threads: int | None = None, cnn_threads: int | None = None) -> dict:
+    """Set every library's thread count to `threads` (None: all available cores) and the fast
+    CNN runtime's to `cnn_threads` (None: the same); return what was set, per library
+    (recorded in run summaries)."""
     global _applied, _blas_limiter
     n = resolve_threads(threads)
+    n_cnn = n if cnn_threads is None else resolve_threads(cnn_threads)
     import cv2
     import torch
     from threadpoolctl import threadpool_limits
@@ -73,10 +89,10 @@ def apply_thread_budget(threads: int | None = None) -> dict:
     except RuntimeError:  # settable only before the first parallel work; keep what it is
         log.debug("torch inter-op threads already fixed at %d", interop)
     cv2.setNumThreads(n)
-    set_cnn_threads(n)
+    set_cnn_threads(n_cnn)
     _applied = {"threads": n, "available_cores": available_cores(),
                 "torch_intra_op": torch.get_num_threads(), "torch_inter_op": interop,
-                "opencv": cv2.getNumThreads(), "cnn_runtime": n,
+                "opencv": cv2.getNumThreads(), "cnn_runtime": n_cnn,
                 "blas": sorted({p["num_threads"] for p in _blas_pools()})}
     log.info("thread budget: %s", _applied)
     return dict(_applied)

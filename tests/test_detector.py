@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import cv2
 import numpy as np
 import pytest
@@ -138,9 +140,10 @@ def test_ransac_prechecks_keep_every_decision():
     """RANSAC only from tau matches and only where a candidate could beat the best so far:
     the same accepted and verified queries (match, inliers) as RANSAC on every candidate."""
     paper = DetectorConfig.model_validate(
-        {"psi_s": 2.0, "verification": {"ransac_min_matches": 8, "early_stop_tau_factor": None}})
+        {"psi_s": 2.0, "verification": {"ransac_min_matches": 8, "early_stop_tau_factor": None,
+                                        "screen_fraction": None}})
     checked = DetectorConfig.model_validate(
-        {"psi_s": 2.0, "verification": {"early_stop_tau_factor": None}})
+        {"psi_s": 2.0, "verification": {"early_stop_tau_factor": None, "screen_fraction": None}})
     _, res_paper = _run(paper)
     _, res_checked = _run(checked)
     assert _decisions(res_checked) == _decisions(res_paper)
@@ -156,6 +159,27 @@ def test_ransac_prechecks_keep_every_decision():
                     assert c.n_matches <= best or c.n_matches < min_matches
                 best = max(best, c.n_inliers)
     assert n_skipped > 0
+
+
+def test_row_screening_keeps_the_decisions():
+    """Screening (default) against matching every row: the same accepted and verified queries;
+    every screened candidate's sample fell short of the floor its need sets."""
+    every_row = DetectorConfig.model_validate(
+        {"psi_s": 2.0, "verification": {"early_stop_tau_factor": None, "screen_fraction": None}})
+    screened = DetectorConfig.model_validate(
+        {"psi_s": 2.0, "verification": {"early_stop_tau_factor": None}})
+    _, res_all = _run(every_row)
+    _, res_screened = _run(screened)
+    assert _decisions(res_screened) == _decisions(res_all)
+    n_screened = 0
+    for r in res_screened:
+        for c in r.candidates:
+            if "screened" in c.status:
+                n_screened += 1
+                sample, floor = re.search(r"screened: (\d+) of \d+ sampled rows match \(< (\d+)",
+                                          c.status).groups()
+                assert int(sample) < int(floor) and c.n_inliers == 0
+    assert n_screened > 0
 
 
 def test_early_stop_matches_fewer_candidates_and_keeps_the_loops(corridor_run):

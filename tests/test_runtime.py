@@ -290,7 +290,35 @@ def test_thread_budget_sets_every_library(tmp_path, images):
 def test_threads_setting_in_the_run_config():
     from slam.config import SlamConfig
 
-    assert SlamConfig().run.threads is None
+    assert SlamConfig().run.threads is None and SlamConfig().run.cnn_threads is None
     assert SlamConfig.model_validate({"run": {"threads": 1}}).run.threads == 1
-    with pytest.raises(ValidationError, match="threads"):
-        SlamConfig.model_validate({"run": {"threads": 0}})
+    assert SlamConfig.model_validate({"run": {"cnn_threads": 2}}).run.cnn_threads == 2
+    for key in ("threads", "cnn_threads"):
+        with pytest.raises(ValidationError, match=key):
+            SlamConfig.model_validate({"run": {key: 0}})
+
+
+def test_the_cnn_runtime_gets_its_own_thread_count(tmp_path, images):
+    """The pipeline's default: every library one thread per overlapped stage, the fast CNN all
+    cores; an explicit `threads` holds for the CNN too unless `cnn_threads` is given."""
+    from slam.threads import apply_thread_budget, available_cores, pipeline_cnn_threads
+
+    assert pipeline_cnn_threads(None, None) == available_cores()
+    assert pipeline_cnn_threads(None, 1) == 1 and pipeline_cnn_threads(3, 1) == 3
+    with pytest.raises(ValueError, match="threads must be a positive integer"):
+        pipeline_cnn_threads(0, None)
+    before = torch.get_num_threads()
+    try:
+        got = apply_thread_budget(1, cnn_threads=2)
+        assert got["threads"] == 1 and got["cnn_runtime"] == 2
+        assert torch.get_num_threads() == 1 and cv2.getNumThreads() == 1
+        assert runtime.cnn_threads() == 2
+        ext = build_extractor(FeatureConfig(runtime="openvino", cache_dir=tmp_path))
+        img = images["vpr_corridor_160x120"]
+        ext.extract_global(img)
+        compiled = ext.runner.compiled("global", (1, 3, *resize(img, 0.5).shape))
+        assert ext.runner.threads == 2  # OpenVINO clamps to the cores this process may use
+        assert int(compiled.get_property("INFERENCE_NUM_THREADS")) == min(2, available_cores())
+    finally:
+        apply_thread_budget(before)
+        runtime.set_cnn_threads(None)

@@ -11,8 +11,11 @@ from loopclosure.config import MatchingConfig, RansacConfig
 from loopclosure.types import LocalFeatures
 from loopclosure.verification import (
     estimate_fundamental,
+    min_sample_passes,
     ratio_match,
     sampson_errors,
+    screen_rows,
+    screened_ratio_match,
     verify,
 )
 
@@ -136,6 +139,60 @@ def test_verify_skips_ransac_below_min_matches():
     assert "60 matches < 61" in skipped.ransac_skipped and skipped.ransac_ms == 0.0
 
 
+def _planted(n_rows, n_match, seed, n_stored=800):
+    """Unit descriptors where exactly the rows in a random set of n_match have a clear match."""
+    rng = np.random.default_rng(seed)
+    b = rng.normal(size=(n_stored, 40))
+    a = rng.normal(size=(n_rows, 40))
+    rows = rng.choice(n_rows, n_match, replace=False)
+    a[rows] = b[rng.choice(n_stored, n_match, replace=False)] + rng.normal(0, 0.05, (n_match, 40))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    return a.astype(np.float32), b.astype(np.float32), np.sort(rows)
+
+
+@pytest.mark.parametrize("mutual", [False, True])
+def test_screened_match_equals_the_full_match_when_it_goes_on(mutual):
+    a, b, rows = _planted(1000, 120, seed=7)
+    full = ratio_match(a, b, 0.7, mutual)
+    assert np.array_equal(np.unique(full[:, 0]), rows)  # the planted rows, and only them
+    pairs, why = screened_ratio_match(a, b, 0.7, mutual, need=30, fraction=0.3, alpha=1e-3)
+    assert why == "" and np.array_equal(pairs, full)
+
+
+def test_screened_match_stops_on_a_pair_without_matches():
+    a, b, _ = _planted(1000, 2, seed=8)
+    pairs, why = screened_ratio_match(a, b, 0.7, False, need=30, fraction=0.3, alpha=1e-3)
+    assert why.startswith("screened")
+    sampled, _ = screen_rows(1000, 0.3, 0)
+    assert len(sampled) == 300 and set(pairs[:, 0]) <= set(sampled.tolist())
+    q = LocalFeatures(np.zeros((1000, 2), np.float32), a, np.ones(1000, np.float32))
+    m = LocalFeatures(np.zeros((800, 2), np.float32), b, np.ones(800, np.float32))
+    ver = verify(q, m, MatchingConfig(), RansacConfig(), min_matches=30, screen=(0.3, 1e-3))
+    assert ver.F is None and ver.n_inliers == 0 and ver.ransac_skipped.startswith("screened")
+
+
+def test_screen_floor_is_the_hypergeometric_quantile():
+    """Against scipy's hypergeometric CDF: P(X < c) <= alpha < P(X <= c)."""
+    from scipy.stats import hypergeom
+
+    for need, n_sample, alpha in ((30, 300, 1e-3), (61, 250, 1e-3), (45, 400, 0.05), (8, 300, 1e-3)):
+        c = min_sample_passes(1000, n_sample, need, alpha)
+        dist = hypergeom(1000, need, n_sample)
+        assert (c == 0 or dist.cdf(c - 1) <= alpha) and dist.cdf(c) > alpha
+
+
+def test_screen_drops_a_pair_with_the_needed_matches_at_most_alpha_often():
+    """The data-independent bound: pairs with exactly `need` matches, rows placed at random."""
+    alpha, need, trials = 0.05, 30, 600
+    dropped = sum(
+        screened_ratio_match(*_planted(1000, need, seed=100 + k, n_stored=200)[:2], 0.7, False,
+                             need, 0.3, alpha)[1] != "" for k in range(trials))
+    rate = dropped / trials
+    assert rate <= alpha + 3 * np.sqrt(alpha * (1 - alpha) / trials)
+    assert rate >= 0.005  # the floor sits at the quantile, not far below it
+
+
 def test_ratio_match_rejects_bad_shapes():
     with pytest.raises(ValueError, match="shapes"):
         ratio_match(np.zeros((5, 40)), np.zeros((5, 32)))
@@ -160,6 +217,9 @@ def test_real_euroc_loop_pair_verifies_and_non_loop_does_not():
     assert loop01.n_inliers >= 30 and loop23.n_inliers >= 30
     assert non02.n_inliers < 20
     assert non02.n_inliers < min(loop01.n_inliers, loop23.n_inliers) / 3
+    for (a, b), ref in (((0, 1), loop01), ((2, 3), loop23)):  # the detector's screened path
+        screened = verify(f[a], f[b], m, r, min_matches=30, screen=(0.3, 1e-3))
+        assert screened.n_inliers == ref.n_inliers and screened.ransac_skipped == ""
 
 
 def test_collinear_inliers_give_no_model():
