@@ -63,7 +63,8 @@ def _gather_config(base: DetectorConfig) -> DetectorConfig:
         "min_inliers": 8,
         "acceptance": base.acceptance.model_copy(update={"rule": "inliers"}),
         "verification": base.verification.model_copy(
-            update={"ransac_min_matches": 8, "early_stop_tau_factor": None}),
+            update={"ransac_min_matches": 8, "early_stop_tau_factor": None,
+                    "screen_fraction": None}),
         "temporal": base.temporal.model_copy(update={"beta": 1})})
 
 

@@ -62,7 +62,9 @@ def decide(config: DetectorConfig, history: list[tuple[int, int]], index, hits, 
         elif any(c.status.startswith("ransac skipped") for c in candidates):
             need = config.verification.ransac_min_matches or tau
             most = max(c.n_matches for c in candidates)
-            result.reason = f"too few matches for RANSAC (at most {most} < {need})"
+            screened = sum("screened" in c.status for c in candidates)
+            note = f"; {screened} stopped on a row sample" if screened else ""
+            result.reason = f"too few matches for RANSAC (at most {most} < {need}{note})"
         else:
             result.reason = "geometric verification failed for all candidates"
         return result, entry

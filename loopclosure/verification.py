@@ -54,7 +54,8 @@ _METHODS = {
 class Verification:
     """Matches between a query and one candidate and what RANSAC made of them.
 
-    matches: (M, 2) int64 (query feature, match feature) indices after the ratio test.
+    matches: (M, 2) int64 (query feature, match feature) indices after the ratio test (of
+    the sampled rows only when screening stopped the pair).
     inliers: (M,) bool RANSAC inlier mask over `matches`; F: 3x3 (match -> query) or None.
     ransac_skipped: why RANSAC did not run ("" when it ran, or when M < 8).
     """
