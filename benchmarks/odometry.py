@@ -2,7 +2,8 @@
 
 Measures (frames preloaded, so disk I/O is excluded):
 - stereo VO ms per frame at KITTI resolution (kitti_stereo_snippets seq1 + seq2), with the
-  window bundle adjustment on (the default) and off, per-stage means, keyframes, raw drift,
+  window bundle adjustment on (the default, rig offset `auto`; also OFFSET_VO and the offset
+  never estimated) and off, per-stage means, keyframes, raw drift,
   KITTI segment errors (10-40 m: the snippets are ~55 m long) and the per-step error / reported
   sigma spread; with `--vo-synthetic` also the 600-frame seed-0 synthetic town;
 - kiss-icp frames per second on MulRan KAIST03 keyframes and the two KITTI HDL-64 scans
@@ -129,14 +130,17 @@ def bench_stereo_vo(synthetic: bool = False) -> dict:
     """Stereo VO at KITTI resolution (seq1 = KITTI 06, seq2 = KITTI 01), window BA on and off:
     ms per frame (the window solve runs on keyframes, its cost is in the mean), per-stage
     means, keyframe count, raw drift and segment errors against the official poses."""
-    from odometry.config import StereoVOConfig
+    from odometry.config import OFFSET_VO, StereoVOConfig
 
     out = {}
     for seq in ("seq1", "seq2"):
         s = load_sequence("kitti", DATA / "kitti_stereo_snippets" / seq)
         frames = [(f.left, f.right) for f in s]
-        for label, cfg in (("", None), ("_no_local_ba",
-                                        StereoVOConfig(local_ba={"enabled": False}))):
+        for label, cfg in (("", None),
+                           ("_offset_vo", StereoVOConfig.model_validate(OFFSET_VO)),
+                           ("_no_rig_offset", StereoVOConfig(local_ba={"estimate_rig_offset":
+                                                                          False})),
+                           ("_no_local_ba", StereoVOConfig(local_ba={"enabled": False}))):
             clocks, est, steps, vo = run_vo(frames, s.calibration.K, s.calibration.baseline_m,
                                             cfg)
             row = {**stats(clocks[1:]), "resolution": list(frames[0][0].shape),

@@ -77,12 +77,21 @@ class LocalBAConfig(BaseModel):
         description="a track with this share of its window observations rejected is treated "
         "as moving and dropped from tracking",
     )
-    estimate_rig_offset: bool = Field(
-        False, description="estimate the right-image offset (c0, c1) online in the window. "
-        "Off by default: on a rig without an offset (the synthetic world) the running "
-        "estimate wanders and the loop-corrected demo gets worse; on (OFFSET_VO below) for a "
-        "rig with a rectification offset such as KITTI 01's (figures: docs/RESULTS.md, Odometry)"
+    estimate_rig_offset: bool | Literal["auto"] = Field(
+        "auto", description="estimate the right-image offset (c0, c1) online in the window. "
+        "True: from the first window of `rig_offset_min_keyframes` (OFFSET_VO below); False: "
+        "never (on a rig without an offset the running estimate wanders and the "
+        "loop-corrected demo got worse); auto: the first `rig_offset_probe_windows` windows "
+        "only measure it (not applied: the poses are those of False) and estimation starts "
+        "when their mean |c0| reaches `rig_offset_gate_px` (figures: docs/RESULTS.md, Stereo VO)"
     )
+    rig_offset_probe_windows: int = Field(
+        3, ge=1, description="auto: windows that measure the offset before the decision")
+    rig_offset_gate_px: float = Field(
+        0.1, gt=0, description="auto: estimate the offset when the probe windows' mean |c0| "
+        "reaches this. Select worlds (synthetic seeds 1-3, 300 frames): without an offset the "
+        "3 windows' mean |c0| is 0.010-0.016 px, with an injected (1, 1) px offset 0.88-0.97 "
+        "px; 0.1 px is a round number between them, not tuned further")
     estimate_rig_scale: bool = Field(
         True, description="estimate c1 too (else only the shift c0; c1 stays at its initial value)"
     )

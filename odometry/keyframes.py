@@ -18,18 +18,29 @@ cannot.
 Rig offset c = (c0, c1) (see `odometry.local_ba`): estimated in windows of at least
 `rig_offset_min_keyframes`, under a Gaussian prior: `rig_offset_prior_px` around the initial
 value in the first such window, then `rig_offset_window_sigma_px` around the previous window's
-estimate (a random walk: each window re-estimates it with its own parallax).
+estimate (a random walk: each window re-estimates it with its own parallax). With
+`estimate_rig_offset: auto` the first `rig_offset_probe_windows` such windows solve without it
+and only measure it (`local_ba.offset_probe_step`); estimation starts after them when their
+mean |c0| reaches `rig_offset_gate_px`, else it never does (`offset_status`).
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from odometry.config import LocalBAConfig
 from odometry.geometry import se3_orthonormalize, triangulate_stereo
-from odometry.local_ba import WindowResult, relative_covariance, solve_stereo_window
+from odometry.local_ba import (
+    WindowResult,
+    offset_probe_step,
+    relative_covariance,
+    solve_stereo_window,
+)
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -77,6 +88,18 @@ class KeyframeWindow:
         cfg = self.config
         self.c = np.array(cfg.rig_offset_initial_px, dtype=np.float64)
         self.n_offset_windows = 0  # windows that estimated the offset so far
+        self.probe_sum = np.zeros(2)  # auto: the probe windows' offset steps, summed
+        self.probe_windows = 0
+        self.offset_decision = -1  # auto: -1 probing, 0 off for good, 1 estimating
+
+    @property
+    def offset_status(self) -> str:
+        """'estimating', 'off', or (auto, before its decision) 'probing'."""
+        mode = self.config.estimate_rig_offset
+        if mode == "auto" and self.offset_decision < 0:
+            return "probing"
+        return "estimating" if mode is True or (mode == "auto" and self.offset_decision) \
+            else "off"
 
     def clear(self) -> None:
         """Forget keyframes and points (tracking was lost); keep the rig offset estimate."""
@@ -151,10 +174,12 @@ class KeyframeWindow:
         # estimated from the fourth keyframe on, can then re-scale every pose seen so far
         full = len(kfs) >= cfg.window_keyframes
         fixed[: min(cfg.fixed_keyframes if full else 1, len(kfs) - 1)] = True
-        est_c = cfg.estimate_rig_offset and len(kfs) >= cfg.rig_offset_min_keyframes
+        enough = len(kfs) >= cfg.rig_offset_min_keyframes
+        status = self.offset_status
+        est_c = status == "estimating" and enough
         running = cfg.rig_offset_mode == "running"
         sigma = np.array(cfg.rig_offset_prior_px, dtype=np.float64) if running else self.c_sigma
-        if running and not cfg.estimate_rig_scale:
+        if (running or status == "probing") and not cfg.estimate_rig_scale:
             sigma[1] = 1e-6
         res = solve_stereo_window(T, fixed, X, cam, pt, obs, self.K, self.baseline_m,
                                   c0=self.c, c_prior=self.c, c_sigma=sigma if est_c else None,
@@ -163,6 +188,8 @@ class KeyframeWindow:
             kf.T_w_c = T_new
         if est_c:
             self._update_offset(res)
+        elif status == "probing" and enough:
+            self._probe_offset(res, fixed, cam, pt, obs, sigma)
         # store points; remove failed observations; flag tracks that fail too often
         keep_p = ~np.isin(self._pid, ids)
         self._pid = np.concatenate([self._pid[keep_p], ids])
@@ -221,6 +248,25 @@ class KeyframeWindow:
         elif np.isfinite(res.c).all():
             self.c = res.c.copy()
             self.n_offset_windows += 1
+
+    def _probe_offset(self, res: WindowResult, fixed, cam, pt, obs, sigma) -> None:
+        """auto: add this window's measured offset; decide after the probe windows."""
+        cfg = self.config
+        step = offset_probe_step(res, fixed, cam, pt, obs, self.K, self.baseline_m, sigma, cfg)
+        if not np.isfinite(step).all():
+            return
+        self.probe_sum = self.probe_sum + step
+        self.probe_windows += 1
+        if self.probe_windows >= cfg.rig_offset_probe_windows:
+            mean = self.probe_sum / self.probe_windows
+            self.offset_decision = int(abs(mean[0]) >= cfg.rig_offset_gate_px)
+            if self.offset_decision:  # start from what the probes measured, as their average
+                self.c = self.c + mean
+                self.n_offset_windows = self.probe_windows
+            log.info("rig offset: %d probe windows measured c = (%.3f, %.3f) px: %s",
+                     self.probe_windows, mean[0], mean[1],
+                     f"estimating it from now on (|c0| >= {cfg.rig_offset_gate_px} px)"
+                     if self.offset_decision else "not estimated (below the gate)")
 
     def _slide(self) -> None:
         """Drop the oldest keyframe when the window is full; forget unobserved points."""

@@ -332,6 +332,24 @@ def solve_stereo_window(*args, **kwargs) -> WindowResult:
         return _solve(*args, **kwargs)
 
 
+def offset_probe_step(result: WindowResult, fixed, cam, pt, obs, K, baseline_m, c_sigma,
+                      config: LocalBAConfig | None = None) -> np.ndarray:
+    """What a solved window says the rig offset is, without applying it: the Gauss-Newton step
+    of c from the window's offset (result.c) at its solution, poses and points marginalised,
+    under a prior of sigma `c_sigma` around result.c (the step `c_frozen` solves return)."""
+    cfg = config or LocalBAConfig()
+    with _single_thread_blas():
+        prob = _Problem(np.asarray(K, np.float64), baseline_m, np.asarray(fixed, bool),
+                        np.asarray(cam, np.int64), np.asarray(pt, np.int64),
+                        np.asarray(obs, np.float64), len(result.X_w), True, cfg)
+        _, Hpp, bp, Ep, Hcc, bc = prob.normal_equations(result.T_w_c, result.X_w, result.c,
+                                                        result.inlier)
+        Hcc[-2:, -2:] += np.diag(1.0 / np.square(np.asarray(c_sigma, np.float64)))
+        G0 = np.linalg.inv(Hpp + 1e-9 * np.eye(3)) @ Ep
+        S0 = Hcc - _gram(Ep, G0)
+        return np.linalg.lstsq(S0, bc - np.einsum("pia,pi->a", G0, bp), rcond=None)[0][-2:]
+
+
 def relative_covariance(result: WindowResult, i: int, j: int) -> np.ndarray:
     """6x6 covariance of inv(T_i) @ T_j as a right perturbation (frame of j), GTSAM order.
 

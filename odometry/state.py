@@ -105,6 +105,9 @@ def window_state(window) -> State:
         "pid": np.array(window._pid, np.int64), "pX": np.array(window._pX, np.float64),
         "c": np.array(window.c, np.float64),
         "n_offset_windows": np.array(window.n_offset_windows, np.int64),
+        "probe_sum": np.array(window.probe_sum, np.float64),
+        "probe_windows": np.array(window.probe_windows, np.int64),
+        "offset_decision": np.array(window.offset_decision, np.int64),
     }
 
 
@@ -123,6 +126,10 @@ def load_window_state(window, d: State) -> None:
     window._pX = np.array(d["pX"], np.float64).reshape(-1, 3)
     window.c = np.array(d["c"], np.float64)
     window.n_offset_windows = int(d["n_offset_windows"])
+    if "offset_decision" in d:  # absent in checkpoints written before the auto offset
+        window.probe_sum = np.array(d["probe_sum"], np.float64)
+        window.probe_windows = int(d["probe_windows"])
+        window.offset_decision = int(d["offset_decision"])
 
 
 # ----- mono VO (odometry.mono.MonoOdometry) --------------------------------------------------

@@ -237,3 +237,19 @@ def test_vo_state_dict_round_trip_continues_bit_for_bit(world, tmp_path, kind):
     assert not np.array_equal(fresh[1].T_prev_curr, rest_a[1].T_prev_curr)
     with pytest.raises(ValueError, match="missing"):
         make().load_state_dict({})
+
+
+def test_vo_state_keeps_the_rig_offset_probe():
+    """A checkpoint taken while `auto` is still measuring the offset resumes the same probe."""
+    from odometry.stereo import StereoOdometry
+
+    K = np.array([[400.0, 0, 320], [0, 400.0, 96], [0, 0, 1]])
+    a = StereoOdometry(K, 0.5)
+    a.window.probe_sum, a.window.probe_windows = np.array([0.25, -0.5]), 2
+    b = StereoOdometry(K, 0.5)
+    b.load_state_dict(a.state_dict())
+    assert b.window.offset_status == "probing" and b.window.probe_windows == 2
+    np.testing.assert_array_equal(b.window.probe_sum, [0.25, -0.5])
+    a.window.offset_decision = 1
+    b.load_state_dict(a.state_dict())
+    assert b.window.offset_status == "estimating"

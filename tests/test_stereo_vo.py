@@ -244,18 +244,56 @@ def kitti_runs():
 
 
 def test_kitti_default_vo_raw_drift():
-    """The default VO (window BA, no offset estimate: a wandering estimate costs the
-    loop-corrected demo 0.05-0.1 m on an offset-free rig) against this morning's VO without
-    the window: seq1 (06) 1.27 % (was 1.35 %), seq2 (01) 8.25 % (was 12.9 %): KITTI 01's
-    rectification offset is left in, so its far points stay stretched. Rotation <= 1 deg."""
+    """The default VO (window BA, rig offset `auto`: measured in the first 3 windows, then
+    estimated because both snippets show one) against the VO that never estimates it: seq1
+    (06) 0.90 % against 1.27 %, seq2 (01) 3.11 % against 8.25 % (KITTI 01's rectification
+    offset, about 1 px, stretches its far points; OFFSET_VO, which estimates from the start
+    and outputs the latest window pose, gives 0.82 / 1.86 %). Rotation <= 1 deg."""
     runs = _kitti_runs(None)
-    for name, bound in (("seq1", 0.0135), ("seq2", 0.09)):
+    never = _kitti_runs(StereoVOConfig(local_ba={"estimate_rig_offset": False}))
+    for name, bound, bound_never in (("seq1", 0.011, 0.0135), ("seq2", 0.035, 0.09)):
         gt, est, steps, c = runs[name]
         assert all(s.ok for s in steps), name
         t_err, r_err = end_drift(est, gt)
-        print(f"default VO {name}: {100 * t_err:.2f} % {r_err:.2f} deg")
+        t_never = end_drift(never[name][1], gt)[0]
+        print(f"default VO {name}: {100 * t_err:.2f} % {r_err:.2f} deg, offset {c}; "
+              f"never estimated: {100 * t_never:.2f} %")
         assert t_err <= bound and r_err <= 1.0, (name, t_err, r_err)
-        assert np.all(c == 0.0)
+        assert t_never <= bound_never and np.all(never[name][3] == 0.0)
+        assert t_err < t_never
+    assert 0.5 < runs["seq2"][3][0] < 1.6  # the offset the true motion asks for is about 1 px
+
+
+def test_auto_rig_offset_leaves_an_offset_free_rig_alone_and_finds_an_injected_one():
+    """auto on the offset-free corridor: 3 probe windows, then off, poses identical to never
+    estimating; on right images shifted as by c = (1, 1) px it starts estimating and the
+    drift falls to the clean level (the OFFSET_VO test below)."""
+    K, b, gt, lefts, rights = corridor_sequence(n=30)
+    auto = StereoOdometry(K, b)
+    est_auto, _ = run_stereo(auto, lefts, rights)
+    est_never, _ = run_stereo(
+        StereoOdometry(K, b, StereoVOConfig(local_ba={"estimate_rig_offset": False})), lefts,
+        rights)
+    assert auto.window.probe_windows == 3 and auto.window.offset_status == "off"
+    assert np.array_equal(est_auto, est_never) and np.all(auto.rig_offset == 0.0)
+    h, w = rights[0].shape
+    u = np.arange(w, dtype=np.float32)
+    map_x = np.repeat((K[0, 2] + (u - K[0, 2] - 1.0) / (1 + 1.0 / K[0, 0]))[None], h, 0)
+    map_y = np.repeat(np.arange(h, dtype=np.float32)[:, None], w, 1)
+    shifted = [cv2.remap(r, map_x.astype(np.float32), map_y, cv2.INTER_CUBIC,
+                         borderMode=cv2.BORDER_REPLICATE) for r in rights]
+    auto = StereoOdometry(K, b)
+    est, _ = run_stereo(auto, lefts, shifted)
+    assert auto.window.offset_status == "estimating"
+    est_never, _ = run_stereo(
+        StereoOdometry(K, b, StereoVOConfig(local_ba={"estimate_rig_offset": False})), lefts,
+        shifted)
+    t_auto, t_never = end_drift(est, gt)[0], end_drift(est_never, gt)[0]
+    print(f"shifted corridor: auto {auto.rig_offset} {100 * t_auto:.2f} %, never "
+          f"{100 * t_never:.2f} %")
+    np.testing.assert_allclose(auto.rig_offset, [1.0, 1.0], atol=0.25)
+    # 30 frames: the frames before the decision keep the stretch (OFFSET_VO: 0.08 %)
+    assert t_auto < 0.7 * t_never and t_never > 0.02
 
 
 def segment_errors(est: np.ndarray, gt: np.ndarray, lengths=(10.0, 20.0, 30.0, 40.0)):
