@@ -39,6 +39,8 @@ ITEMS: tuple[DataItem, ...] = (
              "KITTI 06 frames 0-50, left images (real, outdoor): attention + PCA"),
     DataItem("synthetic/seed3", "select", "synthetic town seed 3, 600 frames, 121 loop queries"),
     DataItem("synthetic/seed4", "select", "synthetic town seed 4, 600 frames"),
+    DataItem("synthetic/seed5", "select", "synthetic town seed 5, 600 frames (VO choices)"),
+    DataItem("synthetic/seed6", "select", "synthetic town seed 6, 600 frames (VO choices)"),
     DataItem("vpr_corridor/select", "select",
              "vpr_corridor as a two-traverse sequence, places 0-54 (real, indoor, 160x120)"),
     DataItem("synthetic/seed0", "test", "synthetic town seed 0 (the demo's and the tests')"),
@@ -58,6 +60,11 @@ ITEMS: tuple[DataItem, ...] = (
 SELECTIONS: dict[str, tuple[str, ...]] = {
     "detector.acceptance.rule = inliers (nfa: recall at 100 % precision 0 on both towns)":
         ("synthetic/seed3", "synthetic/seed4", "vpr_corridor/select"),
+    "stereo_vo.output = relative (loop-corrected ATE of `fildslam run`; odometry/config.py)":
+        ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6"),
+    "stereo_vo.local_ba.rig_offset_gate_px = 0.1 (probe |c0| without / with a 1 px offset; "
+    "seeds 1 and 2 were measured too, before this entry: fit and test)":
+        ("synthetic/seed3",),
 }
 
 

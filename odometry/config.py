@@ -183,7 +183,11 @@ class StereoVOConfig(BaseModel):
     output: Literal["latest", "relative"] = Field(
         "relative",
         description="'latest': report the window's newest pose (its corrections of older "
-        "frames enter the step); 'relative': chain the window's keyframe-to-keyframe motions",
+        "frames enter the step); 'relative': chain the window's keyframe-to-keyframe motions. "
+        "Chosen on the select worlds by the loop-corrected ATE (`fildslam run`, stereo + LiDAR "
+        "loop poses, synthetic seeds 3-6; seed 1 too): relative 0.066 / 0.063 / 0.079 / 0.094 "
+        "(0.068) m against latest 0.052 / 0.087 / 0.108 / 0.099 (0.062) m, although latest "
+        "has the lower odometry ATE on every world and on the KITTI snippets (docs/RESULTS.md)",
     )
     track_against_map: bool = Field(
         True, description="track against the window's refined points where it has them"
@@ -263,7 +267,8 @@ class MonoVOConfig(BaseModel):
 
 
 OFFSET_VO: dict = {"output": "latest", "local_ba": {"estimate_rig_offset": True}}
-"""StereoVOConfig overrides for a rig whose right image carries a rectification offset
-(`StereoVOConfig.model_validate(OFFSET_VO)`, or `stereo_vo:` in a run's YAML): the window
-estimates it online (drift with and without it: docs/RESULTS.md, tests/test_stereo_vo.py)."""
+"""StereoVOConfig overrides for a rig known to carry a rectification offset in its right
+image (`StereoVOConfig.model_validate(OFFSET_VO)`, or `stereo_vo:` in a run's YAML): the window
+estimates it from its first window instead of after the `auto` probe (drift with and without
+it: docs/RESULTS.md, tests/test_stereo_vo.py)."""
 

@@ -63,7 +63,8 @@ def test_the_acceptance_rule_was_chosen_on_the_select_split():
     """The select results the default rule rests on: on both select towns the inliers rule
     reaches a recall at 100 % precision the nfa rule does not (planar look-alikes)."""
     results = json.loads(SPLIT_RESULTS.read_text())["runs"]["shipped"]["results"]
-    assert set(splits.items("select")) <= set(results)
+    rule = next(k for k in splits.SELECTIONS if k.startswith("detector.acceptance.rule"))
+    assert set(splits.SELECTIONS[rule]) <= set(results)
     assert DetectorConfig().acceptance.rule == "inliers"
     for name in ("synthetic/seed3", "synthetic/seed4"):
         r = results[name]
