@@ -11,9 +11,9 @@ benchmarks/results/features.json).
 
 The fast CNN runtimes (OpenVINO, ONNX Runtime) may get their own count (`cnn_threads`): in
 the overlapped pipeline the detector's CNN pass is the slowest stage, and giving it both cores
-while every other library keeps one measured faster on 2 cores (KITTI size 5.2-5.7 -> 5.7-6.7
-Hz; benchmarks/realtime.py, `--set run.cnn_threads=1` for the other side), whereas sizing every
-library to both cores oversubscribes them (13 against 19 Hz at 640x192).
+while every other library keeps one measured faster on 2 cores, whereas sizing every library
+to both cores oversubscribes them (benchmarks/realtime.py with `--set run.cnn_threads=1` or
+`--threads 2` for the other sides; figures in docs/RESULTS.md, "Real time").
 
 Call `apply_thread_budget(n)` once at the entry point (slam/run.py, slam/loops.py and the CLI
 do), before building the detector: OpenVINO fixes its thread count when a model is compiled.
