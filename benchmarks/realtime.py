@@ -16,7 +16,8 @@ sub-stages, loop pose, graph), CPU utilisation (process CPU time / wall time, in
 thread budget and the load average. Prints a table and writes benchmarks/results/realtime.json.
 
     .venv/bin/python benchmarks/realtime.py [--runtimes torch openvino] [--no-overlap]
-        [--threads N] [--synthetic-frames 300] [--world DIR] [--set detector.local_features=lazy]
+        [--threads N] [--synthetic-frames 300] [--world DIR] [--sets kitti synthetic]
+        [--set detector.local_features=lazy] [--set run.cnn_threads=1] [--out FILE]
 """
 
 from __future__ import annotations
