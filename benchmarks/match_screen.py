@@ -30,7 +30,6 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -42,17 +41,11 @@ from loopclosure.database import PlaceDatabase
 from loopclosure.detector import LoopDetector
 from loopclosure.features.extractor import build_extractor
 from loopclosure.verification import ratio_match, verify
+from slam.datasets.images import read_grey
 from slam.run_folder import atomic_write_text
 from slam.threads import apply_thread_budget
 
 RESULTS = ROOT / "benchmarks" / "results" / "match_screen.json"
-
-
-def _read(path: Path) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise FileNotFoundError(f"{path}: missing or unreadable")
-    return img
 
 
 def pool_features() -> tuple[list, dict[str, list[int]]]:
@@ -62,9 +55,9 @@ def pool_features() -> tuple[list, dict[str, list[int]]]:
     for seq in ("seq1", "seq2"):
         files = sorted((DATA / "kitti_stereo_snippets" / seq / "image_l").glob("*.png"))
         groups[seq] = list(range(len(feats), len(feats) + len(files)))
-        feats += [ext.extract_local(_read(f)) for f in files]
+        feats += [ext.extract_local(read_grey(f)) for f in files]
     groups["euroc"] = list(range(len(feats), len(feats) + 4))
-    feats += [ext.extract_local(_read(DATA / "euroc_loop_pairs" / f"left_img_{k}.png"))
+    feats += [ext.extract_local(read_grey(DATA / "euroc_loop_pairs" / f"left_img_{k}.png"))
               for k in range(4)]
     return feats, groups
 
@@ -142,8 +135,7 @@ def main(argv: list[str] | None = None) -> dict:
                          "same_kept": float(same_best), "same_decision": float(same_dec),
                          "screened": int(sum(len(k["screened"]) for k in r["kept"])),
                          "screened_yet_reaching_need": int(lost), "queries": len(ms)}
-        vcfg = DetectorConfig.model_validate({"verification": {"screen_fraction": f}})
-        screen = None if f is None else (f, vcfg.verification.screen_alpha)
+        screen = None if f is None else (f, cfg.verification.screen_alpha)
         e = groups["euroc"]
         row["euroc_inliers"] = {
             f"{a}-{b}": verify(feats[e[a]], stored[e[b]], cfg.matching, cfg.ransac, cfg.seed,

@@ -27,8 +27,10 @@ class Candidate:
     """One retrieved neighbour and what verification made of it.
 
     status: "verified" (matched, RANSAC run or fewer than 8 matches), "ransac skipped: ..."
-    (too few matches to reach tau or to beat a better candidate: n_inliers is then 0 and not
-    computed) or "not matched: ..." (after an early stop, or below the lazy similarity floor).
+    (too few matches to reach tau or to beat a better candidate, or "screened: ..." when a
+    row sample showed that: n_inliers is then 0 and not computed, and a screened candidate's
+    n_matches counts the sampled rows only) or "not matched: ..." (after an early stop, or
+    below the lazy similarity floor).
     """
 
     index: int

@@ -221,10 +221,13 @@ def _degenerate(pts: np.ndarray, min_spread_px: float = DEGENERATE_SPREAD_PX) ->
     return bool(minor < min_spread_px)
 
 
-def _geometry(pairs, kp_q, kp_m, ransac, seed, t0, t1, min_matches) -> Verification:
-    """RANSAC on the matched keypoints unless fewer than `min_matches` pairs exist."""
-    if len(pairs) < max(min_matches, MIN_POINTS_F):
-        skipped = f"{len(pairs)} matches < {min_matches}" if len(pairs) >= MIN_POINTS_F else ""
+def _geometry(pairs, kp_q, kp_m, ransac, seed, t0, t1, min_matches,
+              screened: str = "") -> Verification:
+    """RANSAC on the matched keypoints unless screening stopped the pair (`screened`: why) or
+    fewer than `min_matches` pairs exist."""
+    if screened or len(pairs) < max(min_matches, MIN_POINTS_F):
+        skipped = screened or (f"{len(pairs)} matches < {min_matches}"
+                               if len(pairs) >= MIN_POINTS_F else "")
         ver = Verification(pairs, np.zeros(len(pairs), bool), None, (t1 - t0) * 1e3, 0.0)
         ver.ransac_skipped = skipped
         return ver
@@ -256,11 +259,8 @@ def verify(
                                           matching.mutual, min_matches, screen[0], screen[1],
                                           seed)
     t1 = time.perf_counter()
-    if why:
-        ver = Verification(pairs, np.zeros(len(pairs), bool), None, (t1 - t0) * 1e3, 0.0)
-        ver.ransac_skipped = why
-        return ver
-    return _geometry(pairs, query.keypoints, match.keypoints, ransac, seed, t0, t1, min_matches)
+    return _geometry(pairs, query.keypoints, match.keypoints, ransac, seed, t0, t1, min_matches,
+                     screened=why)
 
 
 def sampson_errors(F: np.ndarray, pts_query: np.ndarray, pts_match: np.ndarray) -> np.ndarray:

@@ -204,6 +204,16 @@ def _gram(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return A.reshape(m, n).T @ B.reshape(m, n)
 
 
+def _reduced_system(Hpp, bp, Ep, Hcc, bc, step: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """Points eliminated, undamped: (Schur complement S of poses and c, and with `step` its
+    Gauss-Newton step by least squares (S is singular along a free gauge), else None)."""
+    G = np.linalg.inv(Hpp + 1e-9 * np.eye(3)) @ Ep
+    S = Hcc - _gram(Ep, G)
+    if not step:
+        return S, None
+    return S, np.linalg.lstsq(S, bc - np.einsum("pia,pi->a", G, bp), rcond=None)[0]
+
+
 _BLAS: ThreadpoolController | None = None
 
 
@@ -278,11 +288,9 @@ def _solve(
             Hcc[-2:, -2:] += np.diag(c_info)
             bc[-2:] += c_info * (c_prior - c)
         if it == n_iter:  # the covariance comes from this (last) linearisation, undamped
-            G0 = np.linalg.inv(Hpp + 1e-9 * np.eye(3)) @ Ep
-            S0 = Hcc - _gram(Ep, G0)
-            if c_frozen and est_c:
-                c_step = np.linalg.lstsq(S0, bc - np.einsum("pia,pi->a", G0, bp),
-                                         rcond=None)[0][-2:]
+            S0, step = _reduced_system(Hpp, bp, Ep, Hcc, bc, step=c_frozen and est_c)
+            if step is not None:
+                c_step = step[-2:]
         if c_frozen and est_c:
             Hcc[-2:, -2:] += 1e12 * np.eye(2)  # hold c: its step is ~0
             bc[-2:] = 0.0
@@ -345,9 +353,7 @@ def offset_probe_step(result: WindowResult, fixed, cam, pt, obs, K, baseline_m, 
         _, Hpp, bp, Ep, Hcc, bc = prob.normal_equations(result.T_w_c, result.X_w, result.c,
                                                         result.inlier)
         Hcc[-2:, -2:] += np.diag(1.0 / np.square(np.asarray(c_sigma, np.float64)))
-        G0 = np.linalg.inv(Hpp + 1e-9 * np.eye(3)) @ Ep
-        S0 = Hcc - _gram(Ep, G0)
-        return np.linalg.lstsq(S0, bc - np.einsum("pia,pi->a", G0, bp), rcond=None)[0][-2:]
+        return _reduced_system(Hpp, bp, Ep, Hcc, bc, step=True)[1][-2:]
 
 
 def relative_covariance(result: WindowResult, i: int, j: int) -> np.ndarray:
