@@ -55,8 +55,9 @@ ITEMS: tuple[DataItem, ...] = (
 
 #: every choice made under this split and the items it was made on (all must be `select`).
 #: Not yet re-made under it (docs/RESULTS.md, "Honest model selection"): the shipped heads
-#: (trained with kitti_snippets/seq2 and the vpr_corridor references), tau = 30, the pooling,
-#: the local layer and the early-stop factor.
+#: (trained with kitti_snippets/seq2 and the vpr_corridor references), tau = 30, the pooling
+#: and the local layer. (The early stop, chosen with seed 2, is off by default since the
+#: screened walk: the paper's decision, nothing to choose.)
 SELECTIONS: dict[str, tuple[str, ...]] = {
     "detector.acceptance.rule = inliers (nfa: recall at 100 % precision 0 on both towns)":
         ("synthetic/seed3", "synthetic/seed4", "vpr_corridor/select"),
@@ -65,6 +66,8 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "stereo_vo.local_ba.rig_offset_gate_px = 0.1 (probe |c0| without / with a 1 px offset; "
     "seeds 1 and 2 were measured too, before this entry: fit and test)":
         ("synthetic/seed3",),
+    "stereo_vo.local_ba.rig_offset_probe_windows = 1 (benchmarks/rig_offset_probe.py)":
+        ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6"),
 }
 
 

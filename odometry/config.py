@@ -87,11 +87,18 @@ class LocalBAConfig(BaseModel):
     )
     rig_offset_probe_windows: int = Field(
         3, ge=1, description="auto: windows that measure the offset before the decision")
+    rig_offset_fast_gate_px: float | None = Field(
+        0.3, gt=0, description="auto: decide (and estimate) at once when the probe mean |c0| "
+        "reaches this, before `rig_offset_probe_windows`; None: always wait for them. Chosen "
+        "on the select towns (seeds 3-6, benchmarks/rig_offset_probe.py): with it a (1, 1) px "
+        "offset is caught after one window, and the clean worlds' one-window |c0| stays "
+        "below half of it; one probe window alone was fragile (a clean test corridor gives "
+        "0.11 px in its first window)")
     rig_offset_gate_px: float = Field(
         0.1, gt=0, description="auto: estimate the offset when the probe windows' mean |c0| "
-        "reaches this. Select worlds (synthetic seeds 1-3, 300 frames): without an offset the "
-        "3 windows' mean |c0| is 0.010-0.016 px, with an injected (1, 1) px offset 0.88-0.97 "
-        "px; 0.1 px is a round number between them, not tuned further")
+        "reaches this. A round number between the select worlds' |c0| without an offset and "
+        "with an injected (1, 1) px one (benchmarks/results/rig_offset_probe.json), not tuned "
+        "further")
     estimate_rig_scale: bool = Field(
         True, description="estimate c1 too (else only the shift c0; c1 stays at its initial value)"
     )

@@ -21,7 +21,8 @@ value in the first such window, then `rig_offset_window_sigma_px` around the pre
 estimate (a random walk: each window re-estimates it with its own parallax). With
 `estimate_rig_offset: auto` the first `rig_offset_probe_windows` such windows solve without it
 and only measure it (`local_ba.offset_probe_step`); estimation starts after them when their
-mean |c0| reaches `rig_offset_gate_px`, else it never does (`offset_status`).
+mean |c0| reaches `rig_offset_gate_px`, else it never does (`offset_status`). A mean that
+reaches `rig_offset_fast_gate_px` decides at once (a pixel-class offset shows in one window).
 """
 
 from __future__ import annotations
@@ -257,8 +258,9 @@ class KeyframeWindow:
             return
         self.probe_sum = self.probe_sum + step
         self.probe_windows += 1
-        if self.probe_windows >= cfg.rig_offset_probe_windows:
-            mean = self.probe_sum / self.probe_windows
+        mean = self.probe_sum / self.probe_windows
+        fast = cfg.rig_offset_fast_gate_px is not None and abs(mean[0]) >= cfg.rig_offset_fast_gate_px
+        if fast or self.probe_windows >= cfg.rig_offset_probe_windows:
             self.offset_decision = int(abs(mean[0]) >= cfg.rig_offset_gate_px)
             if self.offset_decision:  # start from what the probes measured, as their average
                 self.c = self.c + mean

@@ -69,6 +69,22 @@ def test_back_end_reaches_the_loop_pose_oracle(full_run, synthetic_kitti):
     assert ate(corrected, gt).rmse <= 1.10 * oracle
 
 
+@pytest.mark.slow
+def test_back_end_keeps_issue_9s_demo_ratio_on_the_odometry_it_was_set_with(synthetic_kitti,
+                                                                             tmp_path):
+    """Issue 9's demo bound (corrected ATE <= 20.7 % of the odometry's) was set with the VO
+    before its window BA. On that odometry (window BA off) the back end still meets it; the
+    default VO drifts less, so its ratio is held by the exact-loop floor test above."""
+    config = SlamConfig.model_validate({"stereo_vo": {"local_ba": {"enabled": False}}})
+    summary = run_sequence("kitti", synthetic_kitti, tmp_path / "run", config=config,
+                           sequence="00", progress=False)
+    ratio = summary["ate_corrected_m"] / summary["ate_odometry_m"]
+    print(f"window BA off: ATE {summary['ate_odometry_m']:.3f} -> "
+          f"{summary['ate_corrected_m']:.3f} m ({100 * ratio:.1f} %)")
+    assert summary["ate_odometry_m"] >= 0.3  # the drift class the bound was set with
+    assert ratio <= 0.207
+
+
 def test_no_false_loop_survives(full_run):
     """Every loop kept joins the same place (GT poses) with a metric pose close to the truth.
 

@@ -275,7 +275,7 @@ def _offset_right_images(rights, K):
 
 
 def test_auto_rig_offset_leaves_an_offset_free_rig_alone_and_finds_an_injected_one():
-    """auto on the offset-free corridor: 3 probe windows, then off, poses identical to never
+    """auto on the offset-free corridor: the probe window(s), then off, poses identical to never
     estimating; on right images shifted as by c = (1, 1) px it starts estimating and the
     drift falls to the clean level (the OFFSET_VO test below)."""
     K, b, gt, lefts, rights = corridor_sequence(n=30)
@@ -284,7 +284,8 @@ def test_auto_rig_offset_leaves_an_offset_free_rig_alone_and_finds_an_injected_o
     est_never, _ = run_stereo(
         StereoOdometry(K, b, StereoVOConfig(local_ba={"estimate_rig_offset": False})), lefts,
         rights)
-    assert auto.window.probe_windows == 3 and auto.window.offset_status == "off"
+    probes = StereoVOConfig().local_ba.rig_offset_probe_windows
+    assert auto.window.probe_windows == probes and auto.window.offset_status == "off"
     assert np.array_equal(est_auto, est_never) and np.all(auto.rig_offset == 0.0)
     shifted = _offset_right_images(rights, K)
     auto = StereoOdometry(K, b)
