@@ -169,11 +169,13 @@ POLICIES = {
     "paper": {"verification": {"ransac_min_matches": 8, "early_stop_tau_factor": None,
                                "screen_fraction": None}},
     "no_screen": {"verification": {"screen_fraction": None}},
+    "early_stop_3": {"verification": {"early_stop_tau_factor": 3.0}},
     "default": {},
 }
 """Verification policies timed on the same queries: the paper's (every candidate matched,
-RANSAC from 8 matches), the default without row screening, and the default (RANSAC only where
-it can matter, early stop, row screening)."""
+RANSAC from 8 matches), the default without row screening (similarity order), the default
+with an early stop at 3 x tau (on by default until the screened walk), and the default (RANSAC
+only where it can matter; row screening: every candidate's sample, then by sampled matches)."""
 
 
 def scaling_run(globals_real, locals_real, n_frames: int, verify_every: int, seed=0) -> dict:

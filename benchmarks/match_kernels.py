@@ -6,7 +6,8 @@
   available: an overlapping one and a non-loop one): the project's `ratio_match` (numpy
   BLAS), its matrix product alone, OpenCV's BFMatcher.knnMatch and torch mm + topk; GFLOP/s
   of the product. Then the alternatives measured and not adopted: the int8 x int8 -> int32
-  (torch._int_mm, exact) and bf16 (torch, AMX where present) products alone, the two row
+  (torch._int_mm, exact; ONNX Runtime's MatMulInteger, exact) and bf16 (torch, AMX where
+  present) products alone, the two row
   passes (argmax, max) any exact 2-NN needs after the product, and `bf16_screened`, an exact
   matcher built on the bf16 product (per-row error bound, `ratio_match` re-check of the rows
   it leaves undecided; asserted to give `ratio_match`'s pairs) timed against `ratio_match`.
@@ -103,9 +104,34 @@ def real_pairs(rng) -> dict[str, tuple[np.ndarray, np.ndarray]]:
             "kitti seq1 0 vs seq2 0 (non-loop)": (q, desc("seq2", 0))}
 
 
+def _ort_int8_product():
+    """ONNX Runtime MatMulInteger (uint8 query with zero point 128 x int8 stored -> int32),
+    one thread: MLAS has AVX2 u8 x s8 kernels where torch's int8 product has none."""
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    a = helper.make_tensor_value_info("a", TensorProto.UINT8, [None, None])
+    b = helper.make_tensor_value_info("b", TensorProto.INT8, [None, None])
+    y = helper.make_tensor_value_info("y", TensorProto.INT32, [None, None])
+    zero = helper.make_tensor("za", TensorProto.UINT8, [], [128])
+    graph = helper.make_graph([helper.make_node("MatMulInteger", ["a", "b", "za"], ["y"])],
+                              "int8_product", [a, b], [y], initializer=[zero])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = opts.inter_op_num_threads = 1
+    sess = ort.InferenceSession(model.SerializeToString(), opts,
+                                providers=["CPUExecutionProvider"])
+    return lambda qa, mb: sess.run(None, {"a": qa, "b": mb})[0]
+
+
 def product_kernels(q: np.ndarray, m: np.ndarray) -> dict:
     """The pieces of an exact 2-NN: products (float32 / int8 / bf16) and the row passes."""
     sim = q @ m.T
+    ort_mm = _ort_int8_product()
+    qa = (np.rint(q * 127).astype(np.int16) + 128).astype(np.uint8)
+    mt = np.ascontiguousarray(np.rint(m * 127).astype(np.int8).T)
+    exact = (qa.astype(np.int32) - 128) @ mt.astype(np.int32)
+    assert np.array_equal(ort_mm(qa, mt), exact)  # an exact integer product
     bf = cv2.BFMatcher(cv2.NORM_L2)
     tq, tm = torch.from_numpy(q), torch.from_numpy(m)
     q8, m8 = (torch.from_numpy(np.rint(x * 127).astype(np.int8)) for x in (q, m))
@@ -114,6 +140,7 @@ def product_kernels(q: np.ndarray, m: np.ndarray) -> dict:
         "argmax_pass_ms": ms(lambda: sim.argmax(axis=1)),
         "max_pass_ms": ms(lambda: sim.max(axis=1)),
         "int8_int_mm_product_ms": ms(lambda: torch._int_mm(q8, m8.T)),
+        "int8_onnxruntime_product_ms": ms(lambda: ort_mm(qa, mt)),
         "bf16_product_ms": ms(lambda: qb @ mb.T),
         "cv2_bfmatcher_knn_ms": ms(lambda: bf.knnMatch(q, m, k=2)),
         "torch_mm_topk_ms": ms(lambda: torch.topk(tq @ tm.T, 2, dim=1)),

@@ -2,12 +2,14 @@
 
 Pool: the detector's local features (default extractor) of every KITTI snippet frame (seq1 =
 KITTI 06, seq2 = KITTI 01) and of the four EuRoC loop-pair images. Query sets, 5 candidates
-each, verified through LoopDetector.verify_candidates in global-similarity order as a query is:
+each, verified through LoopDetector.verify_candidates as a query is (with screening: every
+candidate's sample first, then by sampled matches):
 - revisit: frame k against 5 consecutive frames k + 6 .. k + 10 of its own snippet (a place
   seen again; most candidates verify);
 - new place: frame k against 5 frames of the other snippet (nothing verifies);
 - random: 5 frames drawn from the pool (the 52,480-frame benchmark's pairing).
-For each screen_fraction (None = every row, the previous default) it reports match + RANSAC
+For each screen_fraction (None = every row, in similarity order), and for 0.3 with the early
+stop at 3 x tau (the default until the screened walk), it reports match + RANSAC
 ms per query (mean / p95), and against None: the share of queries with the same kept candidate
 and inlier count, the same verified decision (>= tau), and candidates screened out that had
 the matches they were screened for (the loss alpha bounds). EuRoC img_0/img_1 and img_2/img_3 inliers
@@ -76,8 +78,9 @@ def query_sets(groups: dict[str, list[int]], rng: np.random.Generator) -> dict[s
     return sets
 
 
-def run_policy(fraction, feats, db, sets, repeats: int) -> dict:
-    cfg = DetectorConfig.model_validate({"verification": {"screen_fraction": fraction}})
+def run_policy(fraction, feats, db, sets, repeats: int, early_stop: float | None = None) -> dict:
+    cfg = DetectorConfig.model_validate({"verification": {"screen_fraction": fraction,
+                                                          "early_stop_tau_factor": early_stop}})
     det = LoopDetector(cfg, fps=10.0, extractor=object())
     out = {}
     for name, queries in sets.items():
@@ -114,14 +117,14 @@ def main(argv: list[str] | None = None) -> dict:
         db.push(i, np.ones(1, np.float32), lf)
     stored = [db.local(i) for i in range(len(feats))]
     sets = query_sets(groups, np.random.default_rng(0))
-    policies = [None, *args.fractions]
-    results = {str(f): run_policy(f, feats, db, sets, args.repeats) for f in policies}
-    ref = results["None"]
+    policies = [(None, None), *((f, None) for f in args.fractions), (0.3, 3.0)]
+    results = {f"{f}/{e}": run_policy(f, feats, db, sets, args.repeats, e) for f, e in policies}
+    ref = results["None/None"]
     rows = []
-    for f in policies:
-        row = {"screen_fraction": f}
+    for f, stop in policies:
+        row = {"screen_fraction": f, "early_stop_tau_factor": stop}
         for name in sets:
-            r = results[str(f)][name]
+            r = results[f"{f}/{stop}"][name]
             ms = np.asarray(r["ms"])
             same_best = np.mean([a["best"] == b["best"] and a["inliers"] == b["inliers"]
                                  for a, b in zip(r["kept"], ref[name]["kept"], strict=True)])
@@ -142,7 +145,7 @@ def main(argv: list[str] | None = None) -> dict:
                                min_matches=tau, screen=screen).n_inliers
             for a, b in ((1, 0), (0, 1), (3, 2), (2, 3), (0, 2))}
         rows.append(row)
-        print(f"fraction {f!s:5s} " + "  ".join(
+        print(f"fraction {f!s:5s} stop {stop!s:4s} " + "  ".join(
             f"{n}: {row[n]['ms_mean']:5.2f}/{row[n]['ms_p95']:5.2f} ms same {row[n]['same_kept']:.3f}"
             f" lost {row[n]['screened_yet_reaching_need']}" for n in sets)
             + f"  EuRoC {row['euroc_inliers']}", flush=True)

@@ -109,13 +109,14 @@ class VerificationConfig(_Strict):
         "matches it needs is dropped (a hypergeometric tail, data-independent; not tuned)",
     )
     early_stop_tau_factor: float | None = Field(
-        3.0,
+        None,
         ge=1.0,
-        description="stop verifying further candidates (global-similarity order) once one has "
-        ">= factor x tau inliers; None verifies all n (the paper). Chosen on synthetic towns "
-        "seeds 1 and 2 (strides 1 and 3): 3 is the smallest of 1.5 / 2 / 3 that kept their "
-        "recall, precision and recall at 100 % precision; it may keep a neighbouring frame "
-        "where a later candidate would have had more inliers",
+        description="stop verifying further candidates (in the walk's order: sampled matches "
+        "first) once one has >= factor x tau inliers; it may keep a neighbouring frame where "
+        "a later candidate has more inliers. None (default): every candidate that could "
+        "matter is verified, the paper's decision. It was 3 until 2026-12-18 (chosen with "
+        "synthetic seeds 1 and 2; seed 2 is test data now); without it the screened walk "
+        "costs 10-15 % more on revisit queries (benchmarks/match_screen.py, loop_detection.py)",
     )
 
 

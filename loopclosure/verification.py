@@ -143,6 +143,58 @@ def min_sample_passes(n_rows: int, n_sample: int, need: int, alpha: float) -> in
     return c
 
 
+@dataclass(frozen=True)
+class RowSample:
+    """The ratio-test matches of a seeded sample of the query's rows against one candidate:
+    `query_rows[k]` matches `match_cols[k]`; `rows` / `rest` are the sampled / other rows."""
+
+    rows: np.ndarray
+    rest: np.ndarray
+    query_rows: np.ndarray
+    match_cols: np.ndarray
+
+    @property
+    def n_matches(self) -> int:
+        return len(self.query_rows)
+
+
+def sample_ratio_match(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, fraction: float,
+                       seed: int = 0) -> RowSample | None:
+    """The ratio-test matches of the `screen_rows` sample; None where screening cannot apply
+    (no query rows, fewer than 2 stored features, or a sample of every row)."""
+    desc_q = np.asarray(desc_q, np.float32)
+    desc_m = np.asarray(desc_m, np.float32)
+    _check_pair(desc_q, desc_m)
+    if desc_q.shape[0] == 0 or desc_m.shape[0] < 2:
+        return None
+    rows, rest = screen_rows(desc_q.shape[0], float(fraction), int(seed))
+    if len(rest) == 0:
+        return None
+    q_s, best_s = _top2_pairs(desc_q[rows] @ desc_m.T, ratio, mutual=False)
+    return RowSample(rows, rest, rows[q_s], best_s)
+
+
+def complete_ratio_match(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, mutual: bool,
+                         need: int, alpha: float, sample: RowSample) -> tuple[np.ndarray, str]:
+    """Finish a sampled match: (the sample's pairs, why) when it holds fewer than the floor
+    `need` sets, else the pairs of `ratio_match` exactly (same rows, same order) and ""."""
+    n = desc_q.shape[0]
+    floor = min_sample_passes(n, len(sample.rows), need, float(alpha))
+    if sample.n_matches < floor:
+        pairs = np.stack([sample.query_rows, sample.match_cols], axis=1).astype(np.int64)
+        return pairs, (f"screened: {sample.n_matches} of {len(sample.rows)} sampled rows match "
+                       f"(< {floor} for {need} matches)")
+    if mutual:  # the column check needs every row: the full product
+        return ratio_match(desc_q, desc_m, ratio, mutual=True), ""
+    desc_q = np.asarray(desc_q, np.float32)
+    desc_m = np.asarray(desc_m, np.float32)
+    q_r, best_r = _top2_pairs(desc_q[sample.rest] @ desc_m.T, ratio, mutual=False)
+    q_all = np.concatenate([sample.query_rows, sample.rest[q_r]])
+    b_all = np.concatenate([sample.match_cols, best_r])
+    order = np.argsort(q_all, kind="stable")
+    return np.stack([q_all[order], b_all[order]], axis=1).astype(np.int64), ""
+
+
 def screened_ratio_match(
     desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, mutual: bool, need: int,
     fraction: float, alpha: float, seed: int = 0,
@@ -152,29 +204,10 @@ def screened_ratio_match(
     Returns (pairs, why screened out or ""). Screened out: the sample's pairs only. Otherwise
     the pairs equal `ratio_match`'s exactly (same rows, same order).
     """
-    desc_q = np.asarray(desc_q, np.float32)
-    desc_m = np.asarray(desc_m, np.float32)
-    _check_pair(desc_q, desc_m)
-    n = desc_q.shape[0]
-    if n == 0 or desc_m.shape[0] < 2:
-        return np.zeros((0, 2), np.int64), ""
-    rows, rest = screen_rows(n, float(fraction), int(seed))
-    if len(rest) == 0:
+    sample = sample_ratio_match(desc_q, desc_m, ratio, fraction, seed)
+    if sample is None:
         return ratio_match(desc_q, desc_m, ratio, mutual), ""
-    sim_s = desc_q[rows] @ desc_m.T
-    q_s, best_s = _top2_pairs(sim_s, ratio, mutual=False)
-    floor = min_sample_passes(n, len(rows), need, float(alpha))
-    if len(q_s) < floor:
-        pairs = np.stack([rows[q_s], best_s], axis=1).astype(np.int64)
-        return pairs, (f"screened: {len(q_s)} of {len(rows)} sampled rows match (< {floor} "
-                       f"for {need} matches)")
-    if mutual:  # the column check needs every row: the full product
-        return ratio_match(desc_q, desc_m, ratio, mutual=True), ""
-    q_r, best_r = _top2_pairs(desc_q[rest] @ desc_m.T, ratio, mutual=False)
-    q_all = np.concatenate([rows[q_s], rest[q_r]])
-    b_all = np.concatenate([best_s, best_r])
-    order = np.argsort(q_all, kind="stable")
-    return np.stack([q_all[order], b_all[order]], axis=1).astype(np.int64), ""
+    return complete_ratio_match(desc_q, desc_m, ratio, mutual, need, alpha, sample)
 
 
 # ------------------------------------------------------------------------- RANSAC
@@ -243,15 +276,20 @@ def verify(
     seed: int = 0,
     min_matches: int = MIN_POINTS_F,
     screen: tuple[float, float] | None = None,
+    sample: RowSample | None = None,
 ) -> Verification:
     """Ratio-test matching then RANSAC F between a query and one candidate.
 
     RANSAC runs only with >= max(min_matches, 8) matches (the detector's pre-checks).
     screen = (row fraction, alpha): first match a row sample and stop there when it shows
-    fewer than min_matches matches are likely (`screened_ratio_match`; then no RANSAC).
+    fewer than min_matches matches are likely (`screened_ratio_match`; then no RANSAC);
+    `sample`: that row sample, already matched (`sample_ratio_match`, same fraction).
     """
     t0 = time.perf_counter()
-    if screen is None or min_matches <= MIN_POINTS_F:
+    if sample is not None and screen is not None and min_matches > MIN_POINTS_F:
+        pairs, why = complete_ratio_match(query.descriptors, match.descriptors, matching.ratio,
+                                          matching.mutual, min_matches, screen[1], sample)
+    elif screen is None or min_matches <= MIN_POINTS_F:
         pairs, why = ratio_match(query.descriptors, match.descriptors, matching.ratio,
                                  matching.mutual), ""
     else:

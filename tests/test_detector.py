@@ -183,17 +183,21 @@ def test_row_screening_keeps_the_decisions():
 
 
 def test_early_stop_matches_fewer_candidates_and_keeps_the_loops(corridor_run):
-    det, results = corridor_run  # default: stop at 3 x tau inliers
-    stop = det.config.verification.early_stop_tau_factor * det.config.min_inliers
+    """early_stop_tau_factor 3 (off by default): once the walk (sampled matches first) has a
+    candidate with 3 x tau inliers the rest are not matched; the accepted revisit queries are
+    those of the default (every candidate that could matter verified), up to one."""
+    det, res_full = corridor_run
+    assert det.config.verification.early_stop_tau_factor is None  # the default: the paper
+    cfg = DetectorConfig.model_validate(
+        {"psi_s": 2.0, "verification": {"early_stop_tau_factor": 3.0}})
+    stop = 3.0 * cfg.min_inliers
+    _, results = _run(cfg)
     stopped = [r for r in results if any(c.status.startswith("not matched") for c in r.candidates)]
     assert stopped  # not vacuous
     for r in stopped:
-        k = next(i for i, c in enumerate(r.candidates) if c.status.startswith("not matched"))
-        assert max(c.n_inliers for c in r.candidates[:k]) >= stop
-        assert all(c.status.startswith("not matched") for c in r.candidates[k:])
-    full = DetectorConfig.model_validate(
-        {"psi_s": 2.0, "verification": {"early_stop_tau_factor": None}})
-    _, res_full = _run(full)
+        matched = [c for c in r.candidates if not c.status.startswith("not matched")]
+        assert max(c.n_inliers for c in matched) >= stop
+        assert sum(c.n_inliers >= stop for c in matched) == 1  # it stopped at the first
     ours = {r.query_index for r in results if r.accepted}
     theirs = {r.query_index for r in res_full if r.accepted}
     assert len(ours ^ theirs) <= 1  # the same revisit queries accepted, up to one
