@@ -32,7 +32,6 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
@@ -42,6 +41,7 @@ from loopclosure.splits import split_of
 from odometry.config import StereoVOConfig
 from odometry.stereo import StereoOdometry
 from slam.datasets.synthetic import make_sequence
+from slam.datasets.synthetic.rig_offset import offset_right_images
 from slam.run_folder import atomic_write_text
 
 RESULTS = REPO / "benchmarks" / "results" / "rig_offset_probe.json"
@@ -49,16 +49,6 @@ SELECT_SEEDS = (3, 4, 5, 6)
 #: (label, probe windows, fast gate px)
 VARIANTS = (("probe1", 1, None), ("probe2", 2, None), ("probe3", 3, None),
             ("probe3_fast0.3", 3, 0.3))
-
-
-def offset_right_images(rights: list[np.ndarray], K: np.ndarray) -> list[np.ndarray]:
-    """Right images resampled as by a rig offset c = (1, 1) px (principal point and focal)."""
-    h, w = rights[0].shape
-    u = np.arange(w, dtype=np.float32)
-    map_x = np.repeat((K[0, 2] + (u - K[0, 2] - 1.0) / (1 + 1.0 / K[0, 0]))[None], h, 0)
-    map_y = np.repeat(np.arange(h, dtype=np.float32)[:, None], w, 1)
-    return [cv2.remap(r, map_x.astype(np.float32), map_y, cv2.INTER_CUBIC,
-                      borderMode=cv2.BORDER_REPLICATE) for r in rights]
 
 
 def drift(est: np.ndarray, gt: np.ndarray) -> dict:

@@ -18,6 +18,7 @@ from odometry.geometry import (
     so3_log,
 )
 from odometry.stereo import StereoOdometry
+from slam.datasets.synthetic.rig_offset import offset_right_images
 
 # -- a tiny ray-cast world: textured ground, two walls, far wall; exact poses ---------------
 
@@ -264,16 +265,6 @@ def test_kitti_default_vo_raw_drift():
     assert 0.5 < runs["seq2"][3][0] < 1.6  # the offset the true motion asks for is about 1 px
 
 
-def _offset_right_images(rights, K):
-    """Right images resampled as by a rig offset c = (1, 1) px (principal point and focal)."""
-    h, w = rights[0].shape
-    u = np.arange(w, dtype=np.float32)
-    map_x = np.repeat((K[0, 2] + (u - K[0, 2] - 1.0) / (1 + 1.0 / K[0, 0]))[None], h, 0)
-    map_y = np.repeat(np.arange(h, dtype=np.float32)[:, None], w, 1)
-    return [cv2.remap(r, map_x.astype(np.float32), map_y, cv2.INTER_CUBIC,
-                      borderMode=cv2.BORDER_REPLICATE) for r in rights]
-
-
 def test_auto_rig_offset_leaves_an_offset_free_rig_alone_and_finds_an_injected_one():
     """auto on the offset-free corridor: the probe window(s), then off, poses identical to never
     estimating; on right images shifted as by c = (1, 1) px it starts estimating and the
@@ -287,7 +278,7 @@ def test_auto_rig_offset_leaves_an_offset_free_rig_alone_and_finds_an_injected_o
     probes = StereoVOConfig().local_ba.rig_offset_probe_windows
     assert auto.window.probe_windows == probes and auto.window.offset_status == "off"
     assert np.array_equal(est_auto, est_never) and np.all(auto.rig_offset == 0.0)
-    shifted = _offset_right_images(rights, K)
+    shifted = offset_right_images(rights, K)
     auto = StereoOdometry(K, b)
     est, _ = run_stereo(auto, lefts, shifted)
     assert auto.window.offset_status == "estimating"
@@ -462,7 +453,7 @@ def test_injected_rig_offset_is_estimated_and_removed():
     error): the window BA finds it and the drift stays at the clean level; without the
     estimate (or without the window) the translation is stretched by several per cent."""
     K, b, gt, lefts, rights = corridor_sequence(n=30)
-    shifted = _offset_right_images(rights, K)
+    shifted = offset_right_images(rights, K)
     vo = StereoOdometry(K, b, StereoVOConfig.model_validate(OFFSET_VO))
     est, steps = run_stereo(vo, lefts, shifted)
     assert all(s.ok for s in steps)
