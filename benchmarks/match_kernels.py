@@ -10,7 +10,9 @@
   present) products alone, the two row
   passes (argmax, max) any exact 2-NN needs after the product, and `bf16_screened`, an exact
   matcher built on the bf16 product (per-row error bound, `ratio_match` re-check of the rows
-  it leaves undecided; asserted to give `ratio_match`'s pairs) timed against `ratio_match`.
+  it leaves undecided; asserted to give `ratio_match`'s pairs) timed against `ratio_match`;
+  `int8_onnxruntime_screened` likewise on ONNX Runtime's int8 product against the local
+  store's int8 codes (asserted to give `ratio_match`'s pairs on the decoded codes).
 - `findFundamentalMat` (the detector's RANSAC config) on n point pairs, half of them on a
   true epipolar geometry and half random, and on all-random pairs (non-loops).
 - The top-N feature cap on the held-out EuRoC loop pairs: inliers at N = 1000 and 400, and
@@ -87,6 +89,37 @@ def bf16_screened(q: np.ndarray, m: np.ndarray, ratio: float = 0.7) -> np.ndarra
     return out[np.argsort(out[:, 0], kind="stable")]
 
 
+def int8_screened(q: np.ndarray, codes: np.ndarray, ort_mm, ratio: float = 0.7) -> np.ndarray:
+    """Ratio-test pairs against stored int8 codes (the local store's; decoded they are
+    codes / |codes|) from ONNX Runtime's exact integer product with the query rounded to
+    int8: |s - codes.q8 / 127^2| <= max_j |1 - |codes_j| / 127| + |q - q8 / 127| (1 + that),
+    so a row is decided when no similarity within that bound could change its test, else it
+    is re-checked by ratio_match on the decoded codes."""
+    stored = codes.astype(np.float32)
+    norms = np.maximum(np.linalg.norm(stored, axis=1), 1e-12)
+    stored /= norms[:, None]
+    q8 = np.clip(np.rint(q * 127.0), -127, 127)
+    prod = ort_mm((q8 + 128).astype(np.uint8), np.ascontiguousarray(codes.T))
+    dev = float(np.max(np.abs(1.0 - norms / 127.0)))
+    eps = dev + np.linalg.norm(q - q8 / 127.0, axis=1) * (1.0 + dev) + 1e-5
+    rows = np.arange(len(q))
+    best = prod.argmax(1)
+    s1 = prod[rows, best] / 127.0**2
+    prod[rows, best] = np.iinfo(np.int32).min
+    s2 = prod.max(1) / 127.0**2
+    r2 = ratio * ratio
+
+    def fails(a, b):
+        return np.maximum(1 - a, 0) >= r2 * np.maximum(1 - b, 0)
+
+    s1_exact = np.einsum("ij,ij->i", q, stored[best])  # the float path's value, if best is it
+    sure = (s1 - s2 > 2 * eps) & ~fails(s1_exact - 1e-5, s2 + eps)
+    undecided = np.nonzero(~sure & ~fails(s1 + eps, s2 - eps))[0]
+    exact = ratio_match(q[undecided], stored, ratio)
+    out = np.r_[np.c_[rows[sure], best[sure]], np.c_[undecided[exact[:, 0]], exact[:, 1]]]
+    return out[np.argsort(out[:, 0], kind="stable")]
+
+
 def real_pairs(rng) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Descriptors of a KITTI loop-like pair (seq1 frames 0, 2) and a non-loop pair (seq1 0
     vs seq2 0), 1000 features each; random unit vectors without the data."""
@@ -150,12 +183,20 @@ def product_kernels(q: np.ndarray, m: np.ndarray) -> dict:
 def nn_kernels(rng) -> dict:
     """Per candidate: the matchers and, for the first pair, the product / pass kernels."""
     out = {}
+    ort_mm = _ort_int8_product()
     for k, (name, (q, m)) in enumerate(real_pairs(rng).items()):
         assert np.array_equal(bf16_screened(q, m), ratio_match(q, m, 0.7))
+        codes = np.clip(np.rint(m * 127.0), -127, 127).astype(np.int8)  # as the local store
+        decoded = codes.astype(np.float32)
+        decoded /= np.maximum(np.linalg.norm(decoded, axis=1, keepdims=True), 1e-12)
+        assert np.array_equal(int8_screened(q, codes, ort_mm), ratio_match(q, decoded, 0.7))
         row = {"n_query_features": len(q), "n_stored_features": len(m),
                "ratio_matches": len(ratio_match(q, m, 0.7)),
                "ratio_match_ms": ms(lambda q=q, m=m: ratio_match(q, m, 0.7)),
                "bf16_screened_ms": ms(lambda q=q, m=m: bf16_screened(q, m)),
+               "ratio_match_int8_store_ms": ms(lambda q=q, d=decoded: ratio_match(q, d, 0.7)),
+               "int8_onnxruntime_screened_ms": ms(
+                   lambda q=q, c=codes: int8_screened(q, c, ort_mm)),
                "matmul_only_ms": ms(lambda q=q, m=m: q @ m.T)}
         if k == 0:
             row.update(product_kernels(q, m))
