@@ -63,6 +63,9 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
         ("synthetic/seed3", "synthetic/seed4", "vpr_corridor/select"),
     "stereo_vo.output = relative (loop-corrected ATE of `fildslam run`; odometry/config.py)":
         ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6"),
+    "stereo_vo.output = auto: latest once a rig offset is estimated "
+    "(benchmarks/vo_output_select.py, the towns with an injected offset)":
+        ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6"),
     "stereo_vo.local_ba.rig_offset_gate_px = 0.1 (probe |c0| without / with a 1 px offset; "
     "seeds 1 and 2 were measured too, before this entry: fit and test)":
         ("synthetic/seed3",),

@@ -187,14 +187,17 @@ class StereoVOConfig(BaseModel):
         "chosen on the seed-1 synthetic world for unit median normalised error",
     )
     local_ba: LocalBAConfig = Field(default_factory=LocalBAConfig)
-    output: Literal["latest", "relative"] = Field(
-        "relative",
+    output: Literal["latest", "relative", "auto"] = Field(
+        "auto",
         description="'latest': report the window's newest pose (its corrections of older "
-        "frames enter the step); 'relative': chain the window's keyframe-to-keyframe motions. "
-        "Chosen on the select worlds by the loop-corrected ATE (`fildslam run`, stereo + LiDAR "
-        "loop poses, synthetic seeds 3-6; seed 1 too): relative 0.066 / 0.063 / 0.079 / 0.094 "
-        "(0.068) m against latest 0.052 / 0.087 / 0.108 / 0.099 (0.062) m, although latest "
-        "has the lower odometry ATE on every world and on the KITTI snippets (docs/RESULTS.md)",
+        "frames enter the step); 'relative': chain the window's keyframe-to-keyframe motions; "
+        "'auto': relative until the window estimates a rig offset, latest from then on. "
+        "Chosen on the select towns (seeds 3-6) by the loop-corrected ATE of `fildslam run` "
+        "(stereo + LiDAR loop poses): on clean rigs relative 0.066 / 0.063 / 0.079 / 0.094 m "
+        "against latest 0.052 / 0.087 / 0.108 / 0.099 m (auto is relative there: the offset "
+        "is never estimated); with a (1, 1) px offset auto = latest 0.184 / 0.128 / 0.181 / "
+        "0.255 m against relative 0.270 / 0.142 / 0.234 / 0.342 m "
+        "(benchmarks/vo_output_select.py, docs/RESULTS.md)",
     )
     track_against_map: bool = Field(
         True, description="track against the window's refined points where it has them"

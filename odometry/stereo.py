@@ -17,7 +17,8 @@ window (moving cars). Non-keyframes track against the window's refined points wh
 them. `output="latest"` reports the newest BA pose (each step is the move from the pose
 reported for the previous frame to it, the window's corrections included); "relative"
 chains the window's keyframe-to-keyframe motions instead (smoother steps, no retroactive
-correction).
+correction); "auto" is relative until the window estimates a rig offset, latest from then
+on (the offset's estimate converges over many windows, and latest carries that in).
 
 Covariance (GTSAM Pose3 order (rx, ry, rz, tx, ty, tz), right perturbation, in the current
 camera's frame): a step without a window solve has the two-view covariance times
@@ -195,7 +196,7 @@ class StereoOdometry:
             upd = self._keyframe(index, T_w_curr, timings)
             if upd is not None:
                 T_w_curr = upd.T_w_c
-                if cfg.output == "relative" and kf_then is not None:
+                if self._relative_output() and kf_then is not None:
                     self._D = se3_orthonormalize(D_prev @ kf_then @ se3_inverse(upd.T_w_prev))
                 if chained:  # the window's keyframe-to-keyframe motion replaces the
                     # front-end steps since the last keyframe: their errors enter this step
@@ -219,6 +220,12 @@ class StereoOdometry:
                             timings_ms=_total(timings, t0))
 
     # -- internals -------------------------------------------------------------------------
+
+    def _relative_output(self) -> bool:
+        """'relative' output for this keyframe ('auto': until the rig offset is estimated)."""
+        out = self.config.output
+        return out == "relative" or (out == "auto" and
+                                     self.window.offset_status != "estimating")
 
     def _track_and_estimate(self, pyr_l: np.ndarray, pyr_r: np.ndarray, T_pred: np.ndarray,
                             guess: np.ndarray, index: int, timings: dict[str, float]):

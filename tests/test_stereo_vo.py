@@ -265,6 +265,32 @@ def test_kitti_default_vo_raw_drift():
     assert 0.5 < runs["seq2"][3][0] < 1.6  # the offset the true motion asks for is about 1 px
 
 
+def test_auto_output_is_relative_until_the_offset_is_estimated_then_latest():
+    """output auto: on the clean corridor (offset never estimated) relative's poses bit for
+    bit; on the shifted corridor relative's steps before the keyframe that starts the offset
+    estimate and latest's from it on (the output mode only changes what is reported)."""
+    K, b, _gt, lefts, rights = corridor_sequence(n=30)
+
+    def steps(output, images):
+        vo = StereoOdometry(K, b, StereoVOConfig(output=output))
+        out, start = [], None
+        for i, (left, right) in enumerate(zip(lefts, images, strict=True)):
+            out.append(vo.step(left, right, i).T_prev_curr)
+            if start is None and vo.window.offset_status == "estimating":
+                start = i
+        return np.array(out), start
+
+    auto, start = steps("auto", rights)
+    assert start is None and np.array_equal(auto, steps("relative", rights)[0])
+    shifted = offset_right_images(rights, K)
+    auto, start = steps("auto", shifted)
+    relative, latest = steps("relative", shifted)[0], steps("latest", shifted)[0]
+    assert start is not None and 3 <= start < len(lefts) - 5
+    assert np.array_equal(auto[:start], relative[:start])
+    np.testing.assert_allclose(auto[start:], latest[start:], atol=1e-9)  # up to rounding
+    assert not np.allclose(auto[start:], relative[start:])
+
+
 def test_auto_rig_offset_leaves_an_offset_free_rig_alone_and_finds_an_injected_one():
     """auto on the offset-free corridor: the probe window(s), then off, poses identical to never
     estimating; on right images shifted as by c = (1, 1) px it starts estimating and the
