@@ -69,7 +69,9 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "stereo_vo.local_ba.rig_offset_gate_px = 0.1 (probe |c0| without / with a 1 px offset; "
     "seeds 1 and 2 were measured too, before this entry: fit and test)":
         ("synthetic/seed3",),
-    "stereo_vo.local_ba.rig_offset_probe_windows = 1 (benchmarks/rig_offset_probe.py)":
+    "stereo_vo.local_ba.rig_offset_fast_gate_px = 0.3 (benchmarks/rig_offset_probe.py)":
+        ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6"),
+    "stereo_vo.local_ba.rig_offset_gain_min = 0.1 (benchmarks/rig_offset_gain.py)":
         ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6"),
 }
 
