@@ -71,7 +71,7 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
         ("synthetic/seed3",),
     "stereo_vo.local_ba.rig_offset_fast_gate_px = 0.3 (benchmarks/rig_offset_probe.py)":
         ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6"),
-    "stereo_vo.local_ba.rig_offset_gain_min = 0.1 (benchmarks/rig_offset_gain.py)":
+    "stereo_vo.local_ba.rig_offset_gain_min = 0.1 (benchmarks/rig_offset_probe.py --gain-sweep)":
         ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6"),
 }
 

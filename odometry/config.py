@@ -118,9 +118,9 @@ class LocalBAConfig(BaseModel):
     rig_offset_gain_min: float = Field(
         0.1, gt=0, le=1,
         description="'running': gain 1/n of the n-th estimating window, never below this. "
-        "Chosen on the select towns 3-6 with a (1, 1) px offset (benchmarks/rig_offset_gain.py"
-        ", lowest mean t_rel of 0.05 / 0.1 / 0.2 / 0.35 / 0.5 and the window mode); it was 0.2, "
-        "from seeds 1-3 (seed 2 is test data now)",
+        "Chosen on the select towns 3-6 with a (1, 1) px offset (benchmarks/rig_offset_probe.py "
+        "--gain-sweep: lowest mean t_rel of 0.05 / 0.1 / 0.2 / 0.35 / 0.5 and the window mode); "
+        "it was 0.2, from seeds 1-3 (seed 2 is test data now)",
     )
     rig_offset_window_sigma_px: float = Field(
         1.0, gt=0,
