@@ -286,9 +286,10 @@ def verify(
     `sample`: that row sample, already matched (`sample_ratio_match`, same fraction).
     """
     t0 = time.perf_counter()
-    if sample is not None and screen is not None and min_matches > MIN_POINTS_F:
+    if sample is not None and screen is not None:  # below 8 matches nothing is screened:
+        need = min_matches if min_matches > MIN_POINTS_F else 0  # need 0 sets floor 0
         pairs, why = complete_ratio_match(query.descriptors, match.descriptors, matching.ratio,
-                                          matching.mutual, min_matches, screen[1], sample)
+                                          matching.mutual, need, screen[1], sample)
     elif screen is None or min_matches <= MIN_POINTS_F:
         pairs, why = ratio_match(query.descriptors, match.descriptors, matching.ratio,
                                  matching.mutual), ""

@@ -13,6 +13,7 @@ from loopclosure.verification import (
     estimate_fundamental,
     min_sample_passes,
     ratio_match,
+    sample_ratio_match,
     sampson_errors,
     screen_rows,
     screened_ratio_match,
@@ -170,6 +171,24 @@ def test_screened_match_stops_on_a_pair_without_matches():
     m = LocalFeatures(np.zeros((800, 2), np.float32), b, np.ones(800, np.float32))
     ver = verify(q, m, MatchingConfig(), RansacConfig(), min_matches=30, screen=(0.3, 1e-3))
     assert ver.F is None and ver.n_inliers == 0 and ver.ransac_skipped.startswith("screened")
+
+
+def test_a_precomputed_sample_is_completed_and_never_screens_below_eight_matches():
+    """verify(sample=...) reuses the detector's row sample: at need 30 it screens as
+    screened_ratio_match does; at min_matches 8 (nothing screened) its pairs are the full
+    match's, even where the sample alone would have been screened out."""
+    a, b, _ = _planted(1000, 2, seed=8)
+    q = LocalFeatures(np.zeros((1000, 2), np.float32), a, np.ones(1000, np.float32))
+    m = LocalFeatures(np.zeros((800, 2), np.float32), b, np.ones(800, np.float32))
+    sample = sample_ratio_match(a, b, 0.7, 0.3)
+    ver = verify(q, m, MatchingConfig(), RansacConfig(), min_matches=30, screen=(0.3, 1e-3),
+                 sample=sample)
+    assert ver.ransac_skipped.startswith("screened")
+    for alpha in (1e-3, 0.49):
+        ver = verify(q, m, MatchingConfig(), RansacConfig(), min_matches=8,
+                     screen=(0.3, alpha), sample=sample)
+        assert not ver.ransac_skipped.startswith("screened")
+        assert np.array_equal(ver.matches, ratio_match(a, b, 0.7))
 
 
 def test_screen_floor_is_the_hypergeometric_quantile():
