@@ -23,6 +23,7 @@ Updates benchmarks/results/detector_splits.json: one entry per heads file (`runs
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import platform
 import sys
@@ -128,6 +129,11 @@ def gather_euroc(cfg: DetectorConfig) -> dict:
                       "inliers": v.n_inliers, "size": [int(imgs[b].shape[1]),
                                                        int(imgs[b].shape[0])]})
     return {"pairs": pairs}
+
+
+def file_sha256(path: Path) -> str:
+    """Content hash of a heads file, so a run names the exact file it measured."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def score(rule: str, n: int, k: int, size, threshold_px: float) -> float:
@@ -251,7 +257,8 @@ def main(argv: list[str] | None = None) -> dict:
     label = args.label or ("shipped" if args.heads is None else args.heads.stem)
     saved = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"runs": {}}
     run = saved["runs"].get(label, {"results": {}})
-    run.update({"heads": str(heads_file), "heads_fit_items": meta.get("fit_items"),
+    run.update({"heads": str(heads_file), "heads_sha256": file_sha256(heads_file),
+                "heads_fit_items": meta.get("fit_items"),
                 "heads_sources": meta.get("attention_training", {}).get("sources")})
     run["results"].update({name: {"split": split_of(name), **results[name]} for name in names})
     saved["runs"][label] = run

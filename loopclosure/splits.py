@@ -19,8 +19,11 @@ from typing import Literal
 
 Split = Literal["fit", "select", "test"]
 
-#: vpr_corridor places (reference indices) of the select half; the rest is test.
-VPR_SELECT_PLACES = range(55)
+#: vpr_corridor places (reference indices) of the fit and select parts; the rest (55-110)
+#: is test. The fit part was carved out of the select half (0-54) on 2026-12-21 so that the
+#: heads see one real indoor scene; the test half did not change.
+VPR_FIT_PLACES = range(28)
+VPR_SELECT_PLACES = range(28, 55)
 
 
 @dataclass(frozen=True)
@@ -37,12 +40,15 @@ ITEMS: tuple[DataItem, ...] = (
              "synthetic town seed 1, first lap (`fildslam synth --seed 1`): attention + PCA"),
     DataItem("kitti_snippets/seq1", "fit",
              "KITTI 06 frames 0-50, left images (real, outdoor): attention + PCA"),
+    DataItem("vpr_corridor/fit", "fit",
+             "vpr_corridor places 0-27, both traverses (real, indoor, 160x120): attention + "
+             "PCA, one class per 3 places"),
     DataItem("synthetic/seed3", "select", "synthetic town seed 3, 600 frames, 121 loop queries"),
     DataItem("synthetic/seed4", "select", "synthetic town seed 4, 600 frames"),
     DataItem("synthetic/seed5", "select", "synthetic town seed 5, 600 frames (VO choices)"),
     DataItem("synthetic/seed6", "select", "synthetic town seed 6, 600 frames (VO choices)"),
     DataItem("vpr_corridor/select", "select",
-             "vpr_corridor as a two-traverse sequence, places 0-54 (real, indoor, 160x120)"),
+             "vpr_corridor as a two-traverse sequence, places 28-54 (real, indoor, 160x120)"),
     DataItem("synthetic/seed0", "test", "synthetic town seed 0 (the demo's and the tests')"),
     DataItem("synthetic/seed2", "test", "synthetic town seed 2"),
     DataItem("vpr_corridor/test", "test",
@@ -90,8 +96,10 @@ def split_of(name: str) -> Split:
 
 
 def vpr_places(split: Split) -> list[int]:
-    """vpr_corridor reference indices of the select or test half."""
+    """vpr_corridor reference indices of the fit, select or test part."""
     if split == "fit":
-        return []
-    selected = set(VPR_SELECT_PLACES)
-    return [i for i in range(111) if (i in selected) == (split == "select")]
+        return list(VPR_FIT_PLACES)
+    if split == "select":
+        return list(VPR_SELECT_PLACES)
+    taken = set(VPR_FIT_PLACES) | set(VPR_SELECT_PLACES)
+    return [i for i in range(111) if i not in taken]

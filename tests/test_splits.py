@@ -27,8 +27,9 @@ def test_every_item_has_one_split_and_every_split_is_used():
         assert splits.items(split), split
     with pytest.raises(KeyError, match="not a declared"):
         splits.split_of("kitti_snippets/seq9")
-    select, test = set(splits.vpr_places("select")), set(splits.vpr_places("test"))
-    assert not select & test and select | test == set(range(111))
+    fit, select, test = (set(splits.vpr_places(s)) for s in ("fit", "select", "test"))
+    assert not fit & select and not select & test and not fit & test
+    assert fit | select | test == set(range(111))
 
 
 @pytest.mark.xfail(strict=True, reason=(
@@ -51,6 +52,23 @@ def test_fitting_refuses_a_non_fit_item():
     check_fit_items(["synthetic/seed1", "kitti_snippets/seq1"])
     with pytest.raises(ValueError, match="synthetic/seed0"):
         check_fit_items(["synthetic/seed1", "synthetic/seed0"])
+
+
+def test_heads_training_reads_only_the_fit_places_of_the_corridor():
+    from conftest import shared_path
+    from loopclosure.features.fit import VPR_CHUNK, real_fit_items, vpr_fit_files
+
+    assert set(real_fit_items()) == set(splits.items("fit")) - {"synthetic/seed1"}
+    assert "vpr_corridor/fit" not in real_fit_items(("vpr_corridor/fit",))
+    with pytest.raises(ValueError, match="synthetic/seed0"):
+        real_fit_items(("synthetic/seed0",))
+    classes = vpr_fit_files(shared_path("vpr_corridor").parent)
+    fit = splits.vpr_places("fit")
+    assert len(classes) == math.ceil(len(fit) / VPR_CHUNK)
+    places = [int(f.stem) for files in classes for f in files]
+    assert sorted(set(places)) == fit  # each fit place, from both traverses
+    assert sorted({f.parent.name for files in classes for f in files}) == ["query", "ref"]
+    assert len(places) == 2 * len(fit)
 
 
 def test_every_choice_was_made_on_select_items():
