@@ -217,6 +217,26 @@ def evaluate(name: str, data: dict, threshold_px: float) -> dict:
             "nfa": fn(data, "nfa", [-x for x in NFAS], threshold_px)}
 
 
+def markdown_table(run: dict, tau: float) -> str:
+    """One row per set: split, recall and precision at the default tau, recall at 100 % P."""
+    header = (f"| set | split | recall at tau = {tau:g} | precision at tau = {tau:g} | "
+              "recall at 100 % P (loosest tau there) |")
+    lines = [header, "|---|---|---|---|---|"]
+    for name, r in run["results"].items():
+        curve = r["inliers"]["curve"]
+        at = next(o for o in curve if o["threshold"] == tau)
+        perfect = [o for o in curve if o["fp"] == 0]
+        best = max(perfect, key=lambda o: (o["recall"], -o["threshold"]), default=None)
+        if r["inliers"]["n_gt_queries"] == 0:
+            rec, r100 = "negatives only", f"{at['fp']} false loops"
+        else:
+            rec = f"{at['recall']:.3f}"
+            r100 = (f"{best['recall']:.3f} ({best['threshold']:g})" if best and best["recall"]
+                    else "0.000")
+        lines.append(f"| {name} | {r['split']} | {rec} | {at['precision']:.3f} | {r100} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--split", choices=["select", "test", "all"], default="all")
@@ -227,8 +247,15 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--work", type=Path, default=Path("/tmp/fildslam_splits"))
     parser.add_argument("--cache", type=Path, default=None,
                         help="JSON of gathered candidates to reuse / write")
+    parser.add_argument("--table", action="store_true",
+                        help="print the markdown table of the run LABEL (default shipped) "
+                             "from the results file and stop")
     args = parser.parse_args(argv)
     cfg = DetectorConfig()
+    if args.table:
+        run = json.loads(RESULTS.read_text())["runs"][args.label or "shipped"]
+        print(markdown_table(run, cfg.min_inliers))
+        return run
     if args.heads is not None:
         cfg = cfg.model_copy(update={"features": cfg.features.model_copy(
             update={"heads_path": args.heads})})

@@ -19,11 +19,8 @@ from typing import Literal
 
 Split = Literal["fit", "select", "test"]
 
-#: vpr_corridor places (reference indices) of the fit and select parts; the rest (55-110)
-#: is test. The fit part was carved out of the select half (0-54) on 2026-12-21 so that the
-#: heads see one real indoor scene; the test half did not change.
-VPR_FIT_PLACES = range(28)
-VPR_SELECT_PLACES = range(28, 55)
+#: vpr_corridor places (reference indices) of the select half; the rest is test.
+VPR_SELECT_PLACES = range(55)
 
 
 @dataclass(frozen=True)
@@ -38,17 +35,18 @@ class DataItem:
 ITEMS: tuple[DataItem, ...] = (
     DataItem("synthetic/seed1", "fit",
              "synthetic town seed 1, first lap (`fildslam synth --seed 1`): attention + PCA"),
+    DataItem("synthetic/seed7", "fit",
+             "synthetic town seed 7, first lap: a larger fit set, measured on select"),
+    DataItem("synthetic/seed8", "fit",
+             "synthetic town seed 8, first lap: a larger fit set, measured on select"),
     DataItem("kitti_snippets/seq1", "fit",
              "KITTI 06 frames 0-50, left images (real, outdoor): attention + PCA"),
-    DataItem("vpr_corridor/fit", "fit",
-             "vpr_corridor places 0-27, both traverses (real, indoor, 160x120): attention + "
-             "PCA, one class per 3 places"),
     DataItem("synthetic/seed3", "select", "synthetic town seed 3, 600 frames, 121 loop queries"),
     DataItem("synthetic/seed4", "select", "synthetic town seed 4, 600 frames"),
     DataItem("synthetic/seed5", "select", "synthetic town seed 5, 600 frames (VO choices)"),
     DataItem("synthetic/seed6", "select", "synthetic town seed 6, 600 frames (VO choices)"),
     DataItem("vpr_corridor/select", "select",
-             "vpr_corridor as a two-traverse sequence, places 28-54 (real, indoor, 160x120)"),
+             "vpr_corridor as a two-traverse sequence, places 0-54 (real, indoor, 160x120)"),
     DataItem("synthetic/seed0", "test", "synthetic town seed 0 (the demo's and the tests')"),
     DataItem("synthetic/seed2", "test", "synthetic town seed 2"),
     DataItem("vpr_corridor/test", "test",
@@ -60,11 +58,17 @@ ITEMS: tuple[DataItem, ...] = (
 )
 
 #: every choice made under this split and the items it was made on (all must be `select`).
-#: Not yet re-made under it (docs/RESULTS.md, "Honest model selection"): the shipped heads
-#: (trained with kitti_snippets/seq2 and the vpr_corridor references), tau = 30, the pooling
-#: and the local layer. (The early stop, chosen with seed 2, is off by default since the
+#: Not yet re-made under it (docs/RESULTS.md, "Honest model selection"): tau = 30, the
+#: pooling and the local layer. (The early stop, chosen with seed 2, is off by default since the
 #: screened walk: the paper's decision, nothing to choose.)
 SELECTIONS: dict[str, tuple[str, ...]] = {
+    "heads: attention trained 40 epochs on synthetic/seed1 + kitti_snippets/seq1 (mean "
+    "recall at 100 % precision over these 5 items 0.785; 20 epochs 0.774, 20 epochs with "
+    "seeds 7 and 8 too 0.752; benchmarks/results/detector_splits.json runs shipped, "
+    "heads_e20, heads_s178. Also vpr_corridor places 0-27 as fit data, measured against the "
+    "20-epoch heads on a select half of places 28-54 in commit ee64b9c: 0.775 vs 0.818)":
+        ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6",
+         "vpr_corridor/select"),
     "detector.acceptance.rule = inliers (nfa: recall at 100 % precision 0 on both towns)":
         ("synthetic/seed3", "synthetic/seed4", "vpr_corridor/select"),
     "stereo_vo.output = relative (loop-corrected ATE of `fildslam run`; odometry/config.py)":
@@ -96,10 +100,8 @@ def split_of(name: str) -> Split:
 
 
 def vpr_places(split: Split) -> list[int]:
-    """vpr_corridor reference indices of the fit, select or test part."""
+    """vpr_corridor reference indices of the select or test half."""
     if split == "fit":
-        return list(VPR_FIT_PLACES)
-    if split == "select":
-        return list(VPR_SELECT_PLACES)
-    taken = set(VPR_FIT_PLACES) | set(VPR_SELECT_PLACES)
-    return [i for i in range(111) if i not in taken]
+        return []
+    selected = set(VPR_SELECT_PLACES)
+    return [i for i in range(111) if (i in selected) == (split == "select")]

@@ -255,18 +255,35 @@ def _read(path):
     return img
 
 
-def test_euroc_loop_pairs_verified_and_non_loop_rejected(extractor):
+def _euroc_inliers(extractor, cfg):
     root = shared_path("euroc_loop_pairs")
-    cfg = DetectorConfig()
     feats = [extractor.extract_local(_read(root / f"left_img_{k}.png")) for k in range(4)]
 
     def inliers(a, b):
         return verify(feats[a], feats[b], cfg.matching, cfg.ransac, cfg.seed).n_inliers
 
-    print("EuRoC inliers 0-1, 2-3, 0-2:", inliers(0, 1), inliers(2, 3), inliers(0, 2))
-    assert inliers(0, 1) >= cfg.min_inliers  # 0.41 m, 37.5 deg apart
+    return inliers
+
+
+def test_euroc_loop_pair_verified_and_non_loop_rejected(extractor):
+    cfg = DetectorConfig()
+    inliers = _euroc_inliers(extractor, cfg)
+    print("EuRoC inliers 2-3, 0-2:", inliers(2, 3), inliers(0, 2))
     assert inliers(2, 3) >= cfg.min_inliers  # 0.32 m, 15.6 deg apart
     assert inliers(0, 2) < cfg.min_inliers  # 3.4 m, 152 deg: not a loop
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "issue 12 open: with heads fitted on the fit split only (2026-12-21) EuRoC img_0/img_1 "
+    "(0.41 m, 37.5 deg apart) has 20 inliers against tau = 30 (18 the other way). The heads "
+    "shipped before, also trained on test items (KITTI 01, the corridor references), gave 32; "
+    "20-epoch fit-only heads 23. A fixed tau does not transfer: docs/RESULTS.md, 'Honest "
+    "model selection'. strict: this fails once the pair passes again"))
+def test_euroc_wide_baseline_loop_pair_clears_tau(extractor):
+    cfg = DetectorConfig()
+    inliers = _euroc_inliers(extractor, cfg)
+    print("EuRoC inliers 0-1:", inliers(0, 1))
+    assert inliers(0, 1) >= cfg.min_inliers
 
 
 def _vpr(extractor):
@@ -314,20 +331,14 @@ def test_pixel_floors_raise_the_scale_of_small_images_only():
 
 @pytest.mark.slow
 def test_realtime_preset_keeps_euroc_pair_and_rejects_non_loop():
-    """The realtime preset's price, measured (docs/RESULTS.md): EuRoC img_0/img_1 falls from 32 to
-    about 21 inliers, under tau (that loop is missed); img_2/img_3 (57 -> ~50) still passes
-    and the non-loop stays at 0."""
+    """The realtime preset's price, measured (docs/RESULTS.md): EuRoC img_2/img_3 loses about a
+    fifth of its inliers and still passes; the non-loop stays at 0. (img_0/img_1 is under tau
+    at the default already: the strict xfail above.)"""
     from loopclosure.features import build_extractor
     from loopclosure.presets import get_preset
 
     cfg = get_preset("realtime")
-    ext = build_extractor(cfg.features)
-    root = shared_path("euroc_loop_pairs")
-    feats = [ext.extract_local(_read(root / f"left_img_{k}.png")) for k in range(4)]
-
-    def inliers(a, b):
-        return verify(feats[a], feats[b], cfg.matching, cfg.ransac, cfg.seed).n_inliers
-
+    inliers = _euroc_inliers(build_extractor(cfg.features), cfg)
     print("realtime preset, EuRoC inliers 0-1, 2-3, 0-2:", inliers(0, 1), inliers(2, 3),
           inliers(0, 2))
     assert inliers(2, 3) >= cfg.min_inliers

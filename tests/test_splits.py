@@ -27,17 +27,10 @@ def test_every_item_has_one_split_and_every_split_is_used():
         assert splits.items(split), split
     with pytest.raises(KeyError, match="not a declared"):
         splits.split_of("kitti_snippets/seq9")
-    fit, select, test = (set(splits.vpr_places(s)) for s in ("fit", "select", "test"))
-    assert not fit & select and not select & test and not fit & test
-    assert fit | select | test == set(range(111))
+    select, test = set(splits.vpr_places("select")), set(splits.vpr_places("test"))
+    assert not select & test and select | test == set(range(111))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known leak, issue 12 open: the shipped heads were trained before the split with "
-    "kitti_snippets/seq2 and the vpr_corridor references (test items). Heads fitted on the "
-    "fit split only are measured in benchmarks/results/detector_splits.json (runs.heads_fit; "
-    "vpr_corridor test recall at 100 % precision 0.125 -> 0.018, EuRoC img_1 -> img_0 23 -> 26 "
-    "inliers) and not shipped yet. strict: this fails as soon as refitted heads ship"))
 def test_shipped_heads_were_fitted_on_fit_items_only():
     meta = torch.load(HEADS, weights_only=True)["meta"]
     names = meta.get("fit_items")
@@ -46,29 +39,39 @@ def test_shipped_heads_were_fitted_on_fit_items_only():
         assert splits.split_of(name) == "fit", f"heads fitted on {name} ({splits.split_of(name)})"
 
 
+def test_the_published_split_results_are_of_the_shipped_heads():
+    """The README / RESULTS table (runs.shipped) measured this very file."""
+    import hashlib
+
+    run = json.loads(SPLIT_RESULTS.read_text())["runs"]["shipped"]
+    assert run["heads_sha256"] == hashlib.sha256(HEADS.read_bytes()).hexdigest()
+    assert set(run["results"]) == {i.name for i in splits.ITEMS if i.split != "fit"}
+
+
+def test_the_shipped_heads_won_on_the_select_split():
+    """Among the fit-only candidates measured in the results file, the shipped heads have the
+    best mean recall at 100 % precision over the select items (no test item decides)."""
+    runs = json.loads(SPLIT_RESULTS.read_text())["runs"]
+
+    def select_mean(run):
+        rs = [r["inliers"]["recall_at_100_precision"] for r in run["results"].values()
+              if r["split"] == "select"]
+        assert len(rs) == len(splits.items("select"))
+        return sum(rs) / len(rs)
+
+    candidates = {k: r for k, r in runs.items() if r.get("heads_fit_items") and "note" not in r
+                  and all(splits.split_of(n) == "fit" for n in r["heads_fit_items"])}
+    assert "shipped" in candidates and len(candidates) >= 3
+    best = max(candidates, key=lambda k: select_mean(candidates[k]))
+    assert candidates[best]["heads_sha256"] == candidates["shipped"]["heads_sha256"]
+
+
 def test_fitting_refuses_a_non_fit_item():
     from loopclosure.features.fit import check_fit_items
 
     check_fit_items(["synthetic/seed1", "kitti_snippets/seq1"])
     with pytest.raises(ValueError, match="synthetic/seed0"):
         check_fit_items(["synthetic/seed1", "synthetic/seed0"])
-
-
-def test_heads_training_reads_only_the_fit_places_of_the_corridor():
-    from conftest import shared_path
-    from loopclosure.features.fit import VPR_CHUNK, real_fit_items, vpr_fit_files
-
-    assert set(real_fit_items()) == set(splits.items("fit")) - {"synthetic/seed1"}
-    assert "vpr_corridor/fit" not in real_fit_items(("vpr_corridor/fit",))
-    with pytest.raises(ValueError, match="synthetic/seed0"):
-        real_fit_items(("synthetic/seed0",))
-    classes = vpr_fit_files(shared_path("vpr_corridor").parent)
-    fit = splits.vpr_places("fit")
-    assert len(classes) == math.ceil(len(fit) / VPR_CHUNK)
-    places = [int(f.stem) for files in classes for f in files]
-    assert sorted(set(places)) == fit  # each fit place, from both traverses
-    assert sorted({f.parent.name for files in classes for f in files}) == ["query", "ref"]
-    assert len(places) == 2 * len(fit)
 
 
 def test_every_choice_was_made_on_select_items():
