@@ -32,6 +32,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -256,9 +257,10 @@ def main(argv: list[str] | None = None) -> dict:
         run = json.loads(RESULTS.read_text())["runs"][args.label or "shipped"]
         print(markdown_table(run, cfg.min_inliers))
         return run
-    if args.heads is not None:
+    if args.heads is not None:  # the heads' own layer (a layer candidate carries its own)
+        layer = torch.load(args.heads, weights_only=True)["meta"].get("layer")
         cfg = cfg.model_copy(update={"features": cfg.features.model_copy(
-            update={"heads_path": args.heads})})
+            update={"heads_path": args.heads, "local_layer": layer})})
     names = [i.name for i in ITEMS if i.split != "fit" and args.split in ("all", i.split)]
     cache = {}
     if args.cache is not None and args.cache.is_file():
@@ -277,15 +279,13 @@ def main(argv: list[str] | None = None) -> dict:
             r = results[name][rule]
             print(f"  {name:24s} R@100P {r['recall_at_100_precision']:.3f}  "
                   f"(queries {r['n_gt_queries']}, max fp {r['max_fp']})")
-    import torch
-
     heads_file = args.heads or Path(cfg.features.heads_path or DEFAULT_HEADS)
     meta = torch.load(heads_file, weights_only=True)["meta"]
     label = args.label or ("shipped" if args.heads is None else args.heads.stem)
     saved = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"runs": {}}
     run = saved["runs"].get(label, {"results": {}})
     run.update({"heads": str(heads_file), "heads_sha256": file_sha256(heads_file),
-                "heads_fit_items": meta.get("fit_items"),
+                "heads_fit_items": meta.get("fit_items"), "heads_layer": meta.get("layer"),
                 "heads_sources": meta.get("attention_training", {}).get("sources")})
     run["results"].update({name: {"split": split_of(name), **results[name]} for name in names})
     saved["runs"][label] = run

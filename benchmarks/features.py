@@ -11,9 +11,10 @@
    (slam.threads.apply_thread_budget), alone, in sequence with an OpenCV (KLT) and a BLAS
    (descriptor product) stage as in the pipeline, and against a concurrent OpenCV + BLAS
    workload (another stage or process on the same cores).
-4. --accuracy: the measurements behind the chosen layers: vpr_corridor global recall@1 and
-   local matching on EuRoC loop pairs / KITTI snippet frames (kept from the last run if not
-   asked for).
+4. --accuracy: the measurements behind the chosen layers: vpr_corridor global recall@1 (all
+   queries, and the select and test halves; the global layer and pooling are chosen on
+   select) and local matching on EuRoC loop pairs / KITTI snippet frames (kept from the last
+   run if not asked for; `--only accuracy` runs this section alone).
 
     .venv/bin/python benchmarks/features.py [--repeats 24] [--rounds 3] [--accuracy]
                                             [--only setups runtimes equality budget]
@@ -43,6 +44,7 @@ import torch
 
 from loopclosure.features import FeatureConfig, build_extractor
 from loopclosure.features.extractor import resize
+from loopclosure.splits import vpr_places
 from loopclosure.types import LocalFeatures
 from slam.run_folder import atomic_write_text
 
@@ -148,14 +150,20 @@ def mutual_ratio(a: LocalFeatures, b: LocalFeatures, ratio: float = 0.7) -> tupl
     return int(ok.sum()), 0 if mask is None else int(mask.sum())
 
 
-def vpr_recall(cfg: FeatureConfig) -> float:
+def vpr_recall(cfg: FeatureConfig) -> dict[str, float]:
+    """Global recall@1 of the corridor queries against all references: over all queries and
+    over the select and test halves' queries (loopclosure/splits.py). Choices read select."""
     root = DATA / "vpr_corridor"
     gt = np.load(root / "ground_truth_new.npy", allow_pickle=True)
     ext = build_extractor(cfg)
     q, r = ([ext.extract_global(cv2.imread(str(f))) for f in sorted((root / d).glob("*.jpg"))]
             for d in ("query", "ref"))
     top = (np.stack(q) @ np.stack(r).T).argmax(axis=1)
-    return float(np.mean([top[int(i)] in list(refs) for i, refs in gt]))
+    hit = {int(i): top[int(i)] in list(refs) for i, refs in gt}
+    out = {"recall_at_1": float(np.mean(list(hit.values())))}
+    for split in ("select", "test"):
+        out[f"recall_at_1_{split}"] = float(np.mean([hit[i] for i in vpr_places(split)]))
+    return out
 
 
 def local_matching(cfg: FeatureConfig) -> dict:
@@ -176,7 +184,7 @@ def accuracy() -> dict:
         for pooling in ("gap", "gem"):
             cfg = FeatureConfig(global_layer=layer, pooling=pooling, global_scale=2.0)
             glob_rows.append({"layer": layer, "pooling": pooling, "global_scale": 2.0,
-                              "recall_at_1": vpr_recall(cfg)})
+                              **vpr_recall(cfg)})
             print(glob_rows[-1], flush=True)
     loc_rows = []
     for kw in ({"local_layer": "stage4", "heads_path": None}, {}, {"local_method": "sift"},
@@ -363,6 +371,10 @@ def thread_budget(repeats: int, rounds: int) -> list[dict]:
 
 
 def print_tables(result: dict) -> None:
+    for r in result.get("accuracy", {}).get("vpr_corridor_global", []):
+        print(f"global {r['layer']:7s} {r['pooling']:4s} vpr recall@1 all "
+              f"{r['recall_at_1']:.3f}, select {r.get('recall_at_1_select', float('nan')):.3f}, "
+              f"test {r.get('recall_at_1_test', float('nan')):.3f}")
     print(f"\n{'setup':36s} {'resolution':18s} {'global ms':>10s} {'local ms':>9s} {'N':>5s}")
     for r in result.get("timings", []):
         g = f"{r['global_ms']:.1f}" if "global_ms" in r else "-"
@@ -392,7 +404,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3,
                     help="round-robin rounds the repeats are split into (load drift)")
     ap.add_argument("--accuracy", action="store_true")
-    ap.add_argument("--only", nargs="+", choices=["setups", "runtimes", "equality", "budget"],
+    ap.add_argument("--only", nargs="+",
+                    choices=["setups", "runtimes", "equality", "budget", "accuracy"],
                     help="run only these sections (the others are kept from the last run)")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--worker-args", help=argparse.SUPPRESS)
@@ -419,7 +432,7 @@ def main() -> None:
         result["equality"] = equality()
     if "budget" in sections:
         result["thread_budget"] = thread_budget(args.repeats, args.rounds)
-    if args.accuracy:
+    if args.accuracy or "accuracy" in sections:
         result["accuracy"] = accuracy()
     result["load_average_at_end"] = os.getloadavg()
     print_tables(result)

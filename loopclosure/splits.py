@@ -58,8 +58,10 @@ ITEMS: tuple[DataItem, ...] = (
 )
 
 #: every choice made under this split and the items it was made on (all must be `select`).
-#: Not yet re-made under it (docs/RESULTS.md, "Honest model selection"): tau = 30, the
-#: pooling and the local layer. (The early stop, chosen with seed 2, is off by default since the
+#: Not yet re-made under it (docs/RESULTS.md, "Honest model selection"): tau = 30, the local
+#: layer (stage5; stage4 and stage6 heads are measured on select in detector_splits.json, and
+#: stage6 ties on the mean), and the backbone's input normalisation (ImageNet mean / std,
+#: loopclosure/features/backbones.py). (The early stop, chosen with seed 2, is off by default since the
 #: screened walk: the paper's decision, nothing to choose.)
 SELECTIONS: dict[str, tuple[str, ...]] = {
     "heads: attention trained 40 epochs on synthetic/seed1 + kitti_snippets/seq1 (mean "
@@ -69,6 +71,10 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "20-epoch heads on a select half of places 28-54 in commit ee64b9c: 0.775 vs 0.818)":
         ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6",
          "vpr_corridor/select"),
+    "features.global_layer = head, pooling = gem (recall@1 of the corridor's select queries "
+    "0.764; head + GAP 0.636, stage5 + GAP 0.618, stage6 + GeM 0.600; "
+    "benchmarks/features.py --only accuracy)":
+        ("vpr_corridor/select",),
     "detector.acceptance.rule = inliers (nfa: recall at 100 % precision 0 on both towns)":
         ("synthetic/seed3", "synthetic/seed4", "vpr_corridor/select"),
     "stereo_vo.output = relative (loop-corrected ATE of `fildslam run`; odometry/config.py)":

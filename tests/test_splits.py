@@ -49,8 +49,10 @@ def test_the_published_split_results_are_of_the_shipped_heads():
 
 
 def test_the_shipped_heads_won_on_the_select_split():
-    """Among the fit-only candidates measured in the results file, the shipped heads have the
-    best mean recall at 100 % precision over the select items (no test item decides)."""
+    """Among the fit-only candidates at the shipped local layer measured in the results file,
+    the shipped heads have the best mean recall at 100 % precision over the select items (no
+    test item decides). The layer itself is not a choice made under the split yet
+    (loopclosure/splits.py): other layers' runs are measured, not candidates."""
     runs = json.loads(SPLIT_RESULTS.read_text())["runs"]
 
     def select_mean(run):
@@ -59,7 +61,10 @@ def test_the_shipped_heads_won_on_the_select_split():
         assert len(rs) == len(splits.items("select"))
         return sum(rs) / len(rs)
 
+    layer = runs["shipped"]["heads_layer"]
+    assert layer == torch.load(HEADS, weights_only=True)["meta"]["layer"]
     candidates = {k: r for k, r in runs.items() if r.get("heads_fit_items") and "note" not in r
+                  and r["heads_layer"] == layer
                   and all(splits.split_of(n) == "fit" for n in r["heads_fit_items"])}
     assert "shipped" in candidates and len(candidates) >= 3
     best = max(candidates, key=lambda k: select_mean(candidates[k]))

@@ -6,10 +6,10 @@ pixels); cells scored by the attention head (or by feature L2 norm when no train
 weights exist), kept where score > threshold, capped at max_features by score, then
 L2 -> PCA -> L2.
 
-EfficientNet-Lite0 layers (chosen by measurement, benchmarks/features.py --accuracy):
-global = "head" (1280-d, stride 32, GeM): vpr_corridor recall@1 0.766 (stage6 0.649, stage5
-0.531); local = "stage5" (112 ch, stride 16): EuRoC true pairs 35 / 62 RANSAC inliers vs 7 / 40
-for stage4 and 0 for the non-pair; stage6 (stride 32) gave only 0 / 7.
+EfficientNet-Lite0 layers (benchmarks/features.py --accuracy): global = "head" (1280-d,
+stride 32, GeM), chosen on the vpr_corridor select queries (loopclosure/splits.py);
+local = "stage5" (112 ch, stride 16), chosen before the split on the EuRoC pairs (now a test
+item) and not re-chosen yet: docs/RESULTS.md, "Honest model selection", has the select runs.
 
 The backbone passes run through a runner (loopclosure/features/runtime.py): torch eager, or
 the same network exported to OpenVINO / ONNX Runtime (FeatureConfig.runtime; outputs equal

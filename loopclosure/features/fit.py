@@ -166,6 +166,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="frames of each drive used (its first lap: no place repeats)")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--backbone", default="efficientnet-lite0")
+    ap.add_argument("--local-layer", default=None,
+                    help="backbone tap of the local features (default: the backbone's)")
     ap.add_argument("--checkpoint", type=Path, default=None)
     ap.add_argument("--epochs", type=int, default=40,
                     help="training epochs: 40 was chosen on select against the paper's 20 "
@@ -179,7 +181,8 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     torch.set_num_threads(args.threads)
-    cfg = FeatureConfig(backbone=args.backbone, checkpoint=args.checkpoint)
+    cfg = FeatureConfig(backbone=args.backbone, checkpoint=args.checkpoint,
+                        local_layer=args.local_layer)
     drives = {}
     for spec in args.drive:
         name, eq, folder = spec.partition("=")
