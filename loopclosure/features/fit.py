@@ -7,8 +7,9 @@ threshold, and save everything with metadata. Only items of the `fit` split
         --drive synthetic/seed1=/tmp/worlds/seed1/sequences/00/image_0 \
         --out loopclosure/weights/efficientnet_lite0_heads.pt
 
-(the same tensors on a rerun: training is deterministic for a seed); benchmarks/results/detector_splits.json
-measures them and the candidates they were chosen from.
+(the same tensors on a rerun: training is deterministic for a seed);
+benchmarks/results/detector_splits.json measures them and the candidates they were chosen
+from.
 
 Training set (a temporary folder of links, nothing copied into the repo): one class per place =
 chunks of `--chunk` consecutive frames of the fit split's KITTI snippets (left images, real)
@@ -149,7 +150,8 @@ def fit_heads(data: Path, drives: dict[str, Path], cfg: FeatureConfig, epochs: i
         "date": datetime.date.today().isoformat(),
         "command": "python -m loopclosure.features.fit"
                    + "".join(f" --drive {k}={d}" for k, d in drives_named.items())
-                   + f" --epochs {epochs}",
+                   + f" --epochs {epochs}"
+                   + (f" --local-layer {cfg.local_layer}" if cfg.local_layer else ""),
     }
     return Heads(attention=state, pca=pca, meta=meta)
 
