@@ -1,6 +1,8 @@
 """The detector on every declared data set (loopclosure/splits.py): acceptance rules compared.
 
     .venv/bin/python benchmarks/detector_splits.py [--split select|test|all] [--heads FILE]
+                                                   [--label NAME] [--cache FILE]
+    .venv/bin/python benchmarks/detector_splits.py --table [--label NAME]
 
 For each item the detector runs once with every top-5 candidate verified (inlier counts down
 to 8, no early stop) and the candidates are kept; the acceptance rules are then applied
@@ -17,7 +19,8 @@ rule and threshold: precision, recall, and the recall at 100 % precision of the 
 - euroc_pairs: the 2 loop pairs and the 4 non-loop pairs between them, matched directly.
 
 Updates benchmarks/results/detector_splits.json: one entry per heads file (`runs.shipped`,
-`runs.heads_fit`, ...) with each item's split and curves.
+`runs.heads_e20`, ...: the file's sha256, fit items and local layer, each item's split and
+curves); a heads file runs at its own local layer. `--table` prints a run's markdown table.
 """
 
 from __future__ import annotations
