@@ -347,7 +347,8 @@ def test_realtime_preset_keeps_euroc_pair_and_rejects_non_loop():
 
 def test_vpr_corridor_recall_at_1_global_and_reranked():
     """Recall@1 of the global descriptor alone and after re-ranking its top 5 by inliers, on
-    the corridor's test places (loopclosure/splits.py; places 0-27 train the heads).
+    the corridor's test places 55-110 (loopclosure/splits.py; the select half chose the global
+    layer and pooling).
 
     The corridor images are 160x120: the global pass runs at scale 2.0 there (about the
     pixel count of a KITTI frame at the paper's 0.5; at 0.5 they shrink to 80x60 and
