@@ -10,7 +10,9 @@ offline with the paper's temporal check (beta 2): the fixed inlier count tau (th
 preset `paper`) and the a-contrario rule log10 NFA <= x (loopclosure/acceptance.py). For each
 rule and threshold: precision, recall, and the recall at 100 % precision of the sweep.
 - synthetic/seedN: `fildslam synth --seed N --no-lidar` (600 frames), its GT loop labels,
-  psi 40 s;
+  psi 40 s; also scored with the co-visible truth (`inliers_covisible`, `nfa_covisible`): a
+  detection outside the GT's 6 m / 40 deg rule is correct when its frames see the same
+  walls (slam/datasets/synthetic/covisibility.py), recall still counts the GT's queries;
 - vpr_corridor/{select,test}: the reference traverse of that half's places (1 s apart), then
   its queries 1000 s later, labels from
   ground_truth_new.npy;
@@ -94,7 +96,31 @@ def gather_synthetic(seed: int, cfg: DetectorConfig, work: Path) -> dict:
     seq = load_sequence("kitti", root, sequence="00")
     gt = np.load(root / "loops" / "00.npy", allow_pickle=False)
     rows = _run_sequence([seq[i].left for i in range(len(seq))], seq.timestamps, cfg, seq.fps)
-    return {"rows": rows, "gt_pairs": np.argwhere(gt > 0).tolist(), "n": len(seq)}
+    data = {"rows": rows, "gt_pairs": np.argwhere(gt > 0).tolist(), "n": len(seq)}
+    data["covisible"] = covisible_candidates(seed, data)
+    return data
+
+
+def covisible_candidates(seed: int, data: dict) -> list[list]:
+    """[query, match, fraction] of every verified candidate outside the GT rule that sees
+    at least COVISIBLE_FRACTION of the query's view (slam/datasets/synthetic/covisibility.py).
+    The world is rebuilt from its seed; its GT must be the gathered one."""
+    from slam.datasets.synthetic import make_sequence
+    from slam.datasets.synthetic.covisibility import COVISIBLE_FRACTION, Covisibility
+
+    seq = make_sequence(n_frames=data["n"], seed=seed, lidar=False)
+    if np.argwhere(seq.loop_matrix > 0).tolist() != data["gt_pairs"]:
+        raise ValueError(f"synthetic seed {seed}: the rebuilt world's GT loops differ from "
+                         "the gathered ones (another world version?)")
+    cov, gt = Covisibility(seq), {tuple(p) for p in data["gt_pairs"]}
+    out = []
+    for row in data["rows"]:
+        for idx, _sim, _n, k in row["candidates"]:
+            if k > 0 and (row["query"], idx) not in gt:
+                frac = cov.fraction(row["query"], idx)
+                if frac >= COVISIBLE_FRACTION:
+                    out.append([row["query"], idx, round(frac, 3)])
+    return out
 
 
 def gather_vpr(half: str, cfg: DetectorConfig) -> dict:
@@ -159,15 +185,20 @@ def _best(row: dict, rule: str, threshold_px: float) -> tuple[int, float]:
 
 
 def evaluate_sequence(data: dict, rule: str, thresholds: list[float], threshold_px: float,
-                      beta: int = 2, tolerance: int = 5) -> dict:
-    """Precision / recall per threshold with the temporal check, and recall at 100 % P."""
+                      beta: int = 2, tolerance: int = 5, covisible: bool = False) -> dict:
+    """Precision / recall per threshold with the temporal check, and recall at 100 % P.
+
+    covisible: a detection outside the GT rule whose frames are co-visible (synthetic worlds,
+    `data["covisible"]`) is correct (`tp_covisible`), not a false positive; recall still
+    counts the GT rule's queries only."""
     gt = {(q, m) for q, m in data["gt_pairs"]}
     gt_queries = {q for q, _ in gt}
+    seen = {(q, m) for q, m, _f in data.get("covisible", [])} if covisible else set()
     best = [_best(r, rule, threshold_px) for r in data["rows"]]
     out = []
     for thr in thresholds:
         ok = [m >= 0 and s >= thr for m, s in best]
-        tp = fp = 0
+        tp = fp = tp_cov = 0
         for k, row in enumerate(data["rows"]):
             chain = range(k - beta + 1, k + 1)
             if k - beta + 1 < 0 or not all(ok[j] for j in chain):
@@ -177,10 +208,14 @@ def evaluate_sequence(data: dict, rule: str, thresholds: list[float], threshold_
                 continue
             if (row["query"], best[k][0]) in gt:
                 tp += 1
+            elif (row["query"], best[k][0]) in seen:
+                tp_cov += 1
             else:
                 fp += 1
         out.append({"threshold": thr, "tp": tp, "fp": fp,
-                    "precision": tp / (tp + fp) if tp + fp else 1.0,
+                    **({"tp_covisible": tp_cov} if covisible else {}),
+                    "precision": (tp + tp_cov) / (tp + tp_cov + fp) if tp + tp_cov + fp
+                    else 1.0,
                     "recall": tp / len(gt_queries) if gt_queries else 0.0})
     perfect = [o for o in out if o["fp"] == 0]
     return {"curve": out, "n_gt_queries": len(gt_queries),
@@ -216,28 +251,48 @@ def gather(name: str, cfg: DetectorConfig, work: Path) -> dict:
 
 
 def evaluate(name: str, data: dict, threshold_px: float) -> dict:
+    """Both rules against the item's labels; synthetic worlds also with the co-visible
+    truth (`inliers_covisible`, `nfa_covisible`)."""
     fn = evaluate_pairs if "pairs" in data else evaluate_sequence
-    return {"inliers": fn(data, "inliers", TAUS, threshold_px),
-            "nfa": fn(data, "nfa", [-x for x in NFAS], threshold_px)}
+    out = {"inliers": fn(data, "inliers", TAUS, threshold_px),
+           "nfa": fn(data, "nfa", [-x for x in NFAS], threshold_px)}
+    if "covisible" in data:
+        out["inliers_covisible"] = evaluate_sequence(data, "inliers", TAUS, threshold_px,
+                                                     covisible=True)
+        out["nfa_covisible"] = evaluate_sequence(data, "nfa", [-x for x in NFAS],
+                                                 threshold_px, covisible=True)
+    return out
+
+
+def _at_and_best(block: dict, tau: float) -> tuple[dict, dict | None]:
+    """The curve point at tau and the highest-recall point with no false positive."""
+    at = next(o for o in block["curve"] if o["threshold"] == tau)
+    perfect = [o for o in block["curve"] if o["fp"] == 0]
+    return at, max(perfect, key=lambda o: (o["recall"], -o["threshold"]), default=None)
 
 
 def markdown_table(run: dict, tau: float) -> str:
-    """One row per set: split, recall and precision at the default tau, recall at 100 % P."""
+    """One row per set: split, recall and precision at the default tau, recall at 100 % P;
+    for the synthetic worlds also precision and recall at 100 % P with the co-visible truth."""
     header = (f"| set | split | recall at tau = {tau:g} | precision at tau = {tau:g} | "
-              "recall at 100 % P (loosest tau there) |")
-    lines = [header, "|---|---|---|---|---|"]
+              "recall at 100 % P (loosest tau there) | co-visible truth: precision at tau, "
+              "recall at 100 % P (loosest tau) |")
+    lines = [header, "|---|---|---|---|---|---|"]
     for name, r in run["results"].items():
-        curve = r["inliers"]["curve"]
-        at = next(o for o in curve if o["threshold"] == tau)
-        perfect = [o for o in curve if o["fp"] == 0]
-        best = max(perfect, key=lambda o: (o["recall"], -o["threshold"]), default=None)
+        at, best = _at_and_best(r["inliers"], tau)
         if r["inliers"]["n_gt_queries"] == 0:
             rec, r100 = "negatives only", f"{at['fp']} false loops"
         else:
             rec = f"{at['recall']:.3f}"
             r100 = (f"{best['recall']:.3f} ({best['threshold']:g})" if best and best["recall"]
                     else "0.000")
-        lines.append(f"| {name} | {r['split']} | {rec} | {at['precision']:.3f} | {r100} |")
+        cov = "-"
+        if "inliers_covisible" in r:
+            cat, cbest = _at_and_best(r["inliers_covisible"], tau)
+            cov = (f"{cat['precision']:.3f}, {cbest['recall']:.3f} ({cbest['threshold']:g})"
+                   if cbest else f"{cat['precision']:.3f}, 0.000")
+        lines.append(f"| {name} | {r['split']} | {rec} | {at['precision']:.3f} | {r100} | "
+                     f"{cov} |")
     return "\n".join(lines)
 
 
@@ -269,6 +324,9 @@ def main(argv: list[str] | None = None) -> dict:
     if args.cache is not None and args.cache.is_file():
         cache = json.loads(args.cache.read_text())
     for name in names:
+        if name in cache and name.startswith("synthetic/seed") and "covisible" not in cache[name]:
+            seed = int(name.removeprefix("synthetic/seed"))  # a cache gathered before it
+            cache[name]["covisible"] = covisible_candidates(seed, cache[name])
         if name not in cache:
             t0 = time.perf_counter()
             cache[name] = gather(name, cfg, args.work)
@@ -276,9 +334,11 @@ def main(argv: list[str] | None = None) -> dict:
             if args.cache is not None:
                 atomic_write_text(args.cache, json.dumps(cache))
     results = {name: evaluate(name, cache[name], cfg.ransac.threshold_px) for name in names}
-    for rule in ("inliers", "nfa"):
+    for rule in ("inliers", "nfa", "inliers_covisible", "nfa_covisible"):
         print(f"\nrule {rule}: recall at 100 % precision per set")
         for name in names:
+            if rule not in results[name]:
+                continue
             r = results[name][rule]
             print(f"  {name:24s} R@100P {r['recall_at_100_precision']:.3f}  "
                   f"(queries {r['n_gt_queries']}, max fp {r['max_fp']})")

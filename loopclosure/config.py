@@ -8,7 +8,7 @@ Paper parameter table (Table "Parameters list") and text:
   follow the final parameter table: ef_construction = 40 and ef_search = 40 (ef_search must
   also be >= n; hnswlib raises it internally otherwise).
 - tau (inlier threshold of Algorithm 1) is not given in the paper (its PR curves sweep it);
-  the default here was chosen on real data (see docs in `min_inliers`).
+  the default is checked on the select split (see docs in `min_inliers`).
 - RANSAC: the paper uses a RANSAC fundamental matrix (OpenCV FM_RANSAC); the threshold,
   confidence and iteration count are not given, so OpenCV-style values are used.
 """
@@ -158,8 +158,9 @@ class AcceptanceConfig(_Strict):
     rule: Literal["inliers", "nfa"] = Field(
         "inliers", description="inliers: at least min_inliers (the paper's tau); nfa: the "
         "a-contrario significance of the inliers given the matches and the image size. "
-        "inliers is kept on the select split: nfa accepts planar look-alikes the synthetic "
-        "towns are full of (docs/RESULTS.md, benchmarks/detector_splits.py)")
+        "inliers is kept on the select split: at its default no select set has a false loop, "
+        "while nfa at log10 NFA <= 0 accepts zebra-crossing look-alikes on a select town "
+        "(docs/RESULTS.md, benchmarks/detector_splits.py)")
     max_log10_nfa: float = Field(
         0.0, description="nfa rule: accept when log10 NFA <= this (0 = at most one chance "
         "match expected, the a-contrario convention; not tuned)")
@@ -178,7 +179,9 @@ class DetectorConfig(_Strict):
         30,
         ge=8,
         description="paper tau: RANSAC inliers needed for a verified match (not given in "
-        "the paper; chosen on the real EuRoC / KITTI data in tests)",
+        "the paper). First set on the EuRoC / KITTI test data; on the select split (towns "
+        "with the co-visible truth) every tau >= 28 has precision 1.0 with the same recall "
+        "up to 32, so 30 stays (loopclosure/splits.py SELECTIONS)",
     )
     hnsw: HnswConfig = Field(default_factory=HnswConfig)
     matching: MatchingConfig = Field(default_factory=MatchingConfig)

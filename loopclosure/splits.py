@@ -58,25 +58,38 @@ ITEMS: tuple[DataItem, ...] = (
 )
 
 #: every choice made under this split and the items it was made on (all must be `select`).
-#: Not yet re-made under it (docs/RESULTS.md, "Honest model selection"): tau = 30, the local
-#: layer (stage5; stage4 and stage6 heads are measured on select in detector_splits.json, and
-#: stage6 ties on the mean), and the backbone's input normalisation (ImageNet mean / std,
-#: loopclosure/features/backbones.py). (The early stop, chosen with seed 2, is off by default since the
+#: Not yet re-made under it (docs/RESULTS.md, "Honest model selection"): the backbone's
+#: input normalisation (ImageNet mean / std, loopclosure/features/backbones.py). (The early stop, chosen with seed 2, is off by default since the
 #: screened walk: the paper's decision, nothing to choose.)
 SELECTIONS: dict[str, tuple[str, ...]] = {
     "heads: attention trained 40 epochs on synthetic/seed1 + kitti_snippets/seq1 (mean "
-    "recall at 100 % precision over these 5 items 0.785; 20 epochs 0.774, 20 epochs with "
-    "seeds 7 and 8 too 0.752; benchmarks/results/detector_splits.json runs shipped, "
+    "recall at 100 % precision over these 5 items, towns with the co-visible truth, 0.801; "
+    "20 epochs 0.792, 20 epochs with seeds 7 and 8 too 0.790; with the GPS-style labels "
+    "0.785 / 0.774 / 0.752; benchmarks/results/detector_splits.json runs shipped, "
     "heads_e20, heads_s178. Also vpr_corridor places 0-27 as fit data, measured against the "
     "20-epoch heads on a select half of places 28-54 in commit ee64b9c: 0.775 vs 0.818)":
+        ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6",
+         "vpr_corridor/select"),
+    "features.local_layer = stage5: mean recall at 100 % precision over these 5 items (towns: "
+    "co-visible truth) 0.801, against 0.792 for stage4 and stage6 heads fitted the same way; "
+    "at tau 30 stage6 recalls 0.934-0.942 on the towns, stage5 0.959-1.0 (detector_splits.json "
+    "runs shipped, heads_stage4, heads_stage6; with the GPS-style labels stage6 had tied)":
         ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6",
          "vpr_corridor/select"),
     "features.global_layer = head, pooling = gem (recall@1 of the corridor's select queries "
     "0.764; head + GAP 0.636, stage5 + GAP 0.618, stage6 + GeM 0.600; "
     "benchmarks/features.py --only accuracy)":
         ("vpr_corridor/select",),
-    "detector.acceptance.rule = inliers (nfa: recall at 100 % precision 0 on both towns)":
-        ("synthetic/seed3", "synthetic/seed4", "vpr_corridor/select"),
+    "detector.acceptance.rule = inliers: at its default (tau 30) precision 1.0 on every "
+    "select set (towns: co-visible truth); nfa at log10 NFA <= 0 keeps 4 look-alikes on "
+    "seed 4 (benchmarks/detector_splits.py, inliers_covisible / nfa_covisible)":
+        ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6",
+         "vpr_corridor/select"),
+    "detector.min_inliers = 30 (tau): precision 1.0 on every select set (towns: co-visible "
+    "truth) for tau >= 28, with the same select recall from 28 to 32, so the value it had "
+    "stays; the loosest admissible tau is 28":
+        ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6",
+         "vpr_corridor/select"),
     "stereo_vo.output = relative (loop-corrected ATE of `fildslam run`; odometry/config.py)":
         ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6"),
     "stereo_vo.output = auto: latest once a rig offset is estimated "

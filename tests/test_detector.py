@@ -451,7 +451,8 @@ def test_synthetic_world_recall_at_full_precision(synthetic_kitti, tmp_path):
     Measured (stride 3): recall at 100 % precision 1.0 (tau 40); at the default tau = 30,
     precision 0.9: the two detections outside the ground truth are real same-place views the
     GT's 6 m / 40 deg rule excludes (e.g. far apart looking down the same street, or close at
-    more than 40 deg). So every accepted detection must at least be physically close.
+    more than 40 deg). So every accepted detection must be a GT loop or co-visible
+    (slam/datasets/synthetic/covisibility.py).
     """
     import json
 
@@ -474,8 +475,14 @@ def test_synthetic_world_recall_at_full_precision(synthetic_kitti, tmp_path):
     accepted = [(r.query, r.match) for r in read_loops_csv(out / "loops.csv")
                 if r.detector_accepted]
     assert len(accepted) == summary["n_detections"]
-    for q, m in accepted:
-        dist = np.linalg.norm(poses[q, :, 3] - poses[m, :, 3])
-        R = poses[q, :, :3].T @ poses[m, :, :3]
-        angle = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
-        assert dist < 25.0 and angle < 60.0, (q, m, dist, angle)
+    from conftest import SYNTHETIC_KITTI_OPTIONS
+
+    from slam.datasets.synthetic import make_sequence
+    from slam.datasets.synthetic.covisibility import Covisibility
+
+    world = make_sequence(**SYNTHETIC_KITTI_OPTIONS)
+    assert np.allclose(world.gt_poses[:, :3, :], poses)
+    covisibility = Covisibility(world)
+    for q, m in accepted:  # a GT loop, or frames that see the same walls: never a look-alike
+        assert world.loop_matrix[q, m] or covisibility.covisible(q, m), \
+            (q, m, covisibility.fraction(q, m))

@@ -14,6 +14,7 @@ import torch
 from loopclosure import splits
 from loopclosure.acceptance import epipolar_alpha, log10_nfa
 from loopclosure.config import DetectorConfig
+from loopclosure.features.backbones import DEFAULT_LAYERS
 
 REPO = Path(__file__).resolve().parents[1]
 HEADS = REPO / "loopclosure" / "weights" / "efficientnet_lite0_heads.pt"
@@ -48,25 +49,25 @@ def test_the_published_split_results_are_of_the_shipped_heads():
     assert set(run["results"]) == {i.name for i in splits.ITEMS if i.split != "fit"}
 
 
-def test_the_shipped_heads_won_on_the_select_split():
-    """Among the fit-only candidates at the shipped local layer measured in the results file,
-    the shipped heads have the best mean recall at 100 % precision over the select items (no
-    test item decides). The layer itself is not a choice made under the split yet
-    (loopclosure/splits.py): other layers' runs are measured, not candidates."""
+def test_the_shipped_heads_and_layer_won_on_the_select_split():
+    """Among the fit-only candidates measured in the results file (heads and local layers),
+    the shipped heads at the shipped layer have the best mean recall at 100 % precision over
+    the select items, the towns with the co-visible truth (no test item decides)."""
     runs = json.loads(SPLIT_RESULTS.read_text())["runs"]
 
     def select_mean(run):
-        rs = [r["inliers"]["recall_at_100_precision"] for r in run["results"].values()
-              if r["split"] == "select"]
+        rs = [r.get("inliers_covisible", r["inliers"])["recall_at_100_precision"]
+              for r in run["results"].values() if r["split"] == "select"]
         assert len(rs) == len(splits.items("select"))
         return sum(rs) / len(rs)
 
     layer = runs["shipped"]["heads_layer"]
     assert layer == torch.load(HEADS, weights_only=True)["meta"]["layer"]
+    assert layer == DEFAULT_LAYERS["efficientnet-lite0"]["local"]
     candidates = {k: r for k, r in runs.items() if r.get("heads_fit_items") and "note" not in r
-                  and r["heads_layer"] == layer
                   and all(splits.split_of(n) == "fit" for n in r["heads_fit_items"])}
-    assert "shipped" in candidates and len(candidates) >= 3
+    assert "shipped" in candidates and len(candidates) >= 5
+    assert {r["heads_layer"] for r in candidates.values()} >= {"stage4", "stage5", "stage6"}
     best = max(candidates, key=lambda k: select_mean(candidates[k]))
     assert candidates[best]["heads_sha256"] == candidates["shipped"]["heads_sha256"]
 
@@ -85,18 +86,63 @@ def test_every_choice_was_made_on_select_items():
             assert splits.split_of(name) == "select", f"{choice}: chosen on {name}"
 
 
-def test_the_acceptance_rule_was_chosen_on_the_select_split():
-    """The select results the default rule rests on: on both select towns the inliers rule
-    reaches a recall at 100 % precision the nfa rule does not (planar look-alikes)."""
+def _at(block: dict, threshold: float) -> dict:
+    return next(o for o in block["curve"] if o["threshold"] == threshold)
+
+
+def test_the_operating_point_was_chosen_on_the_select_split():
+    """Rule and tau rest on the select results with the co-visible truth for the towns
+    (a detection of frames that see the same walls is not a false loop): at tau = 30 every
+    select set has precision 1.0, and 28 is the loosest tau with that (select recall is the
+    same from 28 to 32); the nfa rule at its a-contrario default (log10 NFA <= 0) keeps
+    look-alikes on a select town, so the inliers rule stays."""
     results = json.loads(SPLIT_RESULTS.read_text())["runs"]["shipped"]["results"]
-    rule = next(k for k in splits.SELECTIONS if k.startswith("detector.acceptance.rule"))
-    assert set(splits.SELECTIONS[rule]) <= set(results)
-    assert DetectorConfig().acceptance.rule == "inliers"
-    for name in ("synthetic/seed3", "synthetic/seed4"):
-        r = results[name]
-        assert r["split"] == "select"
-        assert r["inliers"]["recall_at_100_precision"] >= 0.9
-        assert r["nfa"]["recall_at_100_precision"] < r["inliers"]["recall_at_100_precision"]
+    cfg = DetectorConfig()
+    assert cfg.acceptance.rule == "inliers"
+    tau = cfg.min_inliers
+    for choice in ("detector.acceptance.rule", "detector.min_inliers"):
+        key = next(k for k in splits.SELECTIONS if k.startswith(choice))
+        assert set(splits.SELECTIONS[key]) <= set(results)
+    select = {n: r for n, r in results.items() if r["split"] == "select"}
+    towns = [n for n in select if n.startswith("synthetic/")]
+    assert len(towns) == 4 and "vpr_corridor/select" in select
+    blocks = [select[n]["inliers_covisible"] for n in towns] + \
+        [select["vpr_corridor/select"]["inliers"]]
+    assert all(_at(b, tau)["fp"] == 0 for b in blocks)
+    loosest = min(t for t in range(8, tau + 1, 2) if all(_at(b, t)["fp"] == 0 for b in blocks))
+    assert loosest <= tau
+    assert all(_at(b, loosest)["tp"] == _at(b, tau)["tp"] for b in blocks)
+    nfa_default = -cfg.acceptance.max_log10_nfa
+    assert any(_at(select[n]["nfa_covisible"], nfa_default)["fp"] > 0 for n in towns)
+
+
+def test_precision_is_one_at_the_default_on_every_test_set():
+    """Issue 12's target on the test split, at the shipped operating point: no false loop
+    (towns: co-visible truth; corridor, EuRoC, KITTI negatives: their labels), and on the
+    towns and the corridor a recall within 0.1 of the recall at 100 % precision."""
+    results = json.loads(SPLIT_RESULTS.read_text())["runs"]["shipped"]["results"]
+    tau = DetectorConfig().min_inliers
+    test = {n: r for n, r in results.items() if r["split"] == "test"}
+    assert {"synthetic/seed0", "synthetic/seed2", "vpr_corridor/test", "euroc_pairs",
+            "kitti_snippets/seq2"} <= set(test)
+    for name, r in test.items():
+        block = r.get("inliers_covisible", r["inliers"])
+        at = _at(block, tau)
+        assert at["fp"] == 0, name
+        if name != "euroc_pairs" and block["n_gt_queries"]:
+            assert at["recall"] >= block["recall_at_100_precision"] - 0.1, name
+    for name in ("synthetic/seed0", "synthetic/seed2"):
+        assert test[name]["inliers_covisible"]["recall_at_100_precision"] >= 0.95
+
+
+@pytest.mark.xfail(strict=True, reason="EuRoC img_0/img_1 has 18 inliers of 27 ratio-test "
+                   "matches here (20 the other way round) with the fit-only heads, under tau = "
+                   "30: recall 0.5 at the default against 1.0 at 100 % precision (tau <= 18)")
+def test_euroc_recall_at_the_default_is_within_0_1_of_its_best():
+    results = json.loads(SPLIT_RESULTS.read_text())["runs"]["shipped"]["results"]
+    block = results["euroc_pairs"]["inliers"]
+    at = _at(block, DetectorConfig().min_inliers)
+    assert at["recall"] >= block["recall_at_100_precision"] - 0.1
 
 
 def test_log10_nfa_matches_the_orsa_formula_by_exact_arithmetic():

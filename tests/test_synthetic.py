@@ -266,3 +266,46 @@ def test_synth_command_writes_and_summarises(tmp_path, capsys):
     seq = load_sequence("kitti", out, sequence="00")
     assert len(seq) == 12 and seq[11].left.shape == (64, 160) and seq[0].lidar is None
     assert not (out / "sequences/00/velodyne").exists()
+
+
+@pytest.fixture(scope="module")
+def covisibility_seed0():
+    from slam.datasets.synthetic.covisibility import Covisibility
+
+    seq = make_sequence(n_frames=600, seed=0, lidar=False)
+    return seq, Covisibility(seq)
+
+
+def test_covisible_fraction_follows_the_geometry(covisibility_seed0):
+    """A frame sees itself; on a straight stretch the camera behind sees more of the one
+    ahead's view than the reverse (the front camera has passed the sides); every GT loop
+    (6 m, 40 deg) is co-visible, so the co-visible truth only adds pairs."""
+    from slam.datasets.synthetic.covisibility import COVISIBLE_FRACTION
+
+    seq, cov = covisibility_seed0
+    assert cov.fraction(100, 100) >= 0.95
+    for i in (50, 200):
+        assert cov.fraction(i + 1, i) >= 0.85
+        assert cov.fraction(i + 1, i) > cov.fraction(i, i + 1)
+    pairs = np.argwhere(seq.loop_matrix > 0)[::10]
+    assert len(pairs) > 50
+    assert min(cov.fraction(int(q), int(m)) for q, m in pairs) >= COVISIBLE_FRACTION
+
+
+def test_covisibility_tells_a_look_alike_from_a_view_of_the_same_walls(covisibility_seed0):
+    """Two detections the GT rule calls false on this world (benchmarks/detector_splits.py):
+    578 -> 117 matched a zebra crossing at another junction and shares no surface; 576 -> 28
+    is 24 m away at 90 deg, looking at the same facades."""
+    seq, cov = covisibility_seed0
+    assert seq.loop_matrix[578, 117] == 0 and seq.loop_matrix[576, 28] == 0
+    assert cov.fraction(578, 117) == 0.0
+    assert cov.covisible(576, 28)
+    with pytest.raises(IndexError, match="outside"):
+        cov.fraction(600, 0)
+
+
+def test_covisibility_rejects_a_bad_scale(covisibility_seed0):
+    from slam.datasets.synthetic.covisibility import Covisibility
+
+    with pytest.raises(ValueError, match="scale"):
+        Covisibility(covisibility_seed0[0], scale=0.0)

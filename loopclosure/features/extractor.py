@@ -8,8 +8,9 @@ L2 -> PCA -> L2.
 
 EfficientNet-Lite0 layers (benchmarks/features.py --accuracy): global = "head" (1280-d,
 stride 32, GeM), chosen on the vpr_corridor select queries (loopclosure/splits.py);
-local = "stage5" (112 ch, stride 16), chosen before the split on the EuRoC pairs (now a test
-item) and not re-chosen yet: docs/RESULTS.md, "Honest model selection", has the select runs.
+local = "stage5" (112 ch, stride 16), first chosen on the EuRoC pairs (now a test item), then
+re-chosen on the select split against stage4 and stage6 heads fitted the same way
+(loopclosure/splits.py SELECTIONS; docs/RESULTS.md, "Honest model selection").
 
 The backbone passes run through a runner (loopclosure/features/runtime.py): torch eager, or
 the same network exported to OpenVINO / ONNX Runtime (FeatureConfig.runtime; outputs equal
