@@ -159,8 +159,8 @@ class AcceptanceConfig(_Strict):
         "inliers", description="inliers: at least min_inliers (the paper's tau); nfa: the "
         "a-contrario significance of the inliers given the matches and the image size. "
         "inliers is kept on the select split: at its default no select set has a false loop, "
-        "while nfa at log10 NFA <= 0 accepts junction look-alikes (zebra crossings, a parked car) on a select town "
-        "(docs/RESULTS.md, benchmarks/detector_splits.py)")
+        "while nfa at log10 NFA <= 0 accepts junction look-alikes (zebra crossings, a parked "
+        "car) on a select town (docs/RESULTS.md, benchmarks/detector_splits.py)")
     max_log10_nfa: float = Field(
         0.0, description="nfa rule: accept when log10 NFA <= this (0 = at most one chance "
         "match expected, the a-contrario convention; not tuned)")
