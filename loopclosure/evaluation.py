@@ -10,6 +10,9 @@ RANSAC inlier threshold):
   an earlier frame, gt[i, :i].any(). recall = TP / positives, precision = TP / (TP + FP)
   (precision is 1 when nothing is detected).
 - recall at 100 % precision: the largest recall over thresholds with no false positive.
+- `also_correct` (optional, per detection): detections outside the ground truth that are
+  nevertheless right (e.g. frames that provably see the same surfaces, where the GT uses a
+  distance rule): they are not false positives, and they add nothing to recall.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ class PRCurve:
     fp: list[int]
     n_positives: int
     tolerance_frames: int
+    also_correct: list[int] | None = None  # per threshold, when `also_correct` was given
 
     def recall_at_100_precision(self) -> float:
         best = [r for p, r, t in zip(self.precision, self.recall, self.tp, strict=True)
@@ -96,20 +100,29 @@ def precision_recall_curve(
     gt_matrix: np.ndarray,
     tolerance_frames: int = 0,
     processed=None,
+    also_correct=None,
 ) -> PRCurve:
     """Sweep the score (inlier) threshold over every distinct detection score."""
     q, m, s = _as_arrays(query_idx, match_idx, scores)
     n_pos = int(positive_queries(gt_matrix, processed).size)
     tp_mask = is_true_positive(gt_matrix, q, m, tolerance_frames)
+    extra = np.zeros(q.size, bool)
+    if also_correct is not None:
+        extra = np.asarray(also_correct, bool).reshape(-1)
+        if extra.shape != q.shape:
+            raise ValueError(f"also_correct has {extra.size} entries for {q.size} detections")
+        extra = extra & ~tp_mask
     thresholds = np.unique(s[np.isfinite(s)])
-    prec, rec, tps, fps = [], [], [], []
+    prec, rec, tps, fps, extras = [], [], [], [], []
     for t in thresholds:
         sel = s >= t
         tp = int(np.sum(tp_mask & sel))
-        fp = int(np.sum(~tp_mask & sel))
+        ok = int(np.sum(extra & sel))
+        fp = int(np.sum(~tp_mask & ~extra & sel))
         tps.append(tp)
         fps.append(fp)
-        prec.append(tp / (tp + fp) if tp + fp else 1.0)
+        extras.append(ok)
+        prec.append((tp + ok) / (tp + ok + fp) if tp + ok + fp else 1.0)
         rec.append(tp / n_pos if n_pos else 0.0)
     return PRCurve(
         thresholds=[float(t) for t in thresholds],
@@ -119,6 +132,7 @@ def precision_recall_curve(
         fp=fps,
         n_positives=n_pos,
         tolerance_frames=int(tolerance_frames),
+        also_correct=extras if also_correct is not None else None,
     )
 
 

@@ -109,6 +109,17 @@ def detector_rows(results, timestamps: np.ndarray, gt: np.ndarray | None,
     return rows
 
 
+def covisibility_check(kind: str, path: Path, sequence: str, gt_path: Path | None):
+    """`(query, match) -> bool` for a world of `fildslam synth` evaluated against its own
+    loop truth; None otherwise (no geometry to check against)."""
+    if kind != "kitti" or gt_path is None or gt_path != path / "loops" / f"{sequence}.npy":
+        return None
+    from slam.datasets.synthetic.covisibility import from_layout
+
+    cov = from_layout(path, sequence)
+    return None if cov is None else cov.covisible
+
+
 def dataset_title(kind: str, path: Path, sequence: Sequence) -> str:
     """Plot titles' name of a dataset: the sequence's name, or "synthetic world ..." for a
     world rendered by `fildslam synth` (which the kitti loader would call kitti_00)."""
@@ -119,12 +130,16 @@ def dataset_title(kind: str, path: Path, sequence: Sequence) -> str:
 
 
 def evaluate_results(
-    results, gt: np.ndarray | None, config: DetectorConfig, gt_tolerance_frames: int = 0
+    results, gt: np.ndarray | None, config: DetectorConfig, gt_tolerance_frames: int = 0,
+    covisible=None,
 ) -> dict:
     """Counts, detector precision / recall at its tau, and the PR sweep over tau.
 
     The sweep scores each query by `temporal_scores` (the detector's own temporal rule), so
-    the point at tau = config.min_inliers is exactly the detector's output.
+    the point at tau = config.min_inliers is exactly the detector's output. covisible: for a
+    synthetic world, `(query, match) -> bool` (slam/datasets/synthetic/covisibility.py); the
+    same figures are then also given with detections of co-visible frames counted correct
+    (`covisible_truth`).
     """
     q = np.array([r.query_index for r in results], np.int64)
     m = np.array([-1 if r.match_index is None else r.match_index for r in results], np.int64)
@@ -149,6 +164,21 @@ def evaluate_results(
         tau_at_100_precision=curve.threshold_at_100_precision(),
         pr_curve=curve.to_dict(),
     )
+    if covisible is not None:
+        qk, mk = q[keep], m[keep]
+        seen = np.array([bool(covisible(int(a), int(b))) for a, b in zip(qk, mk, strict=True)],
+                        bool)
+        cov_curve = precision_recall_curve(qk, mk, scores[keep], gt, tol, processed=q,
+                                           also_correct=seen)
+        ok = tp | np.array([bool(covisible(int(a), int(b))) for a, b in
+                            zip(q[acc], m[acc], strict=True)], bool)
+        out["covisible_truth"] = {
+            "precision": float(ok.mean()) if ok.size else 1.0,
+            "false_positives": int((~ok).sum()),
+            "correct_outside_gt": int((ok & ~tp).sum()),
+            "recall_at_100_precision": cov_curve.recall_at_100_precision(),
+            "tau_at_100_precision": cov_curve.threshold_at_100_precision(),
+        }
     return out
 
 
@@ -201,7 +231,8 @@ def run_loops(
         "stride": stride,
         "ground_truth": None if gt_path is None else str(gt_path),
         "gt_tolerance_frames": gt_tolerance_frames,
-        **evaluate_results(results, gt_matrix, cfg, gt_tolerance_frames),
+        **evaluate_results(results, gt_matrix, cfg, gt_tolerance_frames,
+                           covisibility_check(kind, Path(path), sequence, gt_path)),
         "timing_ms": {s: _stats([r.timings_ms.get(s, 0.0) for r in results]) for s in STAGES},
         "features": detector.extractor.describe(),
         "thread_budget": budget,

@@ -65,7 +65,13 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     override `run`. `checkpoint_every`: write OUT/checkpoint every N frames; `resume`:
     continue from it (slam/maps/checkpoint.py). `map_dir`: run as a new session against
     that session map (slam/maps/multisession.py; `save_map` then writes the merged map)."""
-    from slam.loops import dataset_title, evaluate_results, find_loop_truth, open_sequence
+    from slam.loops import (
+        covisibility_check,
+        dataset_title,
+        evaluate_results,
+        find_loop_truth,
+        open_sequence,
+    )
     from slam.maps.checkpoint import (
         Checkpointer,
         check_identity,
@@ -153,7 +159,9 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         watcher.on_finish(result)
     if gt_loops is not None and pipeline.detector is not None:
         n = len(result.odometry_poses)
-        extra = evaluate_results(result.detector_results, gt_loops[:n, :n], config.detector)
+        extra = evaluate_results(result.detector_results, gt_loops[:n, :n], config.detector,
+                                 covisible=covisibility_check(kind, Path(path), sequence,
+                                                              gt_file))
         extra = {k: v for k, v in extra.items() if k not in ("n_queries",)}
     extra["thread_budget"] = budget
     scale = getattr(pipeline.odometry, "scale", None)
@@ -234,6 +242,10 @@ def format_summary(summary: dict) -> str:
     if "recall_at_100_precision" in summary:
         lines.append(f"detector recall at 100 % precision: "
                      f"{summary['recall_at_100_precision']:.3f}")
+    if "covisible_truth" in summary:
+        cov = summary["covisible_truth"]
+        lines.append(f"with the co-visible truth: precision {cov['precision']:.3f}, recall at "
+                     f"100 % precision {cov['recall_at_100_precision']:.3f}")
     t = summary["timing_ms"].get("total")
     if t:
         lines.append(f"per frame: {t['mean']:.1f} ms mean, {t['p95']:.1f} ms p95")

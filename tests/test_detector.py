@@ -452,7 +452,7 @@ def test_synthetic_world_recall_at_full_precision(synthetic_kitti, tmp_path):
     precision 0.9: the two detections outside the ground truth are real same-place views the
     GT's 6 m / 40 deg rule excludes (e.g. far apart looking down the same street, or close at
     more than 40 deg). So every accepted detection must be a GT loop or co-visible
-    (slam/datasets/synthetic/covisibility.py).
+    (slam/datasets/synthetic/covisibility.py), which the summary's `covisible_truth` reports.
     """
     import json
 
@@ -486,3 +486,8 @@ def test_synthetic_world_recall_at_full_precision(synthetic_kitti, tmp_path):
     for q, m in accepted:  # a GT loop, or frames that see the same walls: never a look-alike
         assert world.loop_matrix[q, m] or covisibility.covisible(q, m), \
             (q, m, covisibility.fraction(q, m))
+    outside = sum(not world.loop_matrix[q, m] for q, m in accepted)
+    truth = saved["covisible_truth"]  # the summary's own co-visible scoring agrees
+    assert truth["false_positives"] == 0 and truth["precision"] == 1.0
+    assert truth["correct_outside_gt"] == outside == summary["false_positives"]
+    assert truth["recall_at_100_precision"] >= summary["recall_at_100_precision"]

@@ -48,6 +48,22 @@ def test_pr_curve_hand_counted():
     assert curve.recall_at_100_precision() == 0.5
     assert curve.threshold_at_100_precision() == 40
     assert recall_at_100_precision(q, m, s, _gt()) == 0.5
+
+
+def test_pr_curve_with_detections_also_correct_outside_the_gt():
+    """The false detection (query 5, score 30) proven right another way: no longer a false
+    positive, still no recall; a true one flagged too is counted once."""
+    q, m, s = [6, 7, 9, 5], [1, 2, 4, 0], [50, 40, 20, 30]
+    curve = precision_recall_curve(q, m, s, _gt(), also_correct=[True, False, False, True])
+    assert curve.tp == [3, 2, 2, 1] and curve.fp == [0, 0, 0, 0]
+    assert curve.also_correct == [1, 1, 0, 0]
+    assert curve.precision == [1.0, 1.0, 1.0, 1.0]
+    assert curve.recall == [0.75, 0.5, 0.5, 0.25]
+    assert curve.recall_at_100_precision() == 0.75
+    assert curve.threshold_at_100_precision() == 20
+    assert precision_recall_curve(q, m, s, _gt()).also_correct is None
+    with pytest.raises(ValueError, match="also_correct"):
+        precision_recall_curve(q, m, s, _gt(), also_correct=[True])
     json.dumps(curve.to_dict())  # JSON-serialisable
 
 

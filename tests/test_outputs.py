@@ -89,6 +89,16 @@ def test_run_loops_csv_carries_pose_sigmas_and_verdicts(runs):
         assert r.query_time_s == pytest.approx(r.query / summary["fps"], abs=1e-3)
         assert r.match_time_s < r.query_time_s
     assert sum(r.gt_loop is False for r in accepted) == summary["n_loops_accepted_unlabelled"]
+    _check_covisible_truth(summary)
+
+
+def _check_covisible_truth(summary: dict) -> None:
+    """A synthetic world scored against its own loops: the co-visible figures split the GT
+    rule's false positives into co-visible views and the rest, and never lose recall."""
+    cov = summary["covisible_truth"]
+    assert cov["correct_outside_gt"] + cov["false_positives"] == summary["false_positives"]
+    assert cov["precision"] >= summary["precision"]
+    assert cov["recall_at_100_precision"] >= summary["recall_at_100_precision"]
 
 
 def test_loops_command_csv_has_one_row_per_query(runs):
@@ -98,6 +108,7 @@ def test_loops_command_csv_has_one_row_per_query(runs):
     found = [r for r in rows if r.detector_accepted]
     assert len(found) == summary["n_detections"] > 0
     assert sum(bool(r.gt_loop) for r in found) == summary["true_positives"]
+    _check_covisible_truth(summary)
     assert all(r.T_match_query is None and r.graph_accepted is None for r in rows)
 
 

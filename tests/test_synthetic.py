@@ -309,3 +309,30 @@ def test_covisibility_rejects_a_bad_scale(covisibility_seed0):
 
     with pytest.raises(ValueError, match="scale"):
         Covisibility(covisibility_seed0[0], scale=0.0)
+
+
+def test_covisibility_from_a_written_world(synthetic_kitti, tmp_path):
+    """`fildslam loops` rebuilds the world from its synthetic.json; a folder that is no
+    synthetic world gives None, a broken config or a loop file of another world is named."""
+    import shutil
+
+    from slam.datasets.synthetic.covisibility import from_layout
+
+    cov = from_layout(synthetic_kitti, "00")
+    assert cov is not None and cov.fraction(200, 200) >= 0.95
+    assert from_layout(tmp_path, "00") is None
+    root = tmp_path / "world"
+    (root / "sequences" / "00").mkdir(parents=True)
+    (root / "loops").mkdir()
+    meta = root / "sequences" / "00" / "synthetic.json"
+    shutil.copy(synthetic_kitti / "sequences" / "00" / "synthetic.json", meta)
+    loops = np.load(synthetic_kitti / "loops" / "00.npy")
+    np.save(root / "loops" / "00.npy", loops)
+    assert from_layout(root, "00") is not None
+    loops[-1, 0] = 1 - loops[-1, 0]
+    np.save(root / "loops" / "00.npy", loops)
+    with pytest.raises(DatasetError, match="00.npy.*differs"):
+        from_layout(root, "00")
+    meta.write_text('{"config": {"n_frames": -1}}')
+    with pytest.raises(DatasetError, match="synthetic.json.*config"):
+        from_layout(root, "00")

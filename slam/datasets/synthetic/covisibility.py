@@ -16,9 +16,13 @@ in front of it, and is not hidden there (its depth agrees with the match's depth
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 
-from slam.datasets.synthetic import SyntheticSequence, render
+from slam.datasets.base import DatasetError
+from slam.datasets.synthetic import SyntheticConfig, SyntheticSequence, render
 
 #: Fraction at or above which an unlabelled pair counts as co-visible. The detections outside
 #: the GT rule on the synthetic towns are either at 0.0 (look-alikes) or at 0.1-0.5, with
@@ -81,3 +85,24 @@ class Covisibility:
 
     def covisible(self, query: int, match: int) -> bool:
         return self.fraction(query, match) >= COVISIBLE_FRACTION
+
+
+def from_layout(root: str | Path, sequence: str = "00") -> Covisibility | None:
+    """Co-visibility of a world written by `fildslam synth` (KITTI layout, its synthetic.json
+    beside the images), or None for any other dataset. The world is rebuilt from the stored
+    config; its loop truth must equal the written one (else the files are of another world)."""
+    root = Path(root)
+    meta_file = root / "sequences" / sequence / "synthetic.json"
+    if not meta_file.is_file():
+        return None
+    try:
+        config = SyntheticConfig(**json.loads(meta_file.read_text())["config"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise DatasetError(meta_file, f"synthetic.json: no valid world config ({exc})") from None
+    seq = SyntheticSequence(config)
+    loops = root / "loops" / f"{sequence}.npy"
+    if loops.is_file() and not np.array_equal(np.load(loops, allow_pickle=False) > 0,
+                                              seq.loop_matrix > 0):
+        raise DatasetError(loops, "the loop truth differs from the world its synthetic.json "
+                           "rebuilds (written by another version?)")
+    return Covisibility(seq)
