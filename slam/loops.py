@@ -165,13 +165,13 @@ def evaluate_results(
         pr_curve=curve.to_dict(),
     )
     if covisible is not None:
-        qk, mk = q[keep], m[keep]
-        seen = np.array([bool(covisible(int(a), int(b))) for a, b in zip(qk, mk, strict=True)],
-                        bool)
-        cov_curve = precision_recall_curve(qk, mk, scores[keep], gt, tol, processed=q,
-                                           also_correct=seen)
-        ok = tp | np.array([bool(covisible(int(a), int(b))) for a, b in
-                            zip(q[acc], m[acc], strict=True)], bool)
+        def seen(qs, ms):
+            return np.array([b >= 0 and bool(covisible(int(a), int(b)))
+                             for a, b in zip(qs, ms, strict=True)], bool)
+
+        cov_curve = precision_recall_curve(q[keep], m[keep], scores[keep], gt, tol,
+                                           processed=q, also_correct=seen(q[keep], m[keep]))
+        ok = tp | seen(q[acc], m[acc])
         out["covisible_truth"] = {
             "precision": float(ok.mean()) if ok.size else 1.0,
             "false_positives": int((~ok).sum()),
