@@ -82,7 +82,9 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
         ("vpr_corridor/select",),
     "detector.acceptance.rule = inliers: at its default (tau 30) precision 1.0 on every "
     "select set (towns: co-visible truth); nfa at log10 NFA <= 0 keeps 4 look-alikes on "
-    "seed 4 (benchmarks/detector_splits.py, inliers_covisible / nfa_covisible)":
+    "seed 4, and at its loosest threshold with precision 1.0 (log10 NFA <= -23) it has the "
+    "same select recall as tau 28-32 on every set: a tie, so the incumbent stays "
+    "(benchmarks/detector_splits.py, inliers_covisible / nfa_covisible)":
         ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6",
          "vpr_corridor/select"),
     "detector.min_inliers = 30 (tau): precision 1.0 on every select set (towns: co-visible "
