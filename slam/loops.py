@@ -112,7 +112,9 @@ def detector_rows(results, timestamps: np.ndarray, gt: np.ndarray | None,
 def covisibility_check(kind: str, path: Path, sequence: str, gt_path: Path | None):
     """`(query, match) -> bool` for a world of `fildslam synth` evaluated against its own
     loop truth; None otherwise (no geometry to check against)."""
-    if kind != "kitti" or gt_path is None or gt_path != path / "loops" / f"{sequence}.npy":
+    own = path / "loops" / f"{sequence}.npy"
+    if kind != "kitti" or gt_path is None or not own.is_file() \
+            or Path(gt_path).resolve() != own.resolve():
         return None
     from slam.datasets.synthetic.covisibility import from_layout
 
