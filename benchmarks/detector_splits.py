@@ -43,6 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from loopclosure.acceptance import log10_nfa
 from loopclosure.config import NFA_MIN_INLIERS, DetectorConfig
+from loopclosure.decision import relative_tau
 from loopclosure.detector import LoopDetector
 from loopclosure.features import build_extractor
 from loopclosure.splits import ITEMS, split_of, vpr_places
@@ -55,6 +56,7 @@ DEFAULT_HEADS = (Path(__file__).resolve().parents[1] / "loopclosure" / "weights"
                  / "efficientnet_lite0_heads.pt")
 TAUS = list(range(8, 121, 2))
 NFAS = [float(x) for x in np.arange(-40, 10.5, 1.0)]
+ALPHAS = [round(float(a), 2) for a in np.arange(0.05, 1.51, 0.05)]
 
 
 def _grey(path: Path) -> np.ndarray:
@@ -65,10 +67,11 @@ def _grey(path: Path) -> np.ndarray:
 
 
 def _gather_config(base: DetectorConfig) -> DetectorConfig:
-    """Every candidate verified, inlier counts kept down to 8."""
+    """Every candidate verified, inlier counts kept down to 8, the relative rule's
+    reference inliers recorded."""
     return base.model_copy(update={
-        "min_inliers": 8,
-        "acceptance": base.acceptance.model_copy(update={"rule": "inliers"}),
+        "min_inliers": 8,  # relative: every query's reference inliers recorded too
+        "acceptance": base.acceptance.model_copy(update={"rule": "relative"}),
         "verification": base.verification.model_copy(
             update={"ransac_min_matches": 8, "early_stop_tau_factor": None,
                     "screen_fraction": None}),
@@ -81,6 +84,7 @@ def _run_sequence(images, times, cfg: DetectorConfig, fps: float) -> list[dict]:
     for i, (img, t) in enumerate(zip(images, times, strict=True)):
         r = det.process(img, i, timestamp=float(t))
         rows.append({"query": i, "size": [int(img.shape[1]), int(img.shape[0])],
+                     "reference_inliers": r.reference_inliers,
                      "candidates": [[int(c.index), float(c.similarity), int(c.n_matches),
                                      int(c.n_inliers)] for c in r.candidates]})
     return rows
@@ -167,8 +171,9 @@ def file_sha256(path: Path) -> str:
 
 
 def score(rule: str, n: int, k: int, size, threshold_px: float) -> float:
-    """Larger is more confident: inliers, or -log10 NFA (with the rule's inlier floor)."""
-    if rule == "inliers":
+    """Larger is more confident: inliers (rules inliers, relative), or -log10 NFA (with the
+    rule's inlier floor)."""
+    if rule in ("inliers", "relative"):
         return float(k)
     if k < NFA_MIN_INLIERS:
         return -np.inf
@@ -197,7 +202,12 @@ def evaluate_sequence(data: dict, rule: str, thresholds: list[float], threshold_
     best = [_best(r, rule, threshold_px) for r in data["rows"]]
     out = []
     for thr in thresholds:
-        ok = [m >= 0 and s >= thr for m, s in best]
+        if rule == "relative":  # thr is alpha; the query's tau from its reference inliers
+            cfg = DetectorConfig(acceptance={"rule": "relative", "relative_alpha": thr})
+            ok = [m >= 0 and s >= relative_tau(cfg, r.get("reference_inliers"))
+                  for (m, s), r in zip(best, data["rows"], strict=True)]
+        else:
+            ok = [m >= 0 and s >= thr for m, s in best]
         tp = fp = tp_cov = 0
         for k, row in enumerate(data["rows"]):
             chain = range(k - beta + 1, k + 1)
@@ -256,11 +266,16 @@ def evaluate(name: str, data: dict, threshold_px: float) -> dict:
     fn = evaluate_pairs if "pairs" in data else evaluate_sequence
     out = {"inliers": fn(data, "inliers", TAUS, threshold_px),
            "nfa": fn(data, "nfa", [-x for x in NFAS], threshold_px)}
+    if "pairs" not in data and all("reference_inliers" in r for r in data["rows"]):
+        out["relative"] = evaluate_sequence(data, "relative", ALPHAS, threshold_px)
     if "covisible" in data:
         out["inliers_covisible"] = evaluate_sequence(data, "inliers", TAUS, threshold_px,
                                                      covisible=True)
         out["nfa_covisible"] = evaluate_sequence(data, "nfa", [-x for x in NFAS],
                                                  threshold_px, covisible=True)
+        if "relative" in out:
+            out["relative_covisible"] = evaluate_sequence(data, "relative", ALPHAS,
+                                                          threshold_px, covisible=True)
     return out
 
 
@@ -271,28 +286,36 @@ def _at_and_best(block: dict, tau: float) -> tuple[dict, dict | None]:
     return at, max(perfect, key=lambda o: (o["recall"], -o["threshold"]), default=None)
 
 
-def markdown_table(run: dict, tau: float) -> str:
-    """One row per set: split, recall and precision at the default tau, recall at 100 % P;
-    for the synthetic worlds also precision and recall at 100 % P with the co-visible truth."""
-    header = (f"| set | split | recall at tau = {tau:g} | precision at tau = {tau:g} | "
-              "recall at 100 % P (loosest tau there) | co-visible truth: precision at tau, "
-              "recall at 100 % P (loosest tau) |")
+def markdown_table(run: dict, cfg: DetectorConfig) -> str:
+    """One row per set at the default operating point (the default rule: relative at its
+    alpha; a set without a reference frame, the EuRoC pairs, is held to tau): recall,
+    precision (GT rule; towns also with the co-visible truth), the recall at 100 % precision
+    of the rule's sweep, and the paper's fixed tau beside it."""
+    rule, tau = cfg.acceptance.rule, cfg.min_inliers
+    point = cfg.acceptance.relative_alpha if rule == "relative" else tau
+    header = ("| set | split | recall at the default | precision at the default (co-visible "
+              "truth) | recall at 100 % P (loosest threshold; towns: co-visible truth) | "
+              f"paper tau = {tau:g}: recall, precision (co-visible truth) |")
     lines = [header, "|---|---|---|---|---|---|"]
+
+    def cells(r: dict, name: str, threshold: float) -> tuple[str, str, str]:
+        block = r.get(name, r["inliers"])
+        at, best = _at_and_best(block, threshold if name in r else tau)
+        cov = r.get(f"{name}_covisible")
+        prec = f"{at['precision']:.3f}"
+        if cov is not None:  # the towns: precision and best recall with the co-visible truth
+            cov_at, best = _at_and_best(cov, threshold)
+            prec += f" ({cov_at['precision']:.3f})"
+        if block["n_gt_queries"] == 0:
+            return "negatives only", prec + f", {at['fp']} false loops", "-"
+        r100 = (f"{best['recall']:.3f} ({best['threshold']:g})" if best and best["recall"]
+                else "0.000")
+        return f"{at['recall']:.3f}", prec, r100
+
     for name, r in run["results"].items():
-        at, best = _at_and_best(r["inliers"], tau)
-        if r["inliers"]["n_gt_queries"] == 0:
-            rec, r100 = "negatives only", f"{at['fp']} false loops"
-        else:
-            rec = f"{at['recall']:.3f}"
-            r100 = (f"{best['recall']:.3f} ({best['threshold']:g})" if best and best["recall"]
-                    else "0.000")
-        cov = "-"
-        if "inliers_covisible" in r:
-            cat, cbest = _at_and_best(r["inliers_covisible"], tau)
-            cov = (f"{cat['precision']:.3f}, {cbest['recall']:.3f} ({cbest['threshold']:g})"
-                   if cbest else f"{cat['precision']:.3f}, 0.000")
-        lines.append(f"| {name} | {r['split']} | {rec} | {at['precision']:.3f} | {r100} | "
-                     f"{cov} |")
+        rec, prec, r100 = cells(r, rule if rule != "nfa" else "nfa", point)
+        p_rec, p_prec, _ = cells(r, "inliers", tau)
+        lines.append(f"| {name} | {r['split']} | {rec} | {prec} | {r100} | {p_rec}, {p_prec} |")
     return "\n".join(lines)
 
 
@@ -313,7 +336,7 @@ def main(argv: list[str] | None = None) -> dict:
     cfg = DetectorConfig()
     if args.table:
         run = json.loads(RESULTS.read_text())["runs"][args.label or "shipped"]
-        print(markdown_table(run, cfg.min_inliers))
+        print(markdown_table(run, cfg))
         return run
     if args.heads is not None:  # the heads' own layer (a layer candidate carries its own)
         layer = torch.load(args.heads, weights_only=True)["meta"].get("layer")
@@ -334,7 +357,8 @@ def main(argv: list[str] | None = None) -> dict:
             if args.cache is not None:
                 atomic_write_text(args.cache, json.dumps(cache))
     results = {name: evaluate(name, cache[name], cfg.ransac.threshold_px) for name in names}
-    for rule in ("inliers", "nfa", "inliers_covisible", "nfa_covisible"):
+    for rule in ("inliers", "nfa", "relative", "inliers_covisible", "nfa_covisible",
+                 "relative_covisible"):
         print(f"\nrule {rule}: recall at 100 % precision per set")
         for name in names:
             if rule not in results[name]:

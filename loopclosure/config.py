@@ -156,18 +156,32 @@ class TemporalConfig(_Strict):
 class AcceptanceConfig(_Strict):
     """When a verified candidate counts as a loop (loopclosure/acceptance.py)."""
 
-    rule: Literal["inliers", "nfa"] = Field(
-        "inliers", description="inliers: at least min_inliers (the paper's tau); nfa: the "
-        "a-contrario significance of the inliers given the matches and the image size. "
-        "inliers is kept on the select split: at its default no select set has a false loop, "
-        "while nfa at log10 NFA <= 0 accepts junction look-alikes (zebra crossings, a parked "
-        "car) on a select town (docs/RESULTS.md, benchmarks/detector_splits.py)")
+    rule: Literal["inliers", "nfa", "relative"] = Field(
+        "relative", description="relative: tau scaled to the camera's own same-place inliers "
+        "(relative_alpha below; never stricter than tau); inliers: at least min_inliers (the "
+        "paper's tau, preset `paper`); nfa: the a-contrario significance of the inliers given "
+        "the matches and the image size. Chosen on the select split (towns: co-visible "
+        "truth): each rule at its loosest parameter with precision 1.0 on every select set, "
+        "relative (alpha 0.3) recalls one seed-3 query more than inliers (tau 28-32) and nfa "
+        "(log10 NFA <= -23); nfa at its a-contrario default 0 accepts junction look-alikes "
+        "(docs/RESULTS.md, benchmarks/detector_splits.py)")
     max_log10_nfa: float = Field(
         0.0, description="nfa rule: accept when log10 NFA <= this (0 = at most one chance "
         "match expected, the a-contrario convention; not tuned)")
     min_inliers: int = Field(
-        NFA_MIN_INLIERS, ge=8, description="nfa rule: inlier floor, also the RANSAC pre-check "
-        "and early-stop reference in place of tau")
+        NFA_MIN_INLIERS, ge=8, description="nfa and relative rules: inlier floor (nfa: also "
+        "the RANSAC pre-check and early-stop reference in place of tau)")
+    relative_alpha: float = Field(
+        0.3, gt=0, description="relative rule (the loosest alpha of the sweep 0.05-1.5 with "
+        "precision 1.0 on every select set; 0.25 admits 2 look-alikes on seed 4): a query needs max(min_inliers, min(tau, alpha x "
+        "k_ref)) inliers, k_ref its inliers against the frame `relative_gap_s` before it "
+        "(what a same-place match gives this camera in this scene: few on small or weakly "
+        "textured images, many on rich ones), tau (min_inliers of the detector) as the cap, "
+        "so never stricter than the fixed rule")
+    relative_gap_s: float = Field(
+        0.5, gt=0, description="relative rule: the reference frame, max(1, round(gap x fps)) "
+        "frames back in the non-search window (no reference there, or without its local "
+        "features: tau)")
 
 
 class DetectorConfig(_Strict):
@@ -202,9 +216,10 @@ class DetectorConfig(_Strict):
     seed: int = 0
 
     def inlier_floor(self) -> int:
-        """tau of the pre-checks: min_inliers (rule inliers) or acceptance.min_inliers."""
-        return self.min_inliers if self.acceptance.rule == "inliers" else \
-            self.acceptance.min_inliers
+        """tau of the pre-checks: min_inliers (rules inliers and relative: the relative rule
+        passes its per-query tau instead) or acceptance.min_inliers (nfa)."""
+        return self.acceptance.min_inliers if self.acceptance.rule == "nfa" else \
+            self.min_inliers
 
     def window_frames(self, fps: float) -> int:
         """N_non = psi x phi: frames that stay in the FIFO before becoming searchable."""

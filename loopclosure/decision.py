@@ -26,11 +26,23 @@ def image_extent(local) -> tuple[int, int]:
     return int(np.ceil(kp[:, 0].max())) + 1, int(np.ceil(kp[:, 1].max())) + 1
 
 
-def acceptance_test(config: DetectorConfig, best: Candidate, image_size) -> tuple[bool, str]:
-    """(accepted, why not) of the best verified candidate under the configured rule."""
+def relative_tau(config: DetectorConfig, reference_inliers: int | None) -> int:
+    """The relative rule's tau for one query: max(floor, min(tau, alpha x k_ref)); tau
+    itself without a reference."""
+    if reference_inliers is None:
+        return config.min_inliers
     acc = config.acceptance
-    if acc.rule == "inliers":
-        tau = config.min_inliers
+    scaled = int(np.ceil(acc.relative_alpha * reference_inliers))
+    return max(acc.min_inliers, min(config.min_inliers, scaled))
+
+
+def acceptance_test(config: DetectorConfig, best: Candidate, image_size,
+                    tau: int | None = None) -> tuple[bool, str]:
+    """(accepted, why not) of the best verified candidate under the configured rule; tau:
+    this query's threshold for the inliers / relative rules (default min_inliers)."""
+    acc = config.acceptance
+    if acc.rule in ("inliers", "relative"):
+        tau = config.min_inliers if tau is None else tau
         return best.n_inliers >= tau, f"too few inliers ({best.n_inliers} < tau={tau})"
     if best.n_inliers < acc.min_inliers:
         return False, f"too few inliers ({best.n_inliers} < {acc.min_inliers})"
@@ -42,18 +54,20 @@ def acceptance_test(config: DetectorConfig, best: Candidate, image_size) -> tupl
 
 
 def decide(config: DetectorConfig, history: list[tuple[int, int]], index, hits, candidates,
-           best, ver, match_kp, local, temporal: bool = True, image_size=None
-           ) -> tuple[LoopResult, tuple[int, int]]:
+           best, ver, match_kp, local, temporal: bool = True, image_size=None,
+           tau: int | None = None) -> tuple[LoopResult, tuple[int, int]]:
     """(LoopResult, (index, match or -1)) of one query; image_size (W, H) of the query image
-    for the nfa rule (default: its keypoints' extent)."""
-    tau = config.inlier_floor()
+    for the nfa rule (default: its keypoints' extent); tau: the query's own threshold (the
+    relative rule), default the configured one."""
+    tau = config.inlier_floor() if tau is None else tau
     beta = config.temporal.beta if temporal else 1
     tol = config.temporal.tolerance_frames
     result = LoopResult(query_index=int(index), accepted=False, candidates=candidates)
     why_not = ""
     verified = False
     if best is not None:
-        verified, why_not = acceptance_test(config, best, image_size or image_extent(local))
+        verified, why_not = acceptance_test(config, best, image_size or image_extent(local),
+                                            tau)
     entry = (int(index), best.index if verified else -1)
     chain = history[-(beta - 1):] if beta > 1 else []
     if best is None:

@@ -53,7 +53,7 @@ import numpy as np
 
 from loopclosure.config import DetectorConfig
 from loopclosure.database import PlaceDatabase, _check_global
-from loopclosure.decision import decide
+from loopclosure.decision import decide, relative_tau
 from loopclosure.image_cache import ImageCache, image_checksum
 from loopclosure.types import Candidate, LocalFeatures, LocalPassCounts, LoopResult
 from loopclosure.verification import MIN_POINTS_F, sample_ratio_match, verify
@@ -232,6 +232,7 @@ class LoopDetector:
         timings = dict.fromkeys(STAGES, 0.0)
         hits = db.search(global_desc, self.config.n_neighbours, extra=db.fifo_entries(),
                          exclude=exclude)
+        self._deferred_now = set()
         candidates, best, ver, match_kp = self._verify(db, local, hits, timings)
         result, _ = self._decide(-1, hits, candidates, best, ver, match_kp, local,
                                  temporal=False, image_size=image_size)
@@ -296,6 +297,7 @@ class LoopDetector:
         if db is None:
             raise ValueError("no database yet: process a frame or pass `database`")
         timings = dict.fromkeys(STAGES, 0.0)
+        self._deferred_now = set()
         candidates, best, _, _ = self._verify(db, local, hits, timings)
         return candidates, best, timings
 
@@ -334,10 +336,15 @@ class LoopDetector:
             if local is None:
                 local = self._query_local(image, timings)
                 db.store.check(local)
-            candidates, best, ver, match_kp = self._verify(db, local, hits, timings)
+            self._deferred_now = set()  # stored frames given local features by this query
+            k_ref = self._reference_inliers(db, local, timings) if hits else None
+            tau = (relative_tau(self.config, k_ref)
+                   if self.config.acceptance.rule == "relative" else None)
+            candidates, best, ver, match_kp = self._verify(db, local, hits, timings, tau)
             size = None if image is None else (int(image.shape[1]), int(image.shape[0]))
             result, entry = self._decide(index, hits, candidates, best, ver, match_kp, local,
-                                         image_size=size)
+                                         image_size=size, tau=tau)
+            result.reference_inliers, result.tau = k_ref, tau
             result.deferred = sorted(self._deferred_now)
             t3 = time.perf_counter()
             self._commit_frame(db, n_due, index, global_desc, local, t)
@@ -419,16 +426,37 @@ class LoopDetector:
         self._deferred_now.add(index)
         return None
 
-    def _verify(self, db: PlaceDatabase, local: LocalFeatures, hits, timings):
-        """Every candidate's row sample, then the candidates by sample matches (module doc)."""
+    def _reference_inliers(self, db: PlaceDatabase, local: LocalFeatures,
+                           timings) -> int | None:
+        """Relative rule: the query's inliers against the frame relative_gap_s before it in
+        the non-search window (lazy: its local pass if deferred; None without that frame)."""
+        if self.config.acceptance.rule != "relative":
+            return None
+        gap = max(1, round(self.config.acceptance.relative_gap_s * self.fps))
+        recent = db.fifo_ids
+        if len(recent) < gap:
+            return None
+        ref = recent[-gap]
+        if not db.has_local(ref) and ref not in self._pending:
+            return None
+        self._stored(db, ref, timings)  # lazy: its deferred pass, as eager would have it
         cfg = self.config
-        tau = cfg.inlier_floor()
+        ver = verify(local, db.local(ref), cfg.matching, cfg.ransac, cfg.seed)
+        timings["match"] += ver.match_ms
+        timings["ransac"] += ver.ransac_ms
+        return int(ver.n_inliers) if ver.F is not None else 0
+
+    def _verify(self, db: PlaceDatabase, local: LocalFeatures, hits, timings,
+                tau: int | None = None):
+        """Every candidate's row sample, then the candidates by sample matches (module doc);
+        tau: the query's own threshold (relative rule), default the configured floor."""
+        cfg = self.config
+        tau = cfg.inlier_floor() if tau is None else tau
         min_m = cfg.verification.ransac_min_matches or tau
         factor = cfg.verification.early_stop_tau_factor
         stop = None if factor is None else factor * tau
         frac = cfg.verification.screen_fraction
         screen = None if frac is None else (frac, cfg.verification.screen_alpha)
-        self._deferred_now = set()
         prepared = []
         for rank, (cand_index, similarity) in enumerate(hits):
             self._stored(db, cand_index, timings)
@@ -464,7 +492,8 @@ class LoopDetector:
         return candidates, best, best_ver, best_kp
 
     def _decide(self, index, hits, candidates, best, ver, match_kp, local,
-                temporal: bool = True, image_size=None) -> tuple[LoopResult, tuple[int, int]]:
+                temporal: bool = True, image_size=None,
+                tau: int | None = None) -> tuple[LoopResult, tuple[int, int]]:
         """Acceptance rule and temporal check (`loopclosure.decision`)."""
         return decide(self.config, list(self._history), index, hits, candidates, best, ver,
-                      match_kp, local, temporal, image_size)
+                      match_kp, local, temporal, image_size, tau)

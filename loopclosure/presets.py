@@ -1,7 +1,9 @@
 """Named detector presets (`fildslam loops --config NAME` accepts these names too).
 
-- "default" / "paper": DetectorConfig() - the paper's parameters and its RANSAC (OpenCV
-  FM_RANSAC, which also measured better than MAGSAC++ for re-ranking).
+- "default": DetectorConfig() - the paper's parameters and its RANSAC (OpenCV FM_RANSAC,
+  which also measured better than MAGSAC++ for re-ranking), with the relative acceptance
+  rule (tau scaled to the camera's own same-place inliers, never above tau).
+- "paper": the same with the paper's fixed inlier count tau (acceptance.rule inliers).
 - "magsac": the same with OpenCV USAC_MAGSAC (MAGSAC++).
 - "fast": the paper's low-cost scales (s_g = s_l = 0.25, 8 ms extraction in the paper), at
   most 500 local features, ef = 20 (the value the paper's text selects).
@@ -28,6 +30,10 @@ from loopclosure.config import DetectorConfig
 
 def _default() -> DetectorConfig:
     return DetectorConfig()
+
+
+def _paper() -> DetectorConfig:
+    return DetectorConfig.model_validate({"acceptance": {"rule": "inliers"}})
 
 
 def _magsac() -> DetectorConfig:
@@ -68,7 +74,7 @@ def _xfeat() -> DetectorConfig:
 
 PRESETS: dict[str, Callable[[], DetectorConfig]] = {
     "default": _default,
-    "paper": _default,
+    "paper": _paper,
     "magsac": _magsac,
     "fast": _fast,
     "realtime": _realtime,

@@ -82,16 +82,21 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "0.764; head + GAP 0.636, stage5 + GAP 0.618, stage6 + GeM 0.600; "
     "benchmarks/features.py --only accuracy)":
         ("vpr_corridor/select",),
-    "detector.acceptance.rule = inliers: at its default (tau 30) precision 1.0 on every "
-    "select set (towns: co-visible truth); nfa at log10 NFA <= 0 keeps 4 look-alikes on "
-    "seed 4, and at its loosest threshold with precision 1.0 (log10 NFA <= -23) it has the "
-    "same select recall as tau 28-32 on every set: a tie, so the incumbent stays "
-    "(benchmarks/detector_splits.py, inliers_covisible / nfa_covisible)":
+    "detector.acceptance.rule = relative: each rule at its loosest parameter with precision "
+    "1.0 on every select set (towns: co-visible truth), mean recall over the 5 items 0.7901 "
+    "for relative (alpha 0.3), 0.7885 for inliers (tau 28-32) and nfa (log10 NFA <= -23): "
+    "one seed-3 query; nfa at log10 NFA <= 0 keeps 4 look-alikes on seed 4 "
+    "(benchmarks/detector_splits.py, *_covisible)":
         ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6",
          "vpr_corridor/select"),
-    "detector.min_inliers = 30 (tau): precision 1.0 on every select set (towns: co-visible "
-    "truth) for tau >= 28, with the same select recall from 28 to 32, so the value it had "
-    "stays; the loosest admissible tau is 28":
+    "detector.acceptance.relative_alpha = 0.3: the loosest of 0.05-1.5 with precision 1.0 on "
+    "every select set (0.25 keeps 2 look-alikes on seed 4); the reference gap (0.5 s) and the "
+    "floor (12, the nfa rule's) were set before the study, not tuned":
+        ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6",
+         "vpr_corridor/select"),
+    "detector.min_inliers = 30 (tau: the relative rule's cap, the `paper` preset's fixed "
+    "count): precision 1.0 on every select set (towns: co-visible truth) for tau >= 28, "
+    "with the same select recall from 28 to 32, so the value it had stays":
         ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6",
          "vpr_corridor/select"),
     "stereo_vo.output = relative (loop-corrected ATE of `fildslam run`; odometry/config.py)":

@@ -70,6 +70,8 @@ class LoopResult:
     local_computed: bool = True
     deferred: list[int] = field(default_factory=list)
     z_max: float | None = None
+    reference_inliers: int | None = None  # relative rule: inliers against the reference frame
+    tau: int | None = None  # the threshold this query was held to (inliers / relative rules)
 
 
 @dataclass

@@ -167,3 +167,29 @@ def test_colour_images_give_the_grey_result(frames):
         assert _key(a) == _key(b)
     with pytest.raises(ValueError, match="grey uint8"):
         grey.process(np.zeros((8, 8, 2), np.uint8), 1000)
+
+
+def test_relative_rule_holds_each_query_to_its_reference_and_survives_save_load(frames,
+                                                                                 tmp_path):
+    """acceptance.rule relative: a query with candidates is verified against the frame
+    0.5 s (5 frames) before it, and held to tau_q = relative_tau(k_ref); the reference lives
+    in the non-search window, so a saved and loaded detector continues identically."""
+    from loopclosure.decision import relative_tau
+
+    rel = {"acceptance": {"rule": "relative"}}
+    det = _detector(frames, **rel)
+    results = [det.process(_image(i), i) for i in range(len(frames))]
+    queried = [r for r in results if r.candidates]
+    assert queried and all(r.reference_inliers is not None for r in queried)
+    assert all(r.tau == relative_tau(det.config, r.reference_inliers) for r in queried)
+    assert all(r.reference_inliers is None for r in results if not r.candidates)
+    assert sum(r.accepted for r in results) >= 30
+    for r in queried:
+        if r.match_index is not None and r.n_inliers < r.tau:
+            assert not r.accepted and f"tau={r.tau}" in r.reason
+    head = _detector(frames, **rel)
+    first = [_key(head.process(_image(i), i)) for i in range(110)]
+    head.save(tmp_path / "map")
+    again = LoopDetector.load(tmp_path / "map", extractor=Lookup(frames))
+    rest = [_key(again.process(_image(i), i)) for i in range(110, len(frames))]
+    assert first + rest == [_key(r) for r in results]

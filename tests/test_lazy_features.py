@@ -137,9 +137,10 @@ def test_lazy_is_deterministic(corridor_frames):
 
 def test_floor_defers_queries_below_it(corridor_frames):
     det, ext, res = _run(corridor_frames, "lazy", lazy={"z_floor": 50.0})
-    # query 60 sees one searchable frame: no z yet, so it runs (and computes frame 0)
-    assert ext.local_calls == [60, 0] and det.counts.passes == 2
-    assert res[60].z_max == np.inf and res[60].deferred == [0]
+    # query 60 sees one searchable frame: no z yet, so it runs (and computes frame 0, and
+    # frame 55, the default relative rule's reference 0.5 s back)
+    assert ext.local_calls == [60, 55, 0] and det.counts.passes == 3
+    assert res[60].z_max == np.inf and res[60].deferred == [0, 55]
     assert not any(r.accepted for r in res)
     searched = [r for r in res[61:] if r.candidates]
     assert searched and all("similarity floor" in r.reason and not r.local_computed

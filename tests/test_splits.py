@@ -90,30 +90,53 @@ def _at(block: dict, threshold: float) -> dict:
     return next(o for o in block["curve"] if o["threshold"] == threshold)
 
 
-def test_the_operating_point_was_chosen_on_the_select_split():
-    """Rule and tau rest on the select results with the co-visible truth for the towns
-    (a detection of frames that see the same walls is not a false loop): at tau = 30 every
-    select set has precision 1.0, and 28 is the loosest tau with that (select recall is the
-    same from 28 to 32); the nfa rule at its a-contrario default (log10 NFA <= 0) keeps
-    look-alikes on a select town, so the inliers rule stays."""
-    results = json.loads(SPLIT_RESULTS.read_text())["runs"]["shipped"]["results"]
-    cfg = DetectorConfig()
-    assert cfg.acceptance.rule == "inliers"
-    tau = cfg.min_inliers
-    for choice in ("detector.acceptance.rule", "detector.min_inliers"):
-        key = next(k for k in splits.SELECTIONS if k.startswith(choice))
-        assert set(splits.SELECTIONS[key]) <= set(results)
+def _default_block(r: dict) -> dict:
+    """The default rule's sweep for one set: relative (towns: with the co-visible truth);
+    a set without reference frames (the EuRoC pairs) is held to tau, the inliers sweep."""
+    if "relative" not in r:
+        return r["inliers"]
+    return r.get("relative_covisible", r["relative"])
+
+
+def _select_blocks(results: dict, rule: str) -> list[dict]:
     select = {n: r for n, r in results.items() if r["split"] == "select"}
     towns = [n for n in select if n.startswith("synthetic/")]
     assert len(towns) == 4 and "vpr_corridor/select" in select
-    blocks = [select[n]["inliers_covisible"] for n in towns] + \
-        [select["vpr_corridor/select"]["inliers"]]
-    assert all(_at(b, tau)["fp"] == 0 for b in blocks)
-    loosest = min(t for t in range(8, tau + 1, 2) if all(_at(b, t)["fp"] == 0 for b in blocks))
-    assert loosest <= tau
-    assert all(_at(b, loosest)["tp"] == _at(b, tau)["tp"] for b in blocks)
+    return [select[n][f"{rule}_covisible"] for n in towns] + [select["vpr_corridor/select"][rule]]
+
+
+def _loosest(blocks: list[dict]) -> float:
+    grid = [o["threshold"] for o in blocks[0]["curve"]]
+    return min(t for t in grid if all(_at(b, t)["fp"] == 0 for b in blocks))
+
+
+def test_the_operating_point_was_chosen_on_the_select_split():
+    """Rule and parameters rest on the select results, the towns with the co-visible truth
+    (a detection of frames that see the same walls is not a false loop). Each rule at its
+    loosest parameter with precision 1.0 on every select set: the relative rule (alpha 0.3)
+    recalls more than the fixed tau (28; select recall the same up to 32, so 30 stays as its
+    cap and the `paper` preset) and the nfa rule (log10 NFA <= -23); nfa at its a-contrario
+    default (0) keeps look-alikes on a select town."""
+    results = json.loads(SPLIT_RESULTS.read_text())["runs"]["shipped"]["results"]
+    cfg = DetectorConfig()
+    assert cfg.acceptance.rule == "relative"
+    for choice in ("detector.acceptance.rule", "detector.acceptance.relative_alpha",
+                   "detector.min_inliers"):
+        key = next(k for k in splits.SELECTIONS if k.startswith(choice))
+        assert set(splits.SELECTIONS[key]) <= set(results)
+    mean = {}
+    for rule in ("relative", "inliers", "nfa"):
+        blocks = _select_blocks(results, rule)
+        point = _loosest(blocks)
+        mean[rule] = sum(_at(b, point)["recall"] for b in blocks) / len(blocks)
+        if rule == "relative":
+            assert point == cfg.acceptance.relative_alpha
+        if rule == "inliers":
+            assert point <= cfg.min_inliers
+            assert all(_at(b, point)["tp"] == _at(b, cfg.min_inliers)["tp"] for b in blocks)
+    assert mean["relative"] > mean["inliers"] and mean["relative"] > mean["nfa"]
     nfa_default = -cfg.acceptance.max_log10_nfa
-    assert any(_at(select[n]["nfa_covisible"], nfa_default)["fp"] > 0 for n in towns)
+    assert any(_at(b, nfa_default)["fp"] > 0 for b in _select_blocks(results, "nfa"))
 
 
 def test_precision_is_one_at_the_default_on_every_test_set():
@@ -121,18 +144,18 @@ def test_precision_is_one_at_the_default_on_every_test_set():
     (towns: co-visible truth; corridor, EuRoC, KITTI negatives: their labels), and on the
     towns and the corridor a recall within 0.1 of the recall at 100 % precision."""
     results = json.loads(SPLIT_RESULTS.read_text())["runs"]["shipped"]["results"]
-    tau = DetectorConfig().min_inliers
+    cfg = DetectorConfig()
     test = {n: r for n, r in results.items() if r["split"] == "test"}
     assert {"synthetic/seed0", "synthetic/seed2", "vpr_corridor/test", "euroc_pairs",
             "kitti_snippets/seq2"} <= set(test)
     for name, r in test.items():
-        block = r.get("inliers_covisible", r["inliers"])
-        at = _at(block, tau)
+        block = _default_block(r)
+        at = _at(block, cfg.acceptance.relative_alpha if "relative" in r else cfg.min_inliers)
         assert at["fp"] == 0, name
         if name != "euroc_pairs" and block["n_gt_queries"]:
             assert at["recall"] >= block["recall_at_100_precision"] - 0.1, name
     for name in ("synthetic/seed0", "synthetic/seed2"):
-        assert test[name]["inliers_covisible"]["recall_at_100_precision"] >= 0.95
+        assert test[name]["relative_covisible"]["recall_at_100_precision"] >= 0.95
 
 
 @pytest.mark.xfail(strict=True, reason="EuRoC img_0/img_1 has 18 inliers of 27 ratio-test "
@@ -176,3 +199,22 @@ def test_acceptance_rules_in_the_detector_decision():
     kp = np.array([[10.0, 5.0], [99.2, 40.0]], np.float32)
     local = LocalFeatures(kp, np.zeros((2, 40), np.float32), np.zeros(2, np.float32))
     assert image_extent(local) == (101, 41)
+
+
+def test_relative_rule_scales_tau_to_the_reference_and_never_above_it():
+    """tau_q = max(floor, min(tau, ceil(alpha x k_ref))); no reference: tau."""
+    from loopclosure.decision import acceptance_test, relative_tau
+    from loopclosure.types import Candidate
+
+    cfg = DetectorConfig.model_validate({"acceptance": {"rule": "relative",
+                                                        "relative_alpha": 0.3}})
+    floor, tau = cfg.acceptance.min_inliers, cfg.min_inliers
+    assert relative_tau(cfg, None) == tau
+    assert relative_tau(cfg, 0) == floor and relative_tau(cfg, 20) == floor
+    assert relative_tau(cfg, 61) == 19  # ceil(18.3)
+    assert relative_tau(cfg, 1000) == tau
+    weak = Candidate(0, 0.9, n_matches=40, n_inliers=20)
+    assert acceptance_test(cfg, weak, (512, 384), relative_tau(cfg, 40))[0]  # tau_q 12
+    ok, why = acceptance_test(cfg, weak, (512, 384), relative_tau(cfg, 500))
+    assert not ok and "tau=30" in why
+    assert cfg.inlier_floor() == tau
