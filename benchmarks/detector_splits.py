@@ -5,10 +5,13 @@
     .venv/bin/python benchmarks/detector_splits.py --table [--label NAME]
 
 For each item the detector runs once with every top-5 candidate verified (inlier counts down
-to 8, no early stop) and the candidates are kept; the acceptance rules are then applied
-offline with the paper's temporal check (beta 2): the fixed inlier count tau (the paper;
-preset `paper`) and the a-contrario rule log10 NFA <= x (loopclosure/acceptance.py). For each
-rule and threshold: precision, recall, and the recall at 100 % precision of the sweep.
+to 8, no early stop) and the candidates are kept, with each query's inliers against the frame
+0.5 s before it; the acceptance rules are then applied offline with the paper's temporal
+check (beta 2): the fixed inlier count tau (the paper; preset `paper`), the a-contrario rule
+log10 NFA <= x (loopclosure/acceptance.py) and the relative rule at alpha
+(loopclosure/decision.py `relative_tau`; a set without that reference, the EuRoC pairs, has
+no relative sweep: the rule holds it to tau). For each rule and threshold: precision, recall,
+and the recall at 100 % precision of the sweep.
 - synthetic/seedN: `fildslam synth --seed N --no-lidar` (600 frames), its GT loop labels,
   psi 40 s; also scored with the co-visible truth (`inliers_covisible`, `nfa_covisible`): a
   detection outside the GT's 6 m / 40 deg rule is correct when its frames see the same
@@ -287,15 +290,14 @@ def _at_and_best(block: dict, tau: float) -> tuple[dict, dict | None]:
 
 
 def markdown_table(run: dict, cfg: DetectorConfig) -> str:
-    """One row per set at the default operating point (the default rule: relative at its
-    alpha; a set without a reference frame, the EuRoC pairs, is held to tau): recall,
-    precision (GT rule; towns also with the co-visible truth), the recall at 100 % precision
-    of the rule's sweep, and the paper's fixed tau beside it."""
-    rule, tau = cfg.acceptance.rule, cfg.min_inliers
-    point = cfg.acceptance.relative_alpha if rule == "relative" else tau
-    header = ("| set | split | recall at the default | precision at the default (co-visible "
-              "truth) | recall at 100 % P (loosest threshold; towns: co-visible truth) | "
-              f"paper tau = {tau:g}: recall, precision (co-visible truth) |")
+    """One row per set: recall and precision (towns: also with the co-visible truth) at the
+    default fixed tau, the recall at 100 % precision of the tau sweep, and the relative rule
+    at its alpha beside it (a set without reference frames, the EuRoC pairs, is held to tau
+    by that rule)."""
+    tau, alpha = cfg.min_inliers, cfg.acceptance.relative_alpha
+    header = (f"| set | split | tau = {tau:g}: recall | precision (co-visible truth) | recall "
+              "at 100 % P (loosest tau; towns: co-visible truth) | relative rule, alpha = "
+              f"{alpha:g}: recall, precision (co-visible truth) |")
     lines = [header, "|---|---|---|---|---|---|"]
 
     def cells(r: dict, name: str, threshold: float) -> tuple[str, str, str]:
@@ -313,9 +315,9 @@ def markdown_table(run: dict, cfg: DetectorConfig) -> str:
         return f"{at['recall']:.3f}", prec, r100
 
     for name, r in run["results"].items():
-        rec, prec, r100 = cells(r, rule if rule != "nfa" else "nfa", point)
-        p_rec, p_prec, _ = cells(r, "inliers", tau)
-        lines.append(f"| {name} | {r['split']} | {rec} | {prec} | {r100} | {p_rec}, {p_prec} |")
+        rec, prec, r100 = cells(r, "inliers", tau)
+        r_rec, r_prec, _ = cells(r, "relative", alpha)
+        lines.append(f"| {name} | {r['split']} | {rec} | {prec} | {r100} | {r_rec}, {r_prec} |")
     return "\n".join(lines)
 
 

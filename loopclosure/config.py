@@ -157,14 +157,15 @@ class AcceptanceConfig(_Strict):
     """When a verified candidate counts as a loop (loopclosure/acceptance.py)."""
 
     rule: Literal["inliers", "nfa", "relative"] = Field(
-        "relative", description="relative: tau scaled to the camera's own same-place inliers "
-        "(relative_alpha below; never stricter than tau); inliers: at least min_inliers (the "
-        "paper's tau, preset `paper`); nfa: the a-contrario significance of the inliers given "
-        "the matches and the image size. Chosen on the select split (towns: co-visible "
-        "truth): each rule at its loosest parameter with precision 1.0 on every select set, "
-        "relative (alpha 0.3) recalls one seed-3 query more than inliers (tau 28-32) and nfa "
-        "(log10 NFA <= -23); nfa at its a-contrario default 0 accepts junction look-alikes "
-        "(docs/RESULTS.md, benchmarks/detector_splits.py)")
+        "inliers", description="inliers: at least min_inliers (the paper's tau); relative: "
+        "tau scaled to the camera's own same-place inliers (relative_alpha below; never "
+        "stricter than tau; preset `relative`); nfa: the a-contrario significance of the "
+        "inliers given the matches and the image size. On the select split (towns: "
+        "co-visible truth) relative at alpha 0.3 recalls one seed-3 query more than inliers "
+        "and nfa at their loosest parameters with precision 1.0, but its loop-corrected ATE "
+        "over the select towns is not lower (benchmarks/acceptance_ate.py), so inliers stays; "
+        "nfa at its a-contrario default 0 accepts junction look-alikes (docs/RESULTS.md, "
+        "benchmarks/detector_splits.py)")
     max_log10_nfa: float = Field(
         0.0, description="nfa rule: accept when log10 NFA <= this (0 = at most one chance "
         "match expected, the a-contrario convention; not tuned)")

@@ -1,9 +1,9 @@
 """Named detector presets (`fildslam loops --config NAME` accepts these names too).
 
-- "default": DetectorConfig() - the paper's parameters and its RANSAC (OpenCV FM_RANSAC,
-  which also measured better than MAGSAC++ for re-ranking), with the relative acceptance
-  rule (tau scaled to the camera's own same-place inliers, never above tau).
-- "paper": the same with the paper's fixed inlier count tau (acceptance.rule inliers).
+- "default" / "paper": DetectorConfig() - the paper's parameters and its RANSAC (OpenCV
+  FM_RANSAC, which also measured better than MAGSAC++ for re-ranking), fixed tau.
+- "relative": the relative acceptance rule (tau scaled to the camera's own same-place
+  inliers, never above tau; for cameras whose revisits give fewer inliers than tau).
 - "magsac": the same with OpenCV USAC_MAGSAC (MAGSAC++).
 - "fast": the paper's low-cost scales (s_g = s_l = 0.25, 8 ms extraction in the paper), at
   most 500 local features, ef = 20 (the value the paper's text selects).
@@ -32,8 +32,8 @@ def _default() -> DetectorConfig:
     return DetectorConfig()
 
 
-def _paper() -> DetectorConfig:
-    return DetectorConfig.model_validate({"acceptance": {"rule": "inliers"}})
+def _relative() -> DetectorConfig:
+    return DetectorConfig.model_validate({"acceptance": {"rule": "relative"}})
 
 
 def _magsac() -> DetectorConfig:
@@ -74,7 +74,8 @@ def _xfeat() -> DetectorConfig:
 
 PRESETS: dict[str, Callable[[], DetectorConfig]] = {
     "default": _default,
-    "paper": _paper,
+    "paper": _default,
+    "relative": _relative,
     "magsac": _magsac,
     "fast": _fast,
     "realtime": _realtime,

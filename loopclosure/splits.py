@@ -82,11 +82,12 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "0.764; head + GAP 0.636, stage5 + GAP 0.618, stage6 + GeM 0.600; "
     "benchmarks/features.py --only accuracy)":
         ("vpr_corridor/select",),
-    "detector.acceptance.rule = relative: each rule at its loosest parameter with precision "
-    "1.0 on every select set (towns: co-visible truth), mean recall over the 5 items 0.7901 "
-    "for relative (alpha 0.3), 0.7885 for inliers (tau 28-32) and nfa (log10 NFA <= -23): "
-    "one seed-3 query; nfa at log10 NFA <= 0 keeps 4 look-alikes on seed 4 "
-    "(benchmarks/detector_splits.py, *_covisible)":
+    "detector.acceptance.rule = inliers: each rule at its loosest parameter with precision "
+    "1.0 on every select set (towns: co-visible truth) gives a mean recall over the 5 items "
+    "of 0.7901 for relative (alpha 0.3), 0.7885 for inliers (tau 28-32) and nfa (log10 NFA "
+    "<= -23), one seed-3 query; but the loop-corrected ATE of the towns is not lower with "
+    "relative (benchmarks/acceptance_ate.py), so the fixed tau stays; nfa at log10 NFA <= 0 "
+    "keeps 4 look-alikes on seed 4 (benchmarks/detector_splits.py, *_covisible)":
         ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6",
          "vpr_corridor/select"),
     "detector.acceptance.relative_alpha = 0.3: the loosest of 0.05-1.5 with precision 1.0 on "
@@ -94,9 +95,9 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "floor (12, the nfa rule's) were set before the study, not tuned":
         ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6",
          "vpr_corridor/select"),
-    "detector.min_inliers = 30 (tau: the relative rule's cap, the `paper` preset's fixed "
-    "count): precision 1.0 on every select set (towns: co-visible truth) for tau >= 28, "
-    "with the same select recall from 28 to 32, so the value it had stays":
+    "detector.min_inliers = 30 (tau; also the relative rule's cap): precision 1.0 on every "
+    "select set (towns: co-visible truth) for tau >= 28, with the same select recall from "
+    "28 to 32, so the value it had stays":
         ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6",
          "vpr_corridor/select"),
     "stereo_vo.output = relative (loop-corrected ATE of `fildslam run`; odometry/config.py)":

@@ -53,7 +53,9 @@ class LoopResult:
     `deferred` is the local passes of stored frames run during this query (lazy mode).
     local_computed: the query's own local pass ran now (False when deferred, lazy mode);
     deferred: stored frames whose local features were computed during this query;
-    z_max: the largest normalised global similarity of the candidates (lazy mode), or None.
+    z_max: the largest normalised global similarity of the candidates (lazy mode), or None;
+    reference_inliers / tau: the relative acceptance rule's same-place reference and the
+    threshold the query was held to (None under the other rules).
     """
 
     query_index: int
@@ -70,8 +72,8 @@ class LoopResult:
     local_computed: bool = True
     deferred: list[int] = field(default_factory=list)
     z_max: float | None = None
-    reference_inliers: int | None = None  # relative rule: inliers against the reference frame
-    tau: int | None = None  # the threshold this query was held to (inliers / relative rules)
+    reference_inliers: int | None = None
+    tau: int | None = None
 
 
 @dataclass

@@ -127,6 +127,20 @@ def test_extractor_without_local_dim_runs_the_first_pass(corridor_frames, eager)
     assert _summary(res) == _summary(eager[2])
 
 
+def test_lazy_gives_the_eager_loops_under_the_relative_rule(corridor_frames):
+    """The relative rule's reference frame (0.5 s back) gets its deferred local pass when a
+    query needs it, so lazy keeps eager's decisions and thresholds."""
+    rel = {"acceptance": {"rule": "relative"}}
+    _, _, res_e = _run(corridor_frames, "eager", **rel)
+    det, _, res_l = _run(corridor_frames, "lazy", **rel)
+    assert _summary(res_l) == _summary(res_e)
+    assert [(r.reference_inliers, r.tau) for r in res_l if r.local_computed] == \
+        [(r.reference_inliers, r.tau) for r in res_e if r.query_index in
+         {q.query_index for q in res_l if q.local_computed}]
+    assert sum(r.reference_inliers is not None for r in res_l) > 50
+    assert det.counts.passes < len(corridor_frames)
+
+
 def test_lazy_is_deterministic(corridor_frames):
     a = _run(corridor_frames, "lazy")
     b = _run(corridor_frames, "lazy")
@@ -137,10 +151,9 @@ def test_lazy_is_deterministic(corridor_frames):
 
 def test_floor_defers_queries_below_it(corridor_frames):
     det, ext, res = _run(corridor_frames, "lazy", lazy={"z_floor": 50.0})
-    # query 60 sees one searchable frame: no z yet, so it runs (and computes frame 0, and
-    # frame 55, the default relative rule's reference 0.5 s back)
-    assert ext.local_calls == [60, 55, 0] and det.counts.passes == 3
-    assert res[60].z_max == np.inf and res[60].deferred == [0, 55]
+    # query 60 sees one searchable frame: no z yet, so it runs (and computes frame 0)
+    assert ext.local_calls == [60, 0] and det.counts.passes == 2
+    assert res[60].z_max == np.inf and res[60].deferred == [0]
     assert not any(r.accepted for r in res)
     searched = [r for r in res[61:] if r.candidates]
     assert searched and all("similarity floor" in r.reason and not r.local_computed

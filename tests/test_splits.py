@@ -90,19 +90,22 @@ def _at(block: dict, threshold: float) -> dict:
     return next(o for o in block["curve"] if o["threshold"] == threshold)
 
 
-def _default_block(r: dict) -> dict:
-    """The default rule's sweep for one set: relative (towns: with the co-visible truth);
-    a set without reference frames (the EuRoC pairs) is held to tau, the inliers sweep."""
-    if "relative" not in r:
+ACCEPTANCE_ATE = REPO / "benchmarks" / "results" / "acceptance_ate.json"
+
+
+def _rule_block(r: dict, rule: str) -> dict:
+    """A rule's sweep for one set (towns: with the co-visible truth); a set without
+    reference frames (the EuRoC pairs) holds the relative rule to tau: the inliers sweep."""
+    if rule not in r:
         return r["inliers"]
-    return r.get("relative_covisible", r["relative"])
+    return r.get(f"{rule}_covisible", r[rule])
 
 
 def _select_blocks(results: dict, rule: str) -> list[dict]:
     select = {n: r for n, r in results.items() if r["split"] == "select"}
     towns = [n for n in select if n.startswith("synthetic/")]
     assert len(towns) == 4 and "vpr_corridor/select" in select
-    return [select[n][f"{rule}_covisible"] for n in towns] + [select["vpr_corridor/select"][rule]]
+    return [_rule_block(select[n], rule) for n in towns + ["vpr_corridor/select"]]
 
 
 def _loosest(blocks: list[dict]) -> float:
@@ -111,15 +114,16 @@ def _loosest(blocks: list[dict]) -> float:
 
 
 def test_the_operating_point_was_chosen_on_the_select_split():
-    """Rule and parameters rest on the select results, the towns with the co-visible truth
+    """Rule and parameters rest on select results, the towns with the co-visible truth
     (a detection of frames that see the same walls is not a false loop). Each rule at its
     loosest parameter with precision 1.0 on every select set: the relative rule (alpha 0.3)
-    recalls more than the fixed tau (28; select recall the same up to 32, so 30 stays as its
-    cap and the `paper` preset) and the nfa rule (log10 NFA <= -23); nfa at its a-contrario
-    default (0) keeps look-alikes on a select town."""
+    recalls more than the fixed tau (28; the same select recall up to 32, so 30 stays) and
+    the nfa rule (log10 NFA <= -23), but the loop-corrected ATE of the select towns, what
+    the system delivers, is not lower with it, so the fixed tau stays the default; nfa at
+    its a-contrario default (0) keeps look-alikes on a select town."""
     results = json.loads(SPLIT_RESULTS.read_text())["runs"]["shipped"]["results"]
     cfg = DetectorConfig()
-    assert cfg.acceptance.rule == "relative"
+    assert cfg.acceptance.rule == "inliers"
     for choice in ("detector.acceptance.rule", "detector.acceptance.relative_alpha",
                    "detector.min_inliers"):
         key = next(k for k in splits.SELECTIONS if k.startswith(choice))
@@ -134,28 +138,36 @@ def test_the_operating_point_was_chosen_on_the_select_split():
         if rule == "inliers":
             assert point <= cfg.min_inliers
             assert all(_at(b, point)["tp"] == _at(b, cfg.min_inliers)["tp"] for b in blocks)
-    assert mean["relative"] > mean["inliers"] and mean["relative"] > mean["nfa"]
+    assert mean["relative"] > mean["inliers"] == mean["nfa"]
+    ate = json.loads(ACCEPTANCE_ATE.read_text())
+    assert {n.rsplit("/", 1)[0] for n in ate["runs"]} == set(splits.items("select")) - {
+        "vpr_corridor/select"}
+    assert ate["mean_ate_corrected_m"]["relative"] >= ate["mean_ate_corrected_m"]["inliers"]
     nfa_default = -cfg.acceptance.max_log10_nfa
     assert any(_at(b, nfa_default)["fp"] > 0 for b in _select_blocks(results, "nfa"))
 
 
-def test_precision_is_one_at_the_default_on_every_test_set():
-    """Issue 12's target on the test split, at the shipped operating point: no false loop
-    (towns: co-visible truth; corridor, EuRoC, KITTI negatives: their labels), and on the
-    towns and the corridor a recall within 0.1 of the recall at 100 % precision."""
+@pytest.mark.parametrize("rule", ["inliers", "relative"])
+def test_precision_is_one_at_the_default_on_every_test_set(rule):
+    """Issue 12's target on the test split, at the shipped operating point (and at the
+    relative rule's): no false loop (towns: co-visible truth; corridor, EuRoC, KITTI
+    negatives: their labels), and on the towns and the corridor a recall within 0.1 of the
+    recall at 100 % precision."""
     results = json.loads(SPLIT_RESULTS.read_text())["runs"]["shipped"]["results"]
     cfg = DetectorConfig()
     test = {n: r for n, r in results.items() if r["split"] == "test"}
     assert {"synthetic/seed0", "synthetic/seed2", "vpr_corridor/test", "euroc_pairs",
             "kitti_snippets/seq2"} <= set(test)
     for name, r in test.items():
-        block = _default_block(r)
-        at = _at(block, cfg.acceptance.relative_alpha if "relative" in r else cfg.min_inliers)
+        block = _rule_block(r, rule)
+        point = cfg.acceptance.relative_alpha if rule in r and rule == "relative" \
+            else cfg.min_inliers
+        at = _at(block, point)
         assert at["fp"] == 0, name
         if name != "euroc_pairs" and block["n_gt_queries"]:
             assert at["recall"] >= block["recall_at_100_precision"] - 0.1, name
     for name in ("synthetic/seed0", "synthetic/seed2"):
-        assert test[name]["relative_covisible"]["recall_at_100_precision"] >= 0.95
+        assert _rule_block(test[name], rule)["recall_at_100_precision"] >= 0.95
 
 
 @pytest.mark.xfail(strict=True, reason="EuRoC img_0/img_1 has 18 inliers of 27 ratio-test "
