@@ -174,11 +174,12 @@ class AcceptanceConfig(_Strict):
         "the RANSAC pre-check and early-stop reference in place of tau)")
     relative_alpha: float = Field(
         0.3, gt=0, description="relative rule (the loosest alpha of the sweep 0.05-1.5 with "
-        "precision 1.0 on every select set; 0.25 admits 2 look-alikes on seed 4): a query needs max(min_inliers, min(tau, alpha x "
-        "k_ref)) inliers, k_ref its inliers against the frame `relative_gap_s` before it "
-        "(what a same-place match gives this camera in this scene: few on small or weakly "
-        "textured images, many on rich ones), tau (min_inliers of the detector) as the cap, "
-        "so never stricter than the fixed rule")
+        "precision 1.0 on every select set; 0.25 admits 2 look-alikes on seed 4): a query "
+        "needs max(min_inliers, min(tau, alpha x k_ref)) inliers, k_ref its inliers against "
+        "the frame `relative_gap_s` before it (what a same-place match gives this camera in "
+        "this scene: few on small or weakly textured images, many on rich ones; 0 when that "
+        "pair fails), tau (min_inliers of the detector) as the cap, so never stricter than "
+        "the fixed rule")
     relative_gap_s: float = Field(
         0.5, gt=0, description="relative rule: the reference frame, max(1, round(gap x fps)) "
         "frames back in the non-search window (no reference there, or without its local "

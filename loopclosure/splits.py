@@ -61,8 +61,9 @@ ITEMS: tuple[DataItem, ...] = (
 #: Not yet re-made under it (docs/RESULTS.md, "Honest model selection"): the backbone's
 #: input normalisation (ImageNet mean / std, loopclosure/features/backbones.py) and the
 #: RANSAC method (FM_RANSAC, picked before the split on all corridor queries; also the
-#: fastest of OpenCV's F estimators on KITTI pairs, docs/RESULTS.md "Loop detection"). (The early stop, chosen with seed 2, is off by default since the
-#: screened walk: the paper's decision, nothing to choose.)
+#: fastest of OpenCV's F estimators on KITTI pairs, docs/RESULTS.md "Loop detection").
+#: (The early stop, chosen with seed 2, is off by default since the screened walk: the
+#: paper's decision, nothing to choose.)
 SELECTIONS: dict[str, tuple[str, ...]] = {
     "heads: attention trained 40 epochs on synthetic/seed1 + kitti_snippets/seq1 (mean "
     "recall at 100 % precision over these 5 items, towns with the co-visible truth, 0.801; "
