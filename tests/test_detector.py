@@ -486,6 +486,10 @@ def test_synthetic_world_recall_at_full_precision(synthetic_kitti, tmp_path):
     for q, m in accepted:  # a GT loop, or frames that see the same walls: never a look-alike
         assert world.loop_matrix[q, m] or covisibility.covisible(q, m), \
             (q, m, covisibility.fraction(q, m))
+        dist = np.linalg.norm(poses[q, :, 3] - poses[m, :, 3])  # and physically close
+        R = poses[q, :, :3].T @ poses[m, :, :3]
+        angle = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+        assert dist < 25.0 and angle < 60.0, (q, m, dist, angle)
     outside = sum(not world.loop_matrix[q, m] for q, m in accepted)
     truth = saved["covisible_truth"]  # the summary's own co-visible scoring agrees
     assert truth["false_positives"] == 0 and truth["precision"] == 1.0
