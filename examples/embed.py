@@ -51,7 +51,8 @@ def correct(root: Path, frames: int | None = None,
             pose = estimate_loop_pose(
                 i, loop.match_index, loop.query_keypoints, loop.match_keypoints, K,
                 baseline_m=baseline, match_left=match.left, match_right=match.right,
-                query_left=frame.left, F=loop.F)
+                query_left=frame.left, F=loop.F,
+                right_offset_px=vo.rig_offset)                  # the VO's rig-offset estimate
             if pose.ok:                                             # checked metric pose
                 graph.add_loop(i, loop.match_index, pose.T_match_query, pose.covariance,
                                source=pose.method)

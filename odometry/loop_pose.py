@@ -2,8 +2,10 @@
 
 Methods (chosen from the inputs given):
 - "stereo": the match frame's keypoints are triangulated from its rectified stereo pair
-  (right-image correspondence by ZNCC block matching along the row, left-right checked),
-  then PnP RANSAC + Gauss-Newton refinement against the query keypoints gives T_match_query
+  (right-image correspondence by ZNCC block matching along the row, left-right checked,
+  then corrected by the rig's right-image offset when one is given: `right_offset_px`, e.g.
+  the stereo VO's running estimate, since an offset of c0 px stretches every depth by
+  about c0 / disparity), then PnP RANSAC + Gauss-Newton refinement against the query keypoints gives T_match_query
   (odometry.geometry.pnp_ransac_refine); its covariance adds the stereo points' depth
   noise (`stereo_pnp_covariance`).
 - "stereo+icp": as "stereo", then refined by point-to-plane ICP between the two LiDAR scans
@@ -58,6 +60,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from odometry.geometry import adjoint, se3_inverse, se3_log
+from odometry.keyframes import correct_right_x
 from odometry.lidar import align_scans
 from odometry.loop_config import LoopPoseConfig, elapsed_ms, rejected_pose
 from odometry.loop_matching import (
@@ -88,6 +91,7 @@ def estimate_loop_pose(
     T_cam_lidar: np.ndarray | None = None,
     F: np.ndarray | None = None,
     config: LoopPoseConfig | None = None,
+    right_offset_px: np.ndarray | None = None,
 ) -> LoopPose:
     """T_match_query of a verified loop with a 6x6 covariance (query frame), or a rejection.
 
@@ -97,6 +101,8 @@ def estimate_loop_pose(
     F: fundamental matrix match -> query (x_q^T F x_m = 0) or None. Stereo needs baseline_m,
     match_left and match_right (rectified); LiDAR refinement needs both scans (N, >=3, LiDAR
     frame) and T_cam_lidar. Without stereo the monocular essential-matrix method is used.
+    right_offset_px: (c0, c1) of the rig's right-image x offset, u_r = u_r_ideal + c0 + c1
+    (u_r_ideal - cx) / fx (`odometry.local_ba`; the stereo VO's `rig_offset`), or None.
     """
     cfg = config or LoopPoseConfig()
     t0 = time.perf_counter()
@@ -104,6 +110,12 @@ def estimate_loop_pose(
     K = _check_matrix(K, (3, 3), "K")
     if F is not None:
         F = _check_matrix(F, (3, 3), "F")
+    offset = None
+    if right_offset_px is not None:
+        offset = np.asarray(right_offset_px, dtype=np.float64)
+        if offset.shape != (2,) or not np.isfinite(offset).all():
+            raise ValueError(f"right_offset_px: expected 2 finite numbers (c0, c1), got "
+                             f"shape {offset.shape}")
     timings: dict[str, float] = {}
     if cfg.extra_features and query_left is not None and match_left is not None:
         eq, em = extra_matches(query_left, match_left, F, cfg)
@@ -119,7 +131,7 @@ def estimate_loop_pose(
     stereo = baseline_m is not None and match_left is not None and match_right is not None
     if stereo:
         out = _stereo_pose(query_index, match_index, kq, km, K, float(baseline_m), match_left,
-                           match_right, F, cfg, timings, pairs)
+                           match_right, F, cfg, timings, pairs, offset)
         if out.ok and query_scan is not None and match_scan is not None:
             out = refine_with_icp(out, query_scan, match_scan, T_cam_lidar, cfg, timings)
     else:
@@ -181,9 +193,11 @@ def clustering(inl_q: np.ndarray, inl_m: np.ndarray, image_size: tuple[int, int]
 def _stereo_pose(qi: int, mi: int, kq: np.ndarray, km: np.ndarray, K: np.ndarray,
                  baseline: float, match_left: np.ndarray, match_right: np.ndarray,
                  F: np.ndarray | None, cfg: LoopPoseConfig, timings: dict,
-                 pairs: str = "keypoint pairs") -> LoopPose:
+                 pairs: str = "keypoint pairs", offset: np.ndarray | None = None) -> LoopPose:
     t0 = time.perf_counter()
     ur = stereo_right_x(match_left, match_right, km, cfg)
+    if offset is not None:
+        ur = correct_right_x(ur, offset, K)
     fx = K[0, 0]
     depth = fx * baseline / (km[:, 0] - ur)
     keep = np.isfinite(depth) & (depth > 0) & (depth <= cfg.max_depth_m)

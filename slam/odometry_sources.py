@@ -71,6 +71,7 @@ class StereoSource(_VOState):
             raise ValueError(f"frame {frame.index}: stereo odometry needs a right image")
         step = self._vo.step(frame.left, frame.right, frame.index)
         step.keypoints = self._vo.tracked_points
+        step.rig_offset_px = self._vo.rig_offset  # what this frame's loop pose triangulates with
         return step
 
 

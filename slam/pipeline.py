@@ -335,7 +335,7 @@ class Pipeline:
         wanted = loop is not None and loop.accepted and self.graph.wants_loop(
             loop.query_index, int(loop.match_index))
         if wanted:
-            record.loop_pose = self._loop_pose(frame, loop)
+            record.loop_pose = self._loop_pose(frame, loop, step.rig_offset_px)
             if record.loop_pose.ok:
                 lp = record.loop_pose
                 record.decision = self.graph.add_loop(
@@ -347,16 +347,20 @@ class Pipeline:
         record.timings_ms = dict(timings, loop_pose=1e3 * (t3 - t2), graph=1e3 * (t4 - t3))
         return record
 
-    def _loop_pose(self, query: Frame, loop: LoopResult) -> LoopPose:
+    def _loop_pose(self, query: Frame, loop: LoopResult,
+                   right_offset_px: np.ndarray | None = None) -> LoopPose:
         match, calib = self.match_frame(int(loop.match_index))
         use_scans = query.lidar is not None and match.lidar is not None
+        if calib is not self.sequence.calibration:  # another session's rig: not its offset
+            right_offset_px = None
         return estimate_loop_pose(
             loop.query_index, loop.match_index, loop.query_keypoints, loop.match_keypoints,
             calib.K, baseline_m=calib.baseline_m, match_left=match.left, match_right=match.right,
             query_left=query.left,
             query_scan=query.lidar if use_scans else None,
             match_scan=match.lidar if use_scans else None,
-            T_cam_lidar=calib.T_cam_lidar, F=loop.F, config=self.loop_pose_config)
+            T_cam_lidar=calib.T_cam_lidar, F=loop.F, config=self.loop_pose_config,
+            right_offset_px=right_offset_px)
 
     def _reconcile(self, loops: list[LoopEvent]) -> None:
         """Loops the graph later removed (outlier defence) are marked rejected with its reason."""

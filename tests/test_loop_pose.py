@@ -279,3 +279,46 @@ def test_mono_on_synthetic_loops(synthetic_kitti):
             assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 10.0, (q, m)
     print(f"mono synthetic loops: {accepted}/16 accepted, worst rotation {worst:.2f} deg")
     assert accepted >= 10, accepted
+
+
+def test_vo_rig_offset_removes_the_loop_pose_stretch_on_kitti_01():
+    """KITTI 01's rectified right image is offset by about 1 px, which stretches far depths
+    (and so every loop translation). The loop pose corrected by the stereo VO's running
+    offset estimate, as the pipeline passes it, keeps the true step length; without it the
+    poses of frames 3 apart come out about 13 % long (benchmarks/loop_pose_real.py)."""
+    from odometry.loop_matching import orb_fundamental_matches
+    from odometry.stereo import StereoOdometry
+    from slam.datasets.factory import load_sequence
+
+    seq = load_sequence("kitti", shared_path("kitti_stereo_snippets", "seq2"))
+    cal = seq.calibration
+    vo = StereoOdometry(cal.K, cal.baseline_m)
+    offsets = []
+    for i in range(len(seq)):
+        vo.step(seq[i].left, seq[i].right, i)
+        offsets.append(vo.rig_offset)
+    scale = {False: [], True: []}
+    for q in range(12, len(seq), 3):
+        fq, fm = seq[q], seq[q - 3]
+        orb = orb_fundamental_matches(fq.left, fm.left)
+        true_length = np.linalg.norm((se3_inverse(fm.gt_pose) @ fq.gt_pose)[:3, 3])
+        for use, found in scale.items():
+            lp = estimate_loop_pose(q, q - 3, orb.query, orb.match, cal.K,
+                                    baseline_m=cal.baseline_m, match_left=fm.left,
+                                    match_right=fm.right, F=orb.F,
+                                    right_offset_px=offsets[q] if use else None)
+            if lp.ok:
+                found.append(np.linalg.norm(lp.T_match_query[:3, 3]) / true_length)
+    assert len(scale[True]) >= 10 and len(scale[False]) >= 10
+    corrected, raw = abs(np.median(scale[True]) - 1), abs(np.median(scale[False]) - 1)
+    assert corrected < 0.04 and raw > 3 * corrected, (corrected, raw)
+
+
+def test_right_offset_must_be_two_finite_numbers(euroc):
+    f1 = euroc[1]
+    kq = np.array([[100.0, 100.0], [200.0, 150.0]])
+    for bad in ([1.0], [np.nan, 0.0]):
+        with pytest.raises(ValueError, match="right_offset_px"):
+            estimate_loop_pose(0, 1, kq, kq, euroc.calibration.K,
+                               baseline_m=euroc.calibration.baseline_m, match_left=f1.left,
+                               match_right=f1.right, right_offset_px=bad)
