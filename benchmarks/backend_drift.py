@@ -4,7 +4,9 @@ the true loops and drop the wrong ones when the odometry drifts like a real VO?
 For each cell: KITTI 00/02/05/08 ground truth, odometry with a scale error and a heading
 bias (covariance reported as the white noise only, or 10x smaller), one loop per labelled
 query frame plus 0 % or 30 % wrong loops of one kind (random far pairs, perceptual aliasing,
-bursts of 20 mutually consistent wrong loops; `slam.backend.simulation`), fed online to
+bursts of 20 mutually consistent wrong loops; `slam.backend.simulation`; with `--kinds pose`
+30 % of the true loops carry a failed metric pose instead, the failures seen on real KITTI
+pairs, and a kept one must be within 1 m of the truth), fed online to
 `slam.backend.graph.PoseGraph` with the default GraphConfig. Each cell is compared with the
 oracle of the same run: only the true loops, Gaussian, batch Levenberg-Marquardt, the same
 odometry factors. Prints one table and writes benchmarks/results/backend_drift.json.
@@ -24,6 +26,8 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -82,7 +86,14 @@ def run_cell(cell: dict) -> dict:
     })
     out["true_kept_fraction"] = out["kept_true"] / max(out["loops_true"], 1)
     out["ate_over_oracle"] = out["ate_backend_m"] / out["ate_oracle_m"]
-    out["meets_targets"] = bool(out["kept_wrong"] == 0 and out["true_kept_fraction"] >= 0.95
+    errors = [np.linalg.norm(r.T_match_query[:3, 3]
+                             - (np.linalg.inv(gt[r.match_index]) @ gt[r.query_index])[:3, 3])
+              for r, t in zip(result.loops, result.truth, strict=True)
+              if not t and r.status == "accepted"]
+    out["kept_wrong_max_error_m"] = float(max(errors, default=0.0))
+    wrong_ok = (out["kept_wrong_max_error_m"] < 1.0 if kind == "pose"
+                else out["kept_wrong"] == 0)
+    out["meets_targets"] = bool(wrong_ok and out["true_kept_fraction"] >= 0.95
                                 and out["ate_over_oracle"] <= TARGETS["ate_over_oracle"])
     return out
 

@@ -126,3 +126,22 @@ def test_pcm_alone_rejects_almost_every_wrong_loop(kitti00):
     assert s["kept_wrong"] <= 0.01 * s["loops_wrong"]
     assert s["kept_true"] >= 0.95 * s["loops_true"]
     assert any(r.reason.startswith("PCM: inconsistent") for r in result.loops)
+
+
+def test_true_loops_with_failed_poses_do_not_bend_the_map(kitti00):
+    """20 % of KITTI 00's true loops measured with a failed metric pose, the two failures
+    seen on real KITTI pairs (benchmarks/loop_pose_real.py): translation collapsed to zero,
+    or 1 deg and 1 m off. The defence keeps none that is off by more than 1 m (a collapsed
+    pose of frames under a metre apart is within it), and the map is the oracle's, which
+    has only the well-measured loops."""
+    gt, matrix = kitti00
+    _sim, result, ate_m, oracle_m = run_case(gt, matrix, 0.2, "pose")
+    failed = [r for r, t in zip(result.loops, result.truth, strict=True) if not t]
+    assert len(failed) >= 150
+    kept_error = [np.linalg.norm(r.T_match_query[:3, 3] - (np.linalg.inv(gt[r.match_index])
+                                                           @ gt[r.query_index])[:3, 3])
+                  for r in failed if r.status == "accepted"]
+    assert max(kept_error, default=0.0) < 1.0, sorted(kept_error)[-5:]
+    s = result.summary()
+    assert s["kept_true"] >= 0.95 * s["loops_true"], s
+    assert ate_m <= 1.02 * oracle_m, (ate_m, oracle_m)

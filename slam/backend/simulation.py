@@ -19,7 +19,11 @@ wrong loops, all reproducible from a seed:
   "burst": `burst_length` consecutive labelled query frames matched to a look-alike street
   15-60 m from their real matches: the place where the query segment would be if it were
   rigidly moved onto another stretch of the earlier trajectory, so the burst's loops are
-  mutually consistent (they all agree on one wrong hypothesis).
+  mutually consistent (they all agree on one wrong hypothesis);
+  "pose": true pairs whose metric pose failed, as on real KITTI pairs
+  (benchmarks/loop_pose_real.py): half collapse to T about I (the translation lost, the
+  rotation kept, as when same-cell pairs and aliased corners agree), half are off by
+  `pose_error` (1 deg and 1 m, as from far points only). Each replaces its true loop.
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ from scipy.spatial import cKDTree
 
 from odometry.geometry import se3_exp
 
-WrongKind = Literal["random", "aliasing", "burst"]
+WrongKind = Literal["random", "aliasing", "burst", "pose"]
 
 
 class OdometrySimConfig(BaseModel):
@@ -69,6 +73,8 @@ class LoopSimConfig(BaseModel):
     burst_length: int = Field(20, ge=2)
     burst_distance_m: tuple[float, float] = (15.0, 60.0)
     max_heading_deg: float = Field(30.0, gt=0, description="look-alike places face the same way")
+    pose_error: tuple[float, float] = Field(
+        (1.0, 1.0), description="pose kind: rotation (deg) and translation (m) error")
 
 
 class SimConfig(BaseModel):
@@ -276,7 +282,28 @@ def burst_wrong(gt, true_loops, n, cfg, rng) -> list[SimLoop]:
     return out
 
 
-WRONG_MAKERS = {"random": random_wrong, "aliasing": aliasing_wrong, "burst": burst_wrong}
+def pose_wrong(gt, true_loops, n, cfg, rng) -> list[SimLoop]:
+    """n true pairs with a failed pose (module docstring): every other one collapsed to a
+    zero translation (its rotation slightly off), the rest off by `pose_error` in random
+    directions. `simulate` drops the true loops they replace."""
+    rot_deg, trans_m = cfg.pose_error
+    out: list[SimLoop] = []
+    for k, i in enumerate(np.sort(rng.choice(len(true_loops), size=n, replace=False))):
+        loop = true_loops[int(i)]
+        if k % 2 == 0:
+            Z = np.eye(4)
+            Z[:3, :3] = loop.T_match_query[:3, :3]
+            Z = se3_exp(np.r_[rng.normal(0.0, np.radians(0.5), 3), 0.0, 0.0, 0.0]) @ Z
+        else:
+            axis, shift = rng.standard_normal(3), rng.standard_normal(3)
+            Z = loop.T_match_query @ se3_exp(np.r_[np.radians(rot_deg) * axis / np.linalg.norm(axis),
+                                                   trans_m * shift / np.linalg.norm(shift)])
+        out.append(SimLoop(loop.query, loop.match, Z, loop.covariance, False, "pose"))
+    return out
+
+
+WRONG_MAKERS = {"random": random_wrong, "aliasing": aliasing_wrong, "burst": burst_wrong,
+                "pose": pose_wrong}
 
 
 def simulate(gt: np.ndarray, loop_matrix: np.ndarray, cfg: SimConfig) -> SimRun:
@@ -289,8 +316,14 @@ def simulate(gt: np.ndarray, loop_matrix: np.ndarray, cfg: SimConfig) -> SimRun:
         SimLoop(q, m, _noisy(np.linalg.inv(gt[m]) @ gt[q], lc, rng), loop_cov, True)
         for q, m in select_true_pairs(loop_matrix, gt, lc.loop_every, lc.max_loop_distance_m)
     ]
-    n_wrong = round(lc.wrong_fraction / (1.0 - lc.wrong_fraction) * len(true_loops))
+    if lc.wrong_kind == "pose":  # failed poses replace true loops: the total stays
+        n_wrong = round(lc.wrong_fraction * len(true_loops))
+    else:
+        n_wrong = round(lc.wrong_fraction / (1.0 - lc.wrong_fraction) * len(true_loops))
     wrong = WRONG_MAKERS[lc.wrong_kind](gt, true_loops, n_wrong, lc, rng) if n_wrong else []
+    if lc.wrong_kind == "pose":
+        failed = {(lp.query, lp.match) for lp in wrong}
+        true_loops = [lp for lp in true_loops if (lp.query, lp.match) not in failed]
     loops = sorted(true_loops + wrong, key=lambda lp: (lp.query, not lp.true, lp.match))
     return SimRun(gt=gt, steps=steps, odo_covariance=odo_cov, loops=loops)
 
