@@ -5,9 +5,9 @@ Methods (chosen from the inputs given):
   (right-image correspondence by ZNCC block matching along the row, left-right checked,
   then corrected by the rig's right-image offset when one is given: `right_offset_px`, e.g.
   the stereo VO's running estimate, since an offset of c0 px stretches every depth by
-  about c0 / disparity), then PnP RANSAC + Gauss-Newton refinement against the query keypoints gives T_match_query
-  (odometry.geometry.pnp_ransac_refine); its covariance adds the stereo points' depth
-  noise (`stereo_pnp_covariance`).
+  about c0 / disparity), then PnP RANSAC + Gauss-Newton refinement against the query
+  keypoints gives T_match_query (odometry.geometry.pnp_ransac_refine); its covariance adds
+  the stereo points' depth noise (`stereo_pnp_covariance`).
 - "stereo+icp": as "stereo", then refined by point-to-plane ICP between the two LiDAR scans
   (open3d), initialised from the visual estimate; the covariance then comes from the ICP's
   point-to-point Hessian (odometry.lidar.icp_covariance).

@@ -296,8 +296,9 @@ def pose_wrong(gt, true_loops, n, cfg, rng) -> list[SimLoop]:
             Z = se3_exp(np.r_[rng.normal(0.0, np.radians(0.5), 3), 0.0, 0.0, 0.0]) @ Z
         else:
             axis, shift = rng.standard_normal(3), rng.standard_normal(3)
-            Z = loop.T_match_query @ se3_exp(np.r_[np.radians(rot_deg) * axis / np.linalg.norm(axis),
-                                                   trans_m * shift / np.linalg.norm(shift)])
+            xi = np.r_[np.radians(rot_deg) * axis / np.linalg.norm(axis),
+                       trans_m * shift / np.linalg.norm(shift)]
+            Z = loop.T_match_query @ se3_exp(xi)
         out.append(SimLoop(loop.query, loop.match, Z, loop.covariance, False, "pose"))
     return out
 
