@@ -5,16 +5,16 @@ from the FIFO into HNSW; retrieve the top-n neighbours; ratio-test matching + RA
 candidate; the candidate with most inliers is "verified" when it has >= tau inliers; then the
 temporal consistency check; finally push query i into the FIFO.
 
-Verification. RANSAC runs only where it can matter: a candidate needs >= `ransac_min_matches`
-(default tau) ratio-test matches, and more matches than the best candidate so far has inliers
-(inliers <= matches; a tie is kept by the more similar candidate, as in global-similarity
-order), so the kept candidate and every decision equal those of verifying all. Row screening
-(`screen_fraction`, on by default) first matches a seeded sample of the query's features
-against every candidate, then completes them in order of sampled matches (ties by
-similarity): the strongest first raises what the others need, and a candidate whose sample
-shows it is unlikely to reach that is dropped; one that would have reached it is dropped
-with probability <= `screen_alpha` (verification.py). Without screening the order is the
-similarity order. `early_stop_tau_factor` (off by default, as the paper) stops once a
+Verification (the walk: `loopclosure.walk`). RANSAC runs only where it can matter: a
+candidate needs >= `ransac_min_matches` (default tau) ratio-test matches, and more matches
+than the best candidate so far has inliers (inliers <= matches; a tie is kept by the more
+similar candidate, as in global-similarity order), so the kept candidate and every
+decision equal those of verifying all. Row screening (`screen_fraction`, on by default)
+first matches a seeded sample of the query's features against every candidate, then
+completes them in order of sampled matches (ties by similarity): the strongest first raises
+what the others need, and a candidate whose sample shows it is unlikely to reach that is
+dropped; one that would have reached it is dropped with probability <= `screen_alpha`
+(verification.py). Without screening the order is the similarity order. `early_stop_tau_factor` (off by default, as the paper) stops once a
 candidate has that many times tau inliers, in the order of the walk.
 
 Temporal check: `loopclosure.decision` (the same rule as `evaluation.temporal_scores`, so a
@@ -56,7 +56,8 @@ from loopclosure.database import PlaceDatabase, _check_global
 from loopclosure.decision import decide, relative_tau
 from loopclosure.image_cache import ImageCache, image_checksum
 from loopclosure.types import Candidate, LocalFeatures, LocalPassCounts, LoopResult
-from loopclosure.verification import MIN_POINTS_F, sample_ratio_match, verify
+from loopclosure.verification import verify
+from loopclosure.walk import verification_walk
 
 log = logging.getLogger(__name__)
 
@@ -448,48 +449,15 @@ class LoopDetector:
 
     def _verify(self, db: PlaceDatabase, local: LocalFeatures, hits, timings,
                 tau: int | None = None):
-        """Every candidate's row sample, then the candidates by sample matches (module doc);
-        tau: the query's own threshold (relative rule), default the configured floor."""
-        cfg = self.config
-        tau = cfg.inlier_floor() if tau is None else tau
-        min_m = cfg.verification.ransac_min_matches or tau
-        factor = cfg.verification.early_stop_tau_factor
-        stop = None if factor is None else factor * tau
-        frac = cfg.verification.screen_fraction
-        screen = None if frac is None else (frac, cfg.verification.screen_alpha)
-        prepared = []
-        for rank, (cand_index, similarity) in enumerate(hits):
+        """The candidates' local features (a deferred pass where lazy), then the walk
+        (`loopclosure.walk`); tau: the query's own threshold (relative rule)."""
+        stored = []
+        for cand_index, similarity in hits:
             self._stored(db, cand_index, timings)
-            t3 = time.perf_counter()
-            stored = db.local(cand_index)
-            sample = None if screen is None else sample_ratio_match(
-                local.descriptors, stored.descriptors, cfg.matching.ratio, frac, cfg.seed)
-            timings["match"] += (time.perf_counter() - t3) * 1e3
-            prepared.append((rank, cand_index, similarity, stored, sample))
-        # most sampled matches first, ties in similarity order: a strong candidate early
-        # raises what the others need, so their samples screen them out
-        prepared.sort(key=lambda p: (-(p[4].n_matches if p[4] is not None else 0), p[0]))
-        candidates: list[Candidate | None] = [None] * len(hits)
-        best, best_rank, best_ver, best_kp = None, len(hits), None, None
-        for rank, cand_index, similarity, stored, sample in prepared:
-            if stop is not None and best is not None and best.n_inliers >= stop:
-                candidates[rank] = Candidate(cand_index, similarity,
-                                             status=f"not matched: early stop (>= {stop:g})")
-                continue
-            # to be kept it must beat the best so far, or tie it from a more similar rank
-            need = max(min_m, MIN_POINTS_F if best is None
-                       else best.n_inliers + int(rank > best_rank))
-            ver = verify(local, stored, cfg.matching, cfg.ransac, cfg.seed, min_matches=need,
-                         screen=screen, sample=sample)
-            timings["match"] += ver.match_ms
-            timings["ransac"] += ver.ransac_ms
-            status = f"ransac skipped: {ver.ransac_skipped}" if ver.ransac_skipped else "verified"
-            cand = Candidate(cand_index, similarity, ver.n_matches, ver.n_inliers, status)
-            candidates[rank] = cand
-            if ver.F is not None and (best is None or cand.n_inliers > best.n_inliers
-                                      or (cand.n_inliers == best.n_inliers and rank < best_rank)):
-                best, best_rank, best_ver, best_kp = cand, rank, ver, stored.keypoints
-        return candidates, best, best_ver, best_kp
+            t = time.perf_counter()
+            stored.append((cand_index, similarity, db.local(cand_index)))
+            timings["match"] += (time.perf_counter() - t) * 1e3  # reading the store counts
+        return verification_walk(self.config, local, stored, timings, tau)
 
     def _decide(self, index, hits, candidates, best, ver, match_kp, local,
                 temporal: bool = True, image_size=None,
