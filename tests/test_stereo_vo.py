@@ -360,6 +360,18 @@ def test_kitti_seq2_raw_drift(kitti_runs):
     assert 0.5 < c[0] < 1.6, c  # the offset the true motion asks for is about 1 px
 
 
+@pytest.mark.xfail(strict=True, reason="issue 11 open: KITTI 01 snippet raw drift 2.18 % with "
+                   "the default VO (OFFSET_VO 2.15 %) against the issue's 1.5 %; the stretch "
+                   "sits in frames 30-45 (trees, disparity 8-20 px) and is not one constant "
+                   "right-image offset (docs/RESULTS.md, 'Stereo VO'). strict: this fails once "
+                   "the target is met")
+def test_kitti_seq2_raw_drift_meets_the_issue_target():
+    """The issue's target for KITTI 01 frames 0-50, default VO: <= 1.5 %, <= 1 deg."""
+    gt, est, _steps, _c = _kitti_runs(None)["seq2"]
+    t_err, r_err = end_drift(est, gt)
+    assert t_err <= 0.015 and r_err <= 1.0, (t_err, r_err)
+
+
 def test_kitti_seq2_stopped_camera_gives_zero_motion_and_recovers():
     """One pair repeated 10x (a stopped camera): zero motion, flagged as duplicates; the first
     moving frame after it is tracked from the last good frame and the trajectory goes on as
