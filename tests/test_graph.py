@@ -273,3 +273,34 @@ def test_g2o_benchmark_graphs_reach_the_batch_lm_cost(name, is3D, online):
     assert cost == pytest.approx(ref, rel=1e-3)
     if online:  # the incremental iSAM2 estimate itself is already at that cost
         assert graph.error() == pytest.approx(ref, rel=1e-3)
+
+
+@pytest.mark.parametrize("override_min_sigma_m, accepted", [(None, False), (0.0, True)])
+def test_a_group_does_not_carry_a_loop_that_short_odometry_contradicts(override_min_sigma_m,
+                                                                       accepted):
+    """Loops between frames 3 apart, as a slow revisit or a detector with a short window
+    gives. One of them is 1.2 deg off: consistent with its partners under the two loops'
+    covariances (PCM), but its gate over 3 m of odometry fails. Over so short a path the
+    failure is no drift beyond the model, so the group's support does not override it (the
+    default); with the override allowed at any length (0 m), the group carries it in."""
+    gt, steps = circle(n=60)
+    cfg = GraphConfig()
+    if override_min_sigma_m is not None:
+        cfg.outliers.gate_override_min_sigma_m = override_min_sigma_m
+    graph = PoseGraph(cfg)
+    graph.add_odometry(0, np.eye(4), ODO_COV)
+    bad_cov = np.diag([np.radians(0.15) ** 2] * 3 + [0.05**2] * 3)
+    bad = None
+    for k, s in enumerate(steps, start=1):
+        graph.add_odometry(k, s, ODO_COV)
+        if k in (20, 24, 28, 32, 36):
+            graph.add_loop(k, k - 3, true_loop(gt, k, k - 3), LOOP_COV)
+        if k == 38:
+            bad = graph.add_loop(38, 35, true_loop(gt, 38, 35)
+                                 @ se3_exp([0, np.radians(1.2), 0, 0, 0, 0]), bad_cov)
+        graph.update()
+    final = graph.loops()[bad.loop_id]
+    assert (final.status == "accepted") == accepted, (final.status, final.reason)
+    if not accepted:
+        assert final.reason.startswith("gate:") and "by odometry alone" in final.reason
+    assert sum(r.status == "accepted" for r in graph.loops()) >= 5

@@ -9,9 +9,11 @@ Decisions for each offered loop, in this order (the design and why: docs/RESULTS
    shortest path between the loop's two frames through the graph (odometry legs plus loops
    already inserted, `LoopPaths`): near an inserted loop the path is short and the gate tight,
    far from any it is as loose as the drift allows.
-   - A failed gate whose path holds no inserted loop says only that the drift exceeds the
-     model: a group with `gate_override_support` partners is accepted all the same, so no gate
-     can lock the graph out (the cliff of a covariance-based gate).
+   - A failed gate whose path holds no inserted loop and is long enough to drift (its
+     position sigma under the drift model at least `gate_override_min_sigma_m`) says only that
+     the drift exceeds the model: a group with `gate_override_support` partners is accepted
+     all the same, so no gate can lock the graph out (the cliff of a covariance-based gate).
+     Over a shorter path the odometry is a witness: the loop waits, as below.
    - A failed gate through inserted loops is a conflict with the corrected map: the loop waits
      and is tried again whenever the map changes (`retest`).
 """
@@ -233,7 +235,8 @@ class LoopDefence:
             rec.chi2 = gate_chi2(T_mq, rec.T_match_query, rec.covariance, rel)
             bound = chi2_bound(cfg.gate_probability)
             if rec.chi2 > bound:
-                overridable = not anchors and support is not None \
+                long_path = np.sqrt(rel[3, 3]) >= cfg.gate_override_min_sigma_m
+                overridable = not anchors and long_path and support is not None \
                     and support >= cfg.gate_override_support
                 if not overridable:
                     where = f"through {len(anchors)} inserted loops" if anchors else \

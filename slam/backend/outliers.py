@@ -49,6 +49,10 @@ class OutlierConfig(BaseModel):
     gate_probability: float = Field(0.9999, gt=0, lt=1)
     gate_override_support: int = Field(
         3, ge=1, description="partners that let a group past a gate failed by drift alone")
+    gate_override_min_sigma_m: float = Field(
+        2.0, ge=0, description="the override needs an odometry path this uncertain (drift "
+        "model position sigma, as pcm_support_sigma_m): a shorter path is a witness against "
+        "the loop, not drift beyond the model")
     gnc_weight_threshold: float = Field(0.5, gt=0, lt=1)
     gnc_probability: float = Field(0.99, gt=0, lt=1, description="GNC inlier cost bound")
     gnc_iterations: int = Field(10, ge=0, description="iSAM2 iterations after GNC removals")
