@@ -104,6 +104,10 @@ class LoopPoseConfig(BaseModel):
     # covariance (half samples: about twice the full-sample variance, so conservative).
     mono_resamples: int = Field(10, ge=0)
     mono_max_rotation_spread_deg: float = Field(3.0, gt=0)
+    # The pipeline hands the loop pose the stereo VO's running rig-offset estimate (the
+    # right image's x offset, odometry.local_ba), so loop and odometry triangulate alike;
+    # False: the match frame's stereo is taken as rectified exactly.
+    use_rig_offset: bool = True
     seed: int = 0
 
 

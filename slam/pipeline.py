@@ -351,8 +351,8 @@ class Pipeline:
                    right_offset_px: np.ndarray | None = None) -> LoopPose:
         match, calib = self.match_frame(int(loop.match_index))
         use_scans = query.lidar is not None and match.lidar is not None
-        if calib is not self.sequence.calibration:  # another session's rig: not its offset
-            right_offset_px = None
+        if calib is not self.sequence.calibration or not self.loop_pose_config.use_rig_offset:
+            right_offset_px = None  # another session's rig is not this one's offset
         return estimate_loop_pose(
             loop.query_index, loop.match_index, loop.query_keypoints, loop.match_keypoints,
             calib.K, baseline_m=calib.baseline_m, match_left=match.left, match_right=match.right,

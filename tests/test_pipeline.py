@@ -245,11 +245,13 @@ def test_an_error_in_the_worker_thread_reaches_the_caller(synthetic_small):
     np.testing.assert_allclose(ok.odometry_poses[-1][2, 3], 19.0)
 
 
-def test_pipeline_loop_poses_use_the_vo_rig_offset_on_kitti_01():
+@pytest.mark.parametrize("use_rig_offset", [True, False])
+def test_pipeline_loop_poses_use_the_vo_rig_offset_on_kitti_01(use_rig_offset):
     """The KITTI 01 snippet with a 0.3 s non-search window, so frames 3 apart close loops:
     the pipeline hands each loop pose the stereo VO's running rig-offset estimate. Without
-    it the accepted loops' translations are 7-21 % long (median about 15 %); with it the
-    median stretch is what the offset estimate has not yet converged to."""
+    it (`loop_pose.use_rig_offset` False) the accepted loops' translations are 7-21 % long
+    (median 14 %); with it the median stretch is what the offset estimate has not yet
+    converged to (3.7 %)."""
     from conftest import shared_path
 
     from loopclosure.detector import LoopDetector
@@ -257,6 +259,7 @@ def test_pipeline_loop_poses_use_the_vo_rig_offset_on_kitti_01():
 
     cfg = SlamConfig()
     cfg.detector.psi_s = 0.3
+    cfg.loop_pose.use_rig_offset = use_rig_offset
     seq = load_sequence("kitti", shared_path("kitti_stereo_snippets", "seq2"))
     odo = make_odometry_source("stereo", seq, cfg.stereo_vo)
     pipe = Pipeline(seq, odo, LoopDetector(cfg.detector, fps=seq.fps), PoseGraph(cfg.graph),
@@ -267,4 +270,7 @@ def test_pipeline_loop_poses_use_the_vo_rig_offset_on_kitti_01():
                / np.linalg.norm((se3_inverse(gt[lp.match_index]) @ gt[lp.query_index])[:3, 3])
                for lp in result.accepted_loops]
     assert len(stretch) >= 5
-    assert abs(np.median(stretch) - 1) < 0.08, np.round(stretch, 3)
+    if use_rig_offset:
+        assert abs(np.median(stretch) - 1) < 0.08, np.round(stretch, 3)
+    else:
+        assert np.median(stretch) > 1.1, np.round(stretch, 3)
