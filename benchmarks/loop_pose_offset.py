@@ -23,15 +23,13 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
-
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from loopclosure.splits import split_of
 from slam.config import SlamConfig
 from slam.datasets.factory import load_sequence
-from slam.datasets.synthetic.rig_offset import offset_right_images
+from slam.datasets.synthetic.rig_offset import offset_world_right_images
 from slam.datasets.synthetic.write import synth_command
 from slam.run import run_sequence
 from slam.run_folder import atomic_write_text
@@ -46,11 +44,7 @@ def world(root: Path, seed: int, frames: int, offset: bool) -> Path:
             synth_command(root, frames=frames, seed=seed, lidar=False, progress=False)
         if offset:
             K = load_sequence("kitti", root, sequence="00").calibration.K
-            files = sorted((root / "sequences" / "00" / "image_1").glob("*.png"))
-            rights = [cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in files]
-            for f, img in zip(files, offset_right_images(rights, K), strict=True):
-                if not cv2.imwrite(str(f), img):
-                    raise OSError(f"{f}: could not write the offset right image")
+            offset_world_right_images(root, K)
     return root
 
 

@@ -336,3 +336,28 @@ def test_covisibility_from_a_written_world(synthetic_kitti, tmp_path):
     meta.write_text('{"config": {"n_frames": -1}}')
     with pytest.raises(DatasetError, match="synthetic.json.*config"):
         from_layout(root, "00")
+
+
+def test_offset_world_right_images_resamples_a_written_world_in_place(tmp_path):
+    """The benchmarks' offset towns: a `fildslam synth` world's right images, resampled in
+    place, equal `offset_right_images` of the originals; a folder without them is an error."""
+    import contextlib
+    import io
+
+    from slam.datasets.synthetic.rig_offset import offset_right_images, offset_world_right_images
+    from slam.datasets.synthetic.write import synth_command
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        synth_command(tmp_path / "w", frames=4, seed=3, lidar=False, progress=False,
+                      width=160, height=64)
+    K = load_sequence("kitti", tmp_path / "w", sequence="00").calibration.K
+    files = sorted((tmp_path / "w" / "sequences" / "00" / "image_1").glob("*.png"))
+    before = [cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in files]
+    offset_world_right_images(tmp_path / "w", K)
+    after = [cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in files]
+    assert len(files) == 4
+    assert all(np.array_equal(a, r) for a, r in zip(after, offset_right_images(before, K),
+                                                    strict=True))
+    assert not all(np.array_equal(a, b) for a, b in zip(after, before, strict=True))
+    with pytest.raises(FileNotFoundError, match="image_1"):
+        offset_world_right_images(tmp_path / "empty", K)
