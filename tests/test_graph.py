@@ -301,6 +301,8 @@ def test_a_group_does_not_carry_a_loop_that_short_odometry_contradicts(override_
         graph.update()
     final = graph.loops()[bad.loop_id]
     assert (final.status == "accepted") == accepted, (final.status, final.reason)
-    if not accepted:
+    if accepted:  # PCM found it consistent, and the override carried it past the gate
+        assert final.reason.startswith("group of"), final.reason
+    else:
         assert final.reason.startswith("gate:") and "by odometry alone" in final.reason
     assert sum(r.status == "accepted" for r in graph.loops()) >= 5
