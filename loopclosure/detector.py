@@ -14,8 +14,9 @@ first matches a seeded sample of the query's features against every candidate, t
 completes them in order of sampled matches (ties by similarity): the strongest first raises
 what the others need, and a candidate whose sample shows it is unlikely to reach that is
 dropped; one that would have reached it is dropped with probability <= `screen_alpha`
-(verification.py). Without screening the order is the similarity order. `early_stop_tau_factor` (off by default, as the paper) stops once a
-candidate has that many times tau inliers, in the order of the walk.
+(verification.py). Without screening the order is the similarity order.
+`early_stop_tau_factor` (off by default, as the paper) stops once a candidate has that many
+times tau inliers, in the order of the walk.
 
 Temporal check: `loopclosure.decision` (the same rule as `evaluation.temporal_scores`, so a
 PR sweep over tau reproduces the detector's decisions).

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
 from loopclosure.config import DetectorConfig
 from loopclosure.types import Candidate, LocalFeatures
 from loopclosure.verification import MIN_POINTS_F, Verification, sample_ratio_match, verify
@@ -23,7 +25,7 @@ def verification_walk(
     stored: list[tuple[int, float, LocalFeatures]],
     timings: dict[str, float],
     tau: int | None = None,
-) -> tuple[list[Candidate], Candidate | None, Verification | None, object]:
+) -> tuple[list[Candidate], Candidate | None, Verification | None, np.ndarray | None]:
     """Verify the query's candidates, given as (frame index, similarity, local features) in
     similarity order: (candidates in that order, kept one or None, its Verification, its
     keypoints). tau: the query's own threshold (relative rule), default the config's floor.

@@ -351,8 +351,9 @@ class Pipeline:
                    right_offset_px: np.ndarray | None = None) -> LoopPose:
         match, calib = self.match_frame(int(loop.match_index))
         use_scans = query.lidar is not None and match.lidar is not None
+        # the VO's offset is this rig's: not for a match frame of another session's rig
         if calib is not self.sequence.calibration or not self.loop_pose_config.use_rig_offset:
-            right_offset_px = None  # another session's rig is not this one's offset
+            right_offset_px = None
         return estimate_loop_pose(
             loop.query_index, loop.match_index, loop.query_keypoints, loop.match_keypoints,
             calib.K, baseline_m=calib.baseline_m, match_left=match.left, match_right=match.right,
