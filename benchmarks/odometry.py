@@ -2,8 +2,8 @@
 
 Measures (frames preloaded, so disk I/O is excluded):
 - stereo VO ms per frame at KITTI resolution (kitti_stereo_snippets seq1 + seq2), with the
-  window bundle adjustment on (the default, rig offset `auto`; also OFFSET_VO and the offset
-  never estimated) and off, per-stage means, keyframes, raw drift,
+  window bundle adjustment on (the default, rig offset `auto`; also OFFSET_VO, the 2-term
+  offset without the roll and the offset never estimated) and off, per-stage means, keyframes, raw drift,
   KITTI segment errors (10-40 m: the snippets are ~55 m long) and the per-step error / reported
   sigma spread; with `--vo-synthetic` also the 600-frame seed-0 synthetic town;
 - kiss-icp frames per second on MulRan KAIST03 keyframes and the two KITTI HDL-64 scans
@@ -138,6 +138,8 @@ def bench_stereo_vo(synthetic: bool = False) -> dict:
         frames = [(f.left, f.right) for f in s]
         for label, cfg in (("", None),
                            ("_offset_vo", StereoVOConfig.model_validate(OFFSET_VO)),
+                           ("_no_rig_roll", StereoVOConfig(local_ba={"estimate_rig_roll":
+                                                                       False})),
                            ("_no_rig_offset", StereoVOConfig(local_ba={"estimate_rig_offset":
                                                                           False})),
                            ("_no_local_ba", StereoVOConfig(local_ba={"enabled": False}))):

@@ -40,8 +40,9 @@ class LocalBAConfig(BaseModel):
     """Sliding-window stereo bundle adjustment over keyframes (`odometry.local_ba`).
 
     Residuals are the stereo reprojections (u_left, v, u_right) in pixels; the right image's
-    x may carry a rig offset `u_r = u_r_ideal + c0 + c1 (u_r_ideal - cx) / fx` (a principal
-    point shift and a focal-length error of the rectified right camera), estimated online.
+    x may carry a rig offset `u_r = u_r_ideal + c0 + c1 (u_r_ideal - cx) / fx + c2 (v - cy) / fy`
+    (a principal point shift, a focal-length error and a roll of the rectified right camera),
+    estimated online.
     Window length, keyframe spacing, fixed keyframes, iterations and the offset prior were
     chosen on the seed-1/2/3 synthetic worlds, with and without an injected offset of
     (1, 1) px; KITTI snippets and the seed-0 world are held out.
@@ -78,7 +79,8 @@ class LocalBAConfig(BaseModel):
         "as moving and dropped from tracking",
     )
     estimate_rig_offset: bool | Literal["auto"] = Field(
-        "auto", description="estimate the right-image offset (c0, c1) online in the window. "
+        "auto", description="estimate the right-image offset (c0, c1, and c2 with "
+        "`estimate_rig_roll`) online in the window. "
         "True: from the first window of `rig_offset_min_keyframes` (OFFSET_VO below); False: "
         "never (on a rig without an offset the running estimate wanders and the "
         "loop-corrected demo got worse); auto: the first `rig_offset_probe_windows` windows "
@@ -102,6 +104,14 @@ class LocalBAConfig(BaseModel):
     estimate_rig_scale: bool = Field(
         True, description="estimate c1 too (else only the shift c0; c1 stays at its initial value)"
     )
+    estimate_rig_roll: bool = Field(
+        True, description="the offset's third term c2 (v - cy) / fy: the column shift of a "
+        "right camera rolled about its optical axis after rectification, estimated with c0 "
+        "and c1 (so never on a rig where `auto` finds no offset). Chosen on the select towns "
+        "(benchmarks/rig_roll_select.py; figures in docs/RESULTS.md, Stereo VO); False: the "
+        "2-term offset of before")
+    rig_roll_prior_px: float = Field(
+        2.0, gt=0, description="prior sigma of c2 in px in the first window that estimates it")
     rig_offset_initial_px: tuple[float, float] = Field(
         (0.0, 0.0), description="(c0, c1) to start from, e.g. the estimate of an earlier run"
     )

@@ -15,7 +15,8 @@ window; a track with `dynamic_outlier_fraction` of its observations removed is r
 pair but not with the rigid motion of several keyframes, so this catches what one RANSAC
 cannot.
 
-Rig offset c = (c0, c1) (see `odometry.local_ba`): estimated in windows of at least
+Rig offset c = (c0, c1), with `estimate_rig_roll` and c2 once it is estimated (see
+`odometry.local_ba`; the probes measure c0 and c1 only): estimated in windows of at least
 `rig_offset_min_keyframes`, under a Gaussian prior: `rig_offset_prior_px` around the initial
 value in the first such window, then `rig_offset_window_sigma_px` around the previous window's
 estimate (a random walk: each window re-estimates it with its own parallax). With
@@ -28,7 +29,7 @@ reaches `rig_offset_fast_gate_px` decides at once (a pixel-class offset shows in
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -70,10 +71,17 @@ class WindowUpdate:
     result: WindowResult | None = field(default=None, repr=False)
 
 
-def correct_right_x(u_r: np.ndarray, c: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Ideal right-image x from the measured one: inverse of u = u_id + c0 + c1 (u_id - cx)/fx."""
+def correct_right_x(u_r: np.ndarray, c: np.ndarray, K: np.ndarray,
+                    v: np.ndarray | None = None) -> np.ndarray:
+    """Ideal right-image x from the measured one: inverse of u = u_id + c0 + c1 (u_id - cx)/fx
+    (+ c2 (v - cy)/fy when c has the roll term; v, the row, is then required)."""
     fx, cx = K[0, 0], K[0, 2]
-    return cx + (np.asarray(u_r, dtype=np.float64) - cx - c[0]) / (1.0 + c[1] / fx)
+    u = np.asarray(u_r, dtype=np.float64) - cx - c[0]
+    if len(c) > 2:
+        if v is None:
+            raise ValueError("correct_right_x: a 3-term rig offset needs the rows v")
+        u = u - c[2] * (np.asarray(v, dtype=np.float64) - K[1, 2]) / K[1, 1]
+    return cx + u / (1.0 + c[1] / fx)
 
 
 class KeyframeWindow:
@@ -87,9 +95,10 @@ class KeyframeWindow:
         self._pid = np.zeros(0, dtype=np.int64)  # sorted ids of stored points
         self._pX = np.zeros((0, 3))
         cfg = self.config
-        self.c = np.array(cfg.rig_offset_initial_px, dtype=np.float64)
+        self.c = np.array(cfg.rig_offset_initial_px, dtype=np.float64)  # + c2 once estimated
         self.n_offset_windows = 0  # windows that estimated the offset so far
-        self.probe_sum = np.zeros(2)  # auto: the probe windows' offset steps, summed
+        self.probe_sum = np.zeros(2)
+        self.probe_sum_roll = np.zeros(3)  # the same probes with the roll term (its start value)  # auto: the probe windows' offset steps, summed
         self.probe_windows = 0
         self.offset_decision = -1  # auto: -1 probing, 0 off for good, 1 estimating
 
@@ -112,11 +121,16 @@ class KeyframeWindow:
     def c_sigma(self) -> np.ndarray:
         """Prior sigma (px) of the rig offset in the next window."""
         cfg = self.config
-        sigma = (np.array(cfg.rig_offset_prior_px, dtype=np.float64) if not self.n_offset_windows
-                 else np.full(2, cfg.rig_offset_window_sigma_px))
+        sigma = (self._first_prior_sigma() if not self.n_offset_windows
+                 else np.full(len(self.c), cfg.rig_offset_window_sigma_px))
         if not cfg.estimate_rig_scale:
             sigma[1] = 1e-6  # c1 held at its initial value
         return sigma
+
+    def _first_prior_sigma(self) -> np.ndarray:
+        cfg = self.config
+        roll = (cfg.rig_roll_prior_px,) if len(self.c) > 2 else ()
+        return np.array(cfg.rig_offset_prior_px + roll, dtype=np.float64)
 
     def add(self, index: int, T_w_c: np.ndarray, ids: np.ndarray, obs: np.ndarray) -> None:
         """Append a keyframe; ids (n,) int, obs (n, 3) = (u_left, v, u_right measured | NaN)."""
@@ -178,8 +192,10 @@ class KeyframeWindow:
         enough = len(kfs) >= cfg.rig_offset_min_keyframes
         status = self.offset_status
         est_c = status == "estimating" and enough
+        if est_c and cfg.estimate_rig_roll and len(self.c) == 2:
+            self.c = np.r_[self.c, 0.0]  # the roll term joins when estimation starts
         running = cfg.rig_offset_mode == "running"
-        sigma = np.array(cfg.rig_offset_prior_px, dtype=np.float64) if running else self.c_sigma
+        sigma = self._first_prior_sigma() if running else self.c_sigma
         if (running or status == "probing") and not cfg.estimate_rig_scale:
             sigma[1] = 1e-6
         res = solve_stereo_window(T, fixed, X, cam, pt, obs, self.K, self.baseline_m,
@@ -228,7 +244,7 @@ class KeyframeWindow:
             rows = np.flatnonzero(stereo)
             first = rows[np.unique(pt[rows], return_index=True)[1]]  # rows sorted by cam
             o = obs[first]
-            u_r = correct_right_x(o[:, 2], self.c, self.K)
+            u_r = correct_right_x(o[:, 2], self.c, self.K, o[:, 1])
             Xc = triangulate_stereo(o[:, :2], o[:, 0] - u_r, self.K, self.baseline_m)
             T = np.array([self.keyframes[i].T_w_c for i in cam[first]])
             Xw = np.einsum("nij,nj->ni", T[:, :3, :3], Xc) + T[:, :3, 3]
@@ -254,16 +270,24 @@ class KeyframeWindow:
         """auto: add this window's measured offset; decide after the probe windows."""
         cfg = self.config
         step = offset_probe_step(res, fixed, cam, pt, obs, self.K, self.baseline_m, sigma, cfg)
-        if not np.isfinite(step).all():
+        roll = None
+        if cfg.estimate_rig_roll:  # the gate stays on the 2-term probe; this gives c2's start
+            res3 = replace(res, c=np.r_[res.c, 0.0])
+            roll = offset_probe_step(res3, fixed, cam, pt, obs, self.K, self.baseline_m,
+                                     np.r_[sigma, cfg.rig_roll_prior_px], cfg)
+        if not np.isfinite(step).all() or (roll is not None and not np.isfinite(roll).all()):
             return
         self.probe_sum = self.probe_sum + step
+        if roll is not None:
+            self.probe_sum_roll = self.probe_sum_roll + roll
         self.probe_windows += 1
         mean = self.probe_sum / self.probe_windows
         fast = cfg.rig_offset_fast_gate_px is not None and abs(mean[0]) >= cfg.rig_offset_fast_gate_px
         if fast or self.probe_windows >= cfg.rig_offset_probe_windows:
             self.offset_decision = int(abs(mean[0]) >= cfg.rig_offset_gate_px)
             if self.offset_decision:  # start from what the probes measured, as their average
-                self.c = self.c + mean
+                self.c = (np.r_[self.c, 0.0] + self.probe_sum_roll / self.probe_windows
+                          if cfg.estimate_rig_roll else self.c + mean)
                 self.n_offset_windows = self.probe_windows
             log.info("rig offset: %d probe windows measured c = (%.3f, %.3f) px: %s",
                      self.probe_windows, mean[0], mean[1],

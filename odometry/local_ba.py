@@ -5,12 +5,14 @@ minimises the robust (Huber) sum of stereo reprojection errors in both images of
 rig, one observation (u_left, v, u_right) per (keyframe, point); u_right NaN makes it a
 left-only observation. Points are parametrised in the world frame and eliminated by the Schur
 complement, so the reduced system is over the free poses (right perturbation
-`T_w_c @ se3_exp(xi)`, GTSAM Pose3 order) and, optionally, the rig offset `c = (c0, c1)`:
+`T_w_c @ se3_exp(xi)`, GTSAM Pose3 order) and, optionally, the rig offset `c = (c0, c1[, c2])`:
 
-    u_right = u_r_ideal + c0 + c1 * (u_r_ideal - cx) / fx
+    u_right = u_r_ideal + c0 + c1 * (u_r_ideal - cx) / fx [+ c2 * (v - cy) / fy]
 
-(a shift of the right camera's principal point and a relative focal-length error, the first-
-order errors of a rectification). A constant disparity offset stretches every translation
+(a shift of the right camera's principal point, a relative focal-length error and a roll
+about the optical axis, the first-order errors of a rectification; the roll also tilts the
+right image's rows, which the model does not use: v comes from the left image). A constant
+disparity offset stretches every translation
 in proportion to 1 / disparity, so it cannot be left to the outlier rejection; it is
 observable because the window's motion parallax fixes far points' depths independently of
 their disparity. The offset takes a Gaussian prior (`c_prior`, `c_sigma`).
@@ -77,7 +79,8 @@ def _check_inputs(T_w_c, fixed, X_w, cam, pt, obs) -> None:
 class _Problem:
     """Fixed structure of one window problem (indices, aggregation matrices)."""
 
-    def __init__(self, K, baseline_m, fixed, cam, pt, obs, n_points, estimate_c, cfg):
+    def __init__(self, K, baseline_m, fixed, cam, pt, obs, n_points, estimate_c, cfg,
+                 n_offset=2):
         self.fx, self.fy, self.cx, self.cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
         self.b = float(baseline_m)
         self.cam, self.pt = cam, pt
@@ -88,8 +91,9 @@ class _Problem:
         slot = np.full(len(fixed), -1)
         slot[self.free] = np.arange(len(self.free))
         self.slot = slot[cam]
-        self.nc = 6 * len(self.free) + (2 if estimate_c else 0)
-        self.estimate_c = estimate_c
+        self.nk = int(estimate_c) and n_offset  # offset terms estimated (2 or 3, or 0)
+        self.nc = 6 * len(self.free) + self.nk
+        self.estimate_c = bool(estimate_c)
         m = len(obs)
         self.A_pt = sparse.csr_matrix((np.ones(m), (pt, np.arange(m))), shape=(n_points, m))
         fo = self.slot >= 0
@@ -109,6 +113,8 @@ class _Problem:
         v = self.fy * Y[:, 1] * iz + self.cy
         ur_id = self.fx * (Y[:, 0] - self.b) * iz + self.cx
         ur = ur_id + c[0] + c[1] * (ur_id - self.cx) / self.fx
+        if len(c) > 2:  # roll term: c2 * yn, yn = (v - cy) / fy
+            ur = ur + c[2] * Y[:, 1] * iz
         r = self.obs - np.stack([ul, v, ur], axis=1)
         r[:, 2] = np.where(self.has_r, r[:, 2], 0.0)
         r /= self.cfg.sigma_px
@@ -139,17 +145,28 @@ class _Problem:
         kr = (1.0 + c[1] / fx) * self.has_r
         a0, a2 = fx * iz, -fx * x * iz * iz  # d u_left / dY = (a0, 0, a2)
         b1, b2 = fy * iz, -fy * y * iz * iz  # d v / dY = (0, b1, b2)
-        c0, c2 = kr * fx * iz, -kr * fx * (x - self.b) * iz * iz  # d u_right / dY = (c0, 0, c2)
+        c0, c2 = kr * fx * iz, -kr * fx * (x - self.b) * iz * iz  # d u_right / dY = (c0, e1, c2)
+        roll = len(c) > 2  # d u_right / dY gains (0, e1, -c[2] y iz^2) from c2 * y / z
+        e1 = c[2] * iz * self.has_r if roll else np.zeros_like(iz)
+        if roll:
+            c2 = c2 - c[2] * y * iz * iz * self.has_r
         sw = w / self.cfg.sigma_px
         m = len(Y)
         A = np.empty((m, 3, 3))
         A[:, 0, 0] = sw * (a0 * a0 + c0 * c0)
-        A[:, 0, 1] = A[:, 1, 0] = 0.0
         A[:, 0, 2] = A[:, 2, 0] = sw * (a0 * a2 + c0 * c2)
-        A[:, 1, 1] = sw * b1 * b1
-        A[:, 1, 2] = A[:, 2, 1] = sw * b1 * b2
         A[:, 2, 2] = sw * (a2 * a2 + b2 * b2 + c2 * c2)
-        g = np.stack([w * (a0 * r[:, 0] + c0 * r[:, 2]), w * b1 * r[:, 1],
+        if roll:
+            A[:, 0, 1] = A[:, 1, 0] = sw * c0 * e1
+            A[:, 1, 1] = sw * (b1 * b1 + e1 * e1)
+            A[:, 1, 2] = A[:, 2, 1] = sw * (b1 * b2 + e1 * c2)
+            g1 = w * (b1 * r[:, 1] + e1 * r[:, 2])
+        else:  # the 2-term expressions, bit for bit as before the roll term
+            A[:, 0, 1] = A[:, 1, 0] = 0.0
+            A[:, 1, 1] = sw * b1 * b1
+            A[:, 1, 2] = A[:, 2, 1] = sw * b1 * b2
+            g1 = w * b1 * r[:, 1]
+        g = np.stack([w * (a0 * r[:, 0] + c0 * r[:, 2]), g1,
                       w * (a2 * r[:, 0] + b2 * r[:, 1] + c2 * r[:, 2])], axis=1)
         R = T_w_c[self.cam, :3, :3]
         Yx = np.zeros((m, 3, 3))
@@ -179,22 +196,25 @@ class _Problem:
         for k in range(nfree):
             Hcc[6 * k:6 * k + 6, 6 * k:6 * k + 6] = diag[k]
         if self.estimate_c:
-            # d u_right / dc = (1, x_r) with x_r = (u_r_ideal - cx) / fx; whitened weight w/s
-            xr = (ur_id - self.cx) / fx
+            # d u_right / dc = phi = (1, x_r[, yn]), x_r = (u_r_ideal - cx) / fx; weight w/s
+            nk = self.nk
+            phi = np.stack([np.ones(m), (ur_id - self.cx) / fx, y * iz][:nk], axis=1)
             q = w * self.has_r / self.cfg.sigma_px
-            cvec = np.stack([c0, np.zeros(m), c2], axis=1) * q[:, None]  # J_Y row 2, weighted
+            cvec = np.stack([c0, e1, c2], axis=1) * q[:, None]  # J_Y row 2, weighted
             Rc = np.einsum("mij,mj->mi", R, cvec)
-            Epc = self.A_pt @ np.concatenate([Rc, Rc * xr[:, None]], axis=1)
-            Ep = np.concatenate([Ep, Epc.reshape(-1, 2, 3).transpose(0, 2, 1)], axis=2)
+            Epc = self.A_pt @ (Rc[:, None, :] * phi[:, :, None]).reshape(m, 3 * nk)
+            Ep = np.concatenate([Ep, Epc.reshape(-1, nk, 3).transpose(0, 2, 1)], axis=2)
             dYc = np.concatenate([np.cross(cvec, Y), -cvec], axis=1)
-            cross = self.A_cam @ np.concatenate([dYc, dYc * xr[:, None]], axis=1)
+            cross = self.A_cam @ (phi[:, :, None] * dYc[:, None, :]).reshape(m, 6 * nk)
             for k in range(nfree):
-                blk = cross[k].reshape(2, 6).T
-                Hcc[6 * k:6 * k + 6, -2:] = blk
-                Hcc[-2:, 6 * k:6 * k + 6] = blk.T
-            Hcc[-2:, -2:] = [[q.sum(), (q * xr).sum()], [(q * xr).sum(), (q * xr * xr).sum()]]
+                blk = cross[k].reshape(nk, 6).T
+                Hcc[6 * k:6 * k + 6, -nk:] = blk
+                Hcc[-nk:, 6 * k:6 * k + 6] = blk.T
             qr = w * self.has_r * r[:, 2]
-            bc[-2:] = [qr.sum(), (qr * xr).sum()]
+            for a in range(nk):  # elementwise sums: the 2-term sums stay bit for bit as before
+                bc[a - nk] = (qr * phi[:, a]).sum()
+                for b in range(a, nk):
+                    Hcc[a - nk, b - nk] = Hcc[b - nk, a - nk] = (q * phi[:, a] * phi[:, b]).sum()
         return r, Hpp, bp, Ep, Hcc, bc
 
 
@@ -257,13 +277,16 @@ def _solve(
     cam, pt = np.asarray(cam, dtype=np.int64), np.asarray(pt, dtype=np.int64)
     obs = np.asarray(obs, dtype=np.float64)
     _check_inputs(T, fixed, X, cam, pt, obs)
-    c = np.zeros(2) if c0 is None else np.array(c0, dtype=np.float64).reshape(2)
+    c = np.zeros(2) if c0 is None else np.array(c0, dtype=np.float64).reshape(-1)
+    if len(c) not in (2, 3):
+        raise ValueError(f"local BA: the rig offset has 2 or 3 terms, got {len(c)}")
+    nk = len(c)
     est_c = c_sigma is not None
     if est_c:
         c_prior = c.copy() if c_prior is None else np.asarray(c_prior, dtype=np.float64)
         c_info = 1.0 / np.square(np.asarray(c_sigma, dtype=np.float64))
     prob = _Problem(np.asarray(K, np.float64), baseline_m, fixed, cam, pt, obs, len(X), est_c,
-                    cfg)
+                    cfg, nk)
     active = np.ones(len(obs), dtype=bool)
 
     def total_cost(r, c_now):
@@ -285,15 +308,15 @@ def _solve(
             cost = total_cost(r, c)
         r, Hpp, bp, Ep, Hcc, bc = prob.normal_equations(T, X, c, active)
         if est_c:
-            Hcc[-2:, -2:] += np.diag(c_info)
-            bc[-2:] += c_info * (c_prior - c)
+            Hcc[-nk:, -nk:] += np.diag(c_info)
+            bc[-nk:] += c_info * (c_prior - c)
         if it == n_iter:  # the covariance comes from this (last) linearisation, undamped
             S0, step = _reduced_system(Hpp, bp, Ep, Hcc, bc, step=c_frozen and est_c)
             if step is not None:
-                c_step = step[-2:]
+                c_step = step[-nk:]
         if c_frozen and est_c:
-            Hcc[-2:, -2:] += 1e12 * np.eye(2)  # hold c: its step is ~0
-            bc[-2:] = 0.0
+            Hcc[-nk:, -nk:] += 1e12 * np.eye(nk)  # hold c: its step is ~0
+            bc[-nk:] = 0.0
         for _ in range(6):  # LM: raise the damping until the cost drops
             Hd = Hpp + (lam * np.einsum("pii->pi", Hpp) + 1e-9)[:, :, None] * np.eye(3)
             Hinv = np.linalg.inv(Hd)
@@ -309,7 +332,7 @@ def _solve(
             T_new = T.copy()
             if len(prob.free):
                 T_new[prob.free] = T[prob.free] @ se3_exp(dc[: 6 * len(prob.free)].reshape(-1, 6))
-            c_new = c + dc[-2:] if est_c else c
+            c_new = c + dc[-nk:] if est_c else c
             X_new = X + dX
             cost_new = total_cost(prob.residuals(T_new, X_new, c_new)[0], c_new)
             if cost_new <= cost:
@@ -347,13 +370,14 @@ def offset_probe_step(result: WindowResult, fixed, cam, pt, obs, K, baseline_m, 
     under a prior of sigma `c_sigma` around result.c (the step `c_frozen` solves return)."""
     cfg = config or LocalBAConfig()
     with _single_thread_blas():
+        nk = len(result.c)
         prob = _Problem(np.asarray(K, np.float64), baseline_m, np.asarray(fixed, bool),
                         np.asarray(cam, np.int64), np.asarray(pt, np.int64),
-                        np.asarray(obs, np.float64), len(result.X_w), True, cfg)
+                        np.asarray(obs, np.float64), len(result.X_w), True, cfg, nk)
         _, Hpp, bp, Ep, Hcc, bc = prob.normal_equations(result.T_w_c, result.X_w, result.c,
                                                         result.inlier)
-        Hcc[-2:, -2:] += np.diag(1.0 / np.square(np.asarray(c_sigma, np.float64)))
-        return _reduced_system(Hpp, bp, Ep, Hcc, bc, step=True)[1][-2:]
+        Hcc[-nk:, -nk:] += np.diag(1.0 / np.square(np.asarray(c_sigma, np.float64)))
+        return _reduced_system(Hpp, bp, Ep, Hcc, bc, step=True)[1][-nk:]
 
 
 def relative_covariance(result: WindowResult, i: int, j: int) -> np.ndarray:

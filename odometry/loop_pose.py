@@ -101,8 +101,9 @@ def estimate_loop_pose(
     F: fundamental matrix match -> query (x_q^T F x_m = 0) or None. Stereo needs baseline_m,
     match_left and match_right (rectified); LiDAR refinement needs both scans (N, >=3, LiDAR
     frame) and T_cam_lidar. Without stereo the monocular essential-matrix method is used.
-    right_offset_px: (c0, c1) of the rig's right-image x offset, u_r = u_r_ideal + c0 + c1
-    (u_r_ideal - cx) / fx (`odometry.local_ba`; the stereo VO's `rig_offset`), or None.
+    right_offset_px: (c0, c1[, c2]) of the rig's right-image x offset, u_r = u_r_ideal + c0 + c1
+    (u_r_ideal - cx) / fx [+ c2 (v - cy) / fy] (`odometry.local_ba`; the stereo VO's
+    `rig_offset`), or None.
     """
     cfg = config or LoopPoseConfig()
     t0 = time.perf_counter()
@@ -113,9 +114,9 @@ def estimate_loop_pose(
     offset = None
     if right_offset_px is not None:
         offset = np.asarray(right_offset_px, dtype=np.float64)
-        if offset.shape != (2,) or not np.isfinite(offset).all():
-            raise ValueError(f"right_offset_px: expected 2 finite numbers (c0, c1), got "
-                             f"shape {offset.shape}")
+        if offset.shape not in ((2,), (3,)) or not np.isfinite(offset).all():
+            raise ValueError(f"right_offset_px: expected 2 or 3 finite numbers (c0, c1[, c2]), "
+                             f"got shape {offset.shape}")
     timings: dict[str, float] = {}
     if cfg.extra_features and query_left is not None and match_left is not None:
         eq, em = extra_matches(query_left, match_left, F, cfg)
@@ -197,7 +198,7 @@ def _stereo_pose(qi: int, mi: int, kq: np.ndarray, km: np.ndarray, K: np.ndarray
     t0 = time.perf_counter()
     ur = stereo_right_x(match_left, match_right, km, cfg)
     if offset is not None:
-        ur = correct_right_x(ur, offset, K)
+        ur = correct_right_x(ur, offset, K, km[:, 1])
     fx = K[0, 0]
     depth = fx * baseline / (km[:, 0] - ur)
     keep = np.isfinite(depth) & (depth > 0) & (depth <= cfg.max_depth_m)

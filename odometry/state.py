@@ -106,6 +106,7 @@ def window_state(window) -> State:
         "c": np.array(window.c, np.float64),
         "n_offset_windows": np.array(window.n_offset_windows, np.int64),
         "probe_sum": np.array(window.probe_sum, np.float64),
+        "probe_sum_roll": np.array(window.probe_sum_roll, np.float64),
         "probe_windows": np.array(window.probe_windows, np.int64),
         "offset_decision": np.array(window.offset_decision, np.int64),
     }
@@ -124,12 +125,19 @@ def load_window_state(window, d: State) -> None:
         for i, T, e, n in zip(d["kf_index"], d["kf_T_w_c"], ends, d["kf_sizes"], strict=True)]
     window._pid = np.array(d["pid"], np.int64)
     window._pX = np.array(d["pX"], np.float64).reshape(-1, 3)
-    window.c = np.array(d["c"], np.float64)
+    c = np.array(d["c"], np.float64).reshape(-1)
+    if len(c) not in (2, 3) or (len(c) == 3 and not window.config.estimate_rig_roll):
+        raise ValueError(f"keyframe window: the checkpoint's rig offset has {len(c)} terms; this "
+                         f"VO takes 2{' or 3' if window.config.estimate_rig_roll else ''} "
+                         f"(local_ba.estimate_rig_roll)")
+    window.c = c
     window.n_offset_windows = int(d["n_offset_windows"])
     if "offset_decision" in d:  # absent in checkpoints written before the auto offset
         window.probe_sum = np.array(d["probe_sum"], np.float64)
         window.probe_windows = int(d["probe_windows"])
         window.offset_decision = int(d["offset_decision"])
+    if "probe_sum_roll" in d:  # absent in checkpoints written before the roll term
+        window.probe_sum_roll = np.array(d["probe_sum_roll"], np.float64)
 
 
 # ----- mono VO (odometry.mono.MonoOdometry) --------------------------------------------------

@@ -124,7 +124,7 @@ class StereoOdometry:
 
     @property
     def rig_offset(self) -> np.ndarray:
-        """Current estimate (c0, c1) in px of the right image's x offset (see local_ba)."""
+        """Current estimate (c0, c1[, c2]) in px of the right image's x offset (see local_ba)."""
         return self.window.c.copy()
 
     def step(self, left: np.ndarray, right: np.ndarray, index: int) -> OdometryStep:
@@ -301,7 +301,7 @@ class StereoOdometry:
     def _corrected(self, pts: np.ndarray, disp: np.ndarray) -> np.ndarray:
         """Disparity with the window's rig offset removed (NaN stays NaN; <= 0 becomes NaN)."""
         u = pts[:, 0].astype(np.float64)
-        d = u - correct_right_x(u - disp, self.window.c, self.K)
+        d = u - correct_right_x(u - disp, self.window.c, self.K, pts[:, 1])
         return np.where(d > 0, d, np.nan)
 
     def _set_state(self, pyr_l: np.ndarray, pyr_r: np.ndarray, pts: np.ndarray, ids: np.ndarray,

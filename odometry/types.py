@@ -35,7 +35,7 @@ class OdometryStep:
     rmse_px: float = float("nan")
     timings_ms: dict[str, float] = field(default_factory=dict)
     keypoints: np.ndarray | None = None  # (M, 2) tracked points in this image, for viewers
-    rig_offset_px: np.ndarray | None = None  # stereo VO: (c0, c1) right-image offset estimate
+    rig_offset_px: np.ndarray | None = None  # stereo VO: (c0, c1[, c2]) right-image offset
 
 
 @dataclass

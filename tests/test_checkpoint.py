@@ -239,6 +239,23 @@ def test_vo_state_dict_round_trip_continues_bit_for_bit(world, tmp_path, kind):
         make().load_state_dict({})
 
 
+def test_vo_state_rig_offset_terms_must_fit_the_config():
+    """A 3-term offset (with the roll, estimated) resumes; into a VO configured without the
+    roll term it is an error naming the setting, not a silently dropped term."""
+    from odometry.config import StereoVOConfig
+    from odometry.stereo import StereoOdometry
+
+    K = np.array([[400.0, 0, 320], [0, 400.0, 96], [0, 0, 1]])
+    a = StereoOdometry(K, 0.5)
+    a.window.c, a.window.offset_decision = np.array([1.0, 0.5, 0.8]), 1
+    b = StereoOdometry(K, 0.5)
+    b.load_state_dict(a.state_dict())
+    np.testing.assert_array_equal(b.rig_offset, [1.0, 0.5, 0.8])
+    no_roll = StereoOdometry(K, 0.5, StereoVOConfig(local_ba={"estimate_rig_roll": False}))
+    with pytest.raises(ValueError, match="estimate_rig_roll"):
+        no_roll.load_state_dict(a.state_dict())
+
+
 def test_vo_state_keeps_the_rig_offset_probe():
     """A checkpoint taken while `auto` is still measuring the offset resumes the same probe."""
     from odometry.stereo import StereoOdometry
@@ -246,10 +263,12 @@ def test_vo_state_keeps_the_rig_offset_probe():
     K = np.array([[400.0, 0, 320], [0, 400.0, 96], [0, 0, 1]])
     a = StereoOdometry(K, 0.5)
     a.window.probe_sum, a.window.probe_windows = np.array([0.25, -0.5]), 2
+    a.window.probe_sum_roll = np.array([0.3, -0.4, 0.7])
     b = StereoOdometry(K, 0.5)
     b.load_state_dict(a.state_dict())
     assert b.window.offset_status == "probing" and b.window.probe_windows == 2
     np.testing.assert_array_equal(b.window.probe_sum, [0.25, -0.5])
+    np.testing.assert_array_equal(b.window.probe_sum_roll, [0.3, -0.4, 0.7])
     a.window.offset_decision = 1
     b.load_state_dict(a.state_dict())
     assert b.window.offset_status == "estimating"

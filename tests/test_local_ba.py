@@ -129,6 +129,41 @@ def test_rig_offset_is_recovered_and_removes_the_scale_error():
     np.testing.assert_allclose(correct_right_x(shifted[:, 2], c_true, K), u_id, atol=1e-9)
 
 
+def test_rig_roll_term_is_recovered_and_removes_its_bias():
+    """u_right shifted by c0 + c1 x_r + c2 (v - cy) / fy (c2: a roll of the right camera): the
+    3-term offset is estimated within 3 sigma and the poses come out right; the 2-term model
+    cannot absorb c2: its residuals stay larger and its poses further off. correct_right_x inverts the 3-term model (and
+    needs the rows for it)."""
+    T, _, T0, X0, cam, pt, obs = window_problem(2)
+    c_true = np.array([1.2, 0.8, 3.0])
+    shifted = obs.copy()
+    u_id = obs[:, 2]
+    shifted[:, 2] = (u_id + c_true[0] + c_true[1] * (u_id - K[0, 2]) / K[0, 0]
+                     + c_true[2] * (obs[:, 1] - K[1, 2]) / K[1, 1])
+    fixed = np.zeros(len(T0), bool)
+    fixed[0] = True
+    res = solve_stereo_window(T0, fixed, X0, cam, pt, shifted, K, B, c0=np.zeros(3),
+                              c_sigma=np.full(3, 5.0), config=PLAIN)
+    sd = np.sqrt(np.diag(res.covariance)[-3:])
+    assert res.c.shape == (3,) and np.all(np.abs(res.c - c_true) < 3 * sd), (res.c, sd)
+    two = solve_stereo_window(T0, fixed, X0, cam, pt, shifted, K, B, c_sigma=np.full(2, 5.0),
+                              config=PLAIN)
+
+    def end_error(r):
+        return np.linalg.norm(r.T_w_c[-1][:3, 3] - T[-1][:3, 3])
+
+    print(f"end error 3 terms {end_error(res):.4f} m, 2 terms {end_error(two):.4f} m; fitted "
+          f"variance {res.sigma2:.2f} against {two.sigma2:.2f}")
+    assert end_error(res) < 0.02 and end_error(two) > 3 * end_error(res)
+    np.testing.assert_allclose(correct_right_x(shifted[:, 2], c_true, K, obs[:, 1]), u_id,
+                               atol=1e-9)
+    with pytest.raises(ValueError, match="rows"):
+        correct_right_x(shifted[:, 2], c_true, K)
+    with pytest.raises(ValueError, match="2 or 3 terms"):
+        solve_stereo_window(T0, fixed, X0, cam, pt, shifted, K, B, c0=np.zeros(4),
+                            c_sigma=np.full(4, 5.0), config=PLAIN)
+
+
 def test_window_rejects_points_that_move():
     """Points on an object moving 0.4 m per keyframe fit one frame pair but not the window:
     they are returned as rejected and leave the window; static points stay."""

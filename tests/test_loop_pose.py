@@ -314,10 +314,10 @@ def test_vo_rig_offset_removes_the_loop_pose_stretch_on_kitti_01():
     assert corrected < 0.04 and raw > 3 * corrected, (corrected, raw)
 
 
-def test_right_offset_must_be_two_finite_numbers(euroc):
+def test_right_offset_must_be_two_or_three_finite_numbers(euroc):
     f1 = euroc[1]
     kq = np.array([[100.0, 100.0], [200.0, 150.0]])
-    for bad in ([1.0], [np.nan, 0.0]):
+    for bad in ([1.0], [np.nan, 0.0], [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, np.inf]):
         with pytest.raises(ValueError, match="right_offset_px"):
             estimate_loop_pose(0, 1, kq, kq, euroc.calibration.K,
                                baseline_m=euroc.calibration.baseline_m, match_left=f1.left,

@@ -246,12 +246,11 @@ def kitti_runs():
 
 def test_kitti_default_vo_raw_drift():
     """The default VO (window BA, rig offset `auto`: measured from the 4th keyframe, estimated
-    once the probes show one, at once on seq2's 0.46 px, after 3 windows on seq1's 0.15 px;
-    output `auto`: latest from then on) against the VO that never estimates it: seq1 (06)
-    0.86 % against 1.27 %, seq2 (01) 2.18 % against 8.25 % (KITTI 01's rectification offset,
-    about 1 px, stretches its far points; OFFSET_VO, which estimates from the first window,
-    gives 0.84 / 2.15 %). The 1.5 % target of seq2 is not reached (1.83 % with the offset
-    gain floor at 0.2, before the select towns chose 0.1: docs/RESULTS.md). Rotation <= 1 deg."""
+    once the probes show one, at once on seq2's 0.46 px, after 3 windows on seq1's 0.15 px,
+    with the roll term c2; output `auto`: latest from then on) against the VO that never
+    estimates it: seq1 (06) 0.83 % against 1.27 %, seq2 (01) 1.34 % against 8.25 % (KITTI 01's
+    rectification offset, about 1 px, stretches its far points). Rotation <= 1 deg. The issue's
+    1.5 % for seq2: `test_kitti_seq2_raw_drift_meets_the_issue_target`."""
     runs = _kitti_runs(None)
     never = _kitti_runs(StereoVOConfig(local_ba={"estimate_rig_offset": False}))
     for name, bound, bound_never in (("seq1", 0.010, 0.0135), ("seq2", 0.025, 0.09)):
@@ -265,6 +264,9 @@ def test_kitti_default_vo_raw_drift():
         assert t_never <= bound_never and np.all(never[name][3] == 0.0)
         assert t_err < t_never
     assert 0.5 < runs["seq2"][3][0] < 1.6  # the offset the true motion asks for is about 1 px
+    # the roll term has the sign and size of the right image's row tilt, measured apart from
+    # the BA (v_right - v_left = ... - 1.33 xn px on seq2, - 0.80 xn on seq1: docs/RESULTS.md)
+    assert 0.4 < runs["seq2"][3][2] < 1.6 and 0.2 < runs["seq1"][3][2] < 1.2
 
 
 def test_auto_output_is_relative_until_the_offset_is_estimated_then_latest():
@@ -316,7 +318,7 @@ def test_auto_rig_offset_leaves_an_offset_free_rig_alone_and_finds_an_injected_o
     t_auto, t_never = end_drift(est, gt)[0], end_drift(est_never, gt)[0]
     print(f"shifted corridor: auto {auto.rig_offset} {100 * t_auto:.2f} %, never "
           f"{100 * t_never:.2f} %")
-    np.testing.assert_allclose(auto.rig_offset, [1.0, 1.0], atol=0.25)
+    np.testing.assert_allclose(auto.rig_offset, [1.0, 1.0, 0.0], atol=0.25)
     # 30 frames: the frames before the decision keep the stretch (OFFSET_VO: 0.08 %)
     assert t_auto < 0.7 * t_never and t_never > 0.02
 
@@ -347,35 +349,35 @@ def test_kitti_seq2_raw_drift(kitti_runs):
     about 1 px in the right image (a fit with the true motion: 1.1 px + 1.5 px per unit of
     normalised x), which stretches far points most; the window BA estimates that offset
     online. With the PnP consensus polished by LM (OpenCV's EPnP re-fit lost frames 23-24 and
-    gave bad poses elsewhere, see `odometry.pnp.pnp_ransac`) the raw drift is 2.15 % (1.86 %
-    with the offset gain floor at 0.2), asserted at <= 2.5 %: the issue's 1.5 % target is NOT
-    reached (see docs/RESULTS.md). Rotation stays within 1 deg."""
+    gave bad poses elsewhere, see `odometry.pnp.pnp_ransac`) and the offset's roll term the raw
+    drift is 1.47 % (2.15 % with the 2-term offset), asserted at <= 2.0 %. Rotation stays within
+    1 deg. (The issue's 1.5 % is asserted on the default VO.)"""
     gt, est, steps, c = kitti_runs["seq2"]
     assert all(s.ok for s in steps), [(s.index, s.reason) for s in steps if not s.ok]
     t_err, r_err = end_drift(est, gt)
     seg = segment_errors(est, gt)
     print(f"seq2 end drift {100 * t_err:.2f} % {r_err:.2f} deg; segments t_rel "
           f"{seg.t_rel_percent:.2f} % r_rel {seg.r_rel_deg_per_100m:.2f} deg/100m; offset {c}")
-    assert t_err <= 0.025 and r_err <= 1.0, (t_err, r_err)
+    assert t_err <= 0.020 and r_err <= 1.0, (t_err, r_err)
     assert 0.5 < c[0] < 1.6, c  # the offset the true motion asks for is about 1 px
 
 
-@pytest.mark.xfail(strict=True, reason="issue 11 open: KITTI 01 snippet raw drift 2.18 % with "
-                   "the default VO (OFFSET_VO 2.15 %) against the issue's 1.5 %; the stretch "
-                   "sits in frames 30-45 (trees, disparity 8-20 px) and is not one constant "
-                   "right-image offset (docs/RESULTS.md, 'Stereo VO'). strict: this fails once "
-                   "the target is met")
 def test_kitti_seq2_raw_drift_meets_the_issue_target():
-    """The issue's target for KITTI 01 frames 0-50, default VO: <= 1.5 %, <= 1 deg."""
+    """The issue's target for KITTI 01 frames 0-50, default VO: <= 1.5 %, <= 1 deg (1.34 %).
+    Without the offset's roll term (the 2-term offset of before) it is missed: 2.18 %."""
     gt, est, _steps, _c = _kitti_runs(None)["seq2"]
     t_err, r_err = end_drift(est, gt)
     assert t_err <= 0.015 and r_err <= 1.0, (t_err, r_err)
+    two = _kitti_runs(StereoVOConfig(local_ba={"estimate_rig_roll": False}))["seq2"]
+    t_two = end_drift(two[1], gt)[0]
+    print(f"seq2 end drift {100 * t_err:.2f} % with the roll term, {100 * t_two:.2f} % without")
+    assert t_two > 0.015 and len(two[3]) == 2
 
 
 def test_kitti_seq2_stopped_camera_gives_zero_motion_and_recovers():
     """One pair repeated 10x (a stopped camera): zero motion, flagged as duplicates; the first
     moving frame after it is tracked from the last good frame and the trajectory goes on as
-    without the stop (OFFSET_VO, whose seq2 drift without a stop is 2.15 %)."""
+    without the stop (OFFSET_VO, whose seq2 drift without a stop is 1.47 %)."""
     K, b, gt, lefts, rights = load_kitti_snippet("seq2")
     idx = list(range(21)) + [20] * 10 + list(range(21, 51))
     vo = StereoOdometry(K, b, StereoVOConfig.model_validate(OFFSET_VO))
@@ -499,10 +501,30 @@ def test_injected_rig_offset_is_estimated_and_removed():
     assert all(s.ok for s in steps)
     t_err, _ = end_drift(est, gt)
     assert t_err < 0.005, t_err
-    np.testing.assert_allclose(vo.rig_offset, [1.0, 1.0], atol=0.2)
+    np.testing.assert_allclose(vo.rig_offset, [1.0, 1.0, 0.0], atol=0.2)
     for off in ({"estimate_rig_offset": False}, {"enabled": False}):
         est, _ = run_stereo(StereoOdometry(K, b, StereoVOConfig(local_ba=off)), lefts, shifted)
         assert end_drift(est, gt)[0] > 0.02, off
+
+
+def test_injected_rig_roll_is_estimated_and_removed():
+    """Right images resampled as by c = (1, 1, 1) px: a (1, 1) px offset and a roll of the
+    right camera (columns shifted by c2 (v - cy) / fy, rows tilted). The default VO estimates
+    all three terms and keeps the drift at the clean level; the 2-term offset cannot absorb
+    the roll and leaves several times the drift."""
+    K, b, gt, lefts, rights = corridor_sequence(n=30)
+    shifted = offset_right_images(rights, K, (1.0, 1.0, 1.0))
+    vo = StereoOdometry(K, b)
+    est, steps = run_stereo(vo, lefts, shifted)
+    assert all(s.ok for s in steps) and vo.window.offset_status == "estimating"
+    t_err = end_drift(est, gt)[0]
+    two, _ = run_stereo(StereoOdometry(K, b, StereoVOConfig(local_ba={"estimate_rig_roll": False})),
+                        lefts, shifted)
+    t_two = end_drift(two, gt)[0]
+    print(f"rolled corridor: c {vo.rig_offset} drift {100 * t_err:.3f} %, 2 terms "
+          f"{100 * t_two:.3f} %")
+    np.testing.assert_allclose(vo.rig_offset, [1.0, 1.0, 1.0], atol=0.2)
+    assert t_err < 0.002 and t_two > 3 * t_err, (t_err, t_two)
 
 
 def test_large_first_motion_and_frame_skips_are_tracked(corridor):

@@ -361,3 +361,26 @@ def test_offset_world_right_images_resamples_a_written_world_in_place(tmp_path):
     assert not all(np.array_equal(a, b) for a, b in zip(after, before, strict=True))
     with pytest.raises(FileNotFoundError, match="image_1"):
         offset_world_right_images(tmp_path / "empty", K)
+
+
+def test_offset_right_images_moves_points_as_the_rig_model_says():
+    """A blob at (u, v) of an ideal right image lands where the VO's offset model puts it:
+    u + c0 + c1 (u - cx) / fx + c2 (v - cy) / fy, and with the roll c2 on the row
+    v - c2 (u - cx) / fx; a 4-term offset is an error."""
+    from slam.datasets.synthetic.rig_offset import offset_right_images
+
+    K = np.array([[300.0, 0, 320], [0, 300.0, 96], [0, 0, 1]])
+    img = np.zeros((192, 640), np.float32)
+    u, v = 500.0, 30.0
+    yy, xx = np.mgrid[:192, :640]
+    img[:] = np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * 2.0 ** 2))
+    for c in ((1.0, 1.0), (1.0, 1.0, 2.0), (0.0, 0.0, -2.0)):  # first order in c2
+        out = offset_right_images([img], K, c)[0]
+        w = out / out.sum()
+        got = np.array([(w * xx).sum(), (w * yy).sum()])
+        c2 = c[2] if len(c) > 2 else 0.0
+        want = np.array([u + c[0] + c[1] * (u - 320) / 300 + c2 * (v - 96) / 300,
+                         v - c2 * (u - 320) / 300])
+        np.testing.assert_allclose(got, want, atol=0.1, err_msg=str(c))  # 2nd order: < 0.08
+    with pytest.raises(ValueError, match="rig offset"):
+        offset_right_images([img], K, (0.0, 0.0, 0.0, 1.0))

@@ -1,7 +1,10 @@
 """A rectification offset injected into a stereo rig's right images (tests and benchmarks).
 
-The stereo VO models `u_r = u_r_ideal + c0 + c1 (u_r_ideal - cx) / fx` (odometry.local_ba);
-`offset_right_images` resamples ideal right images so they carry that offset;
+The stereo VO models `u_r = u_r_ideal + c0 + c1 (u_r_ideal - cx) / fx` (odometry.local_ba),
+optionally `+ c2 (v - cy) / fy`: the column shift of a right camera rolled about its optical
+axis, whose rows then also tilt, `v_r = v - c2 (u - cx) / fx` (the stereo VO does not model
+that part: its BA takes v from the left image). `offset_right_images` resamples ideal right
+images so they carry that offset;
 `offset_world_right_images` does it in place to a world written by `fildslam synth`.
 """
 
@@ -14,19 +17,26 @@ import numpy as np
 
 
 def offset_right_images(rights: list[np.ndarray], K: np.ndarray,
-                        c: tuple[float, float] = (1.0, 1.0)) -> list[np.ndarray]:
-    """Right images resampled as by a rig offset c = (c0, c1) px (principal point and focal)."""
+                        c: tuple[float, ...] = (1.0, 1.0)) -> list[np.ndarray]:
+    """Right images resampled as by a rig offset c = (c0, c1[, c2]) px (principal point,
+    focal, and with c2 a roll: columns and rows, to first order)."""
+    if len(c) not in (2, 3):
+        raise ValueError(f"rig offset: expected (c0, c1) or (c0, c1, c2), got {c}")
     h, w = rights[0].shape
-    fx, cx = float(K[0, 0]), float(K[0, 2])
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
     u = np.arange(w, dtype=np.float32)
     map_x = np.repeat((cx + (u - cx - c[0]) / (1 + c[1] / fx))[None], h, 0).astype(np.float32)
     map_y = np.repeat(np.arange(h, dtype=np.float32)[:, None], w, 1)
+    if len(c) > 2 and c[2]:
+        v = np.arange(h, dtype=np.float64)[:, None]
+        map_x = (map_x - c[2] * (v - cy) / fy / (1 + c[1] / fx)).astype(np.float32)
+        map_y = (map_y + c[2] * (u[None].astype(np.float64) - cx) / fx).astype(np.float32)
     return [cv2.remap(r, map_x, map_y, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
             for r in rights]
 
 
 def offset_world_right_images(root: str | Path, K: np.ndarray, sequence: str = "00",
-                              c: tuple[float, float] = (1.0, 1.0)) -> None:
+                              c: tuple[float, ...] = (1.0, 1.0)) -> None:
     """Resample the right images (`image_1`) of a KITTI-layout world in place by offset c."""
     files = sorted((Path(root) / "sequences" / sequence / "image_1").glob("*.png"))
     if not files:
