@@ -97,8 +97,8 @@ class KeyframeWindow:
         cfg = self.config
         self.c = np.array(cfg.rig_offset_initial_px, dtype=np.float64)  # + c2 once estimated
         self.n_offset_windows = 0  # windows that estimated the offset so far
-        self.probe_sum = np.zeros(2)
-        self.probe_sum_roll = np.zeros(3)  # the same probes with the roll term (its start value)  # auto: the probe windows' offset steps, summed
+        self.probe_sum = np.zeros(2)  # auto: the probe windows' offset steps, summed
+        self.probe_sum_roll = np.zeros(3)  # the same probes with the roll term (the start value)
         self.probe_windows = 0
         self.offset_decision = -1  # auto: -1 probing, 0 off for good, 1 estimating
 
@@ -289,8 +289,10 @@ class KeyframeWindow:
                 self.c = (np.r_[self.c, 0.0] + self.probe_sum_roll / self.probe_windows
                           if cfg.estimate_rig_roll else self.c + mean)
                 self.n_offset_windows = self.probe_windows
-            log.info("rig offset: %d probe windows measured c = (%.3f, %.3f) px: %s",
+            log.info("rig offset: %d probe windows measured c = (%.3f, %.3f) px%s: %s",
                      self.probe_windows, mean[0], mean[1],
+                     f" (with the roll term: {np.round(self.probe_sum_roll / self.probe_windows, 3)})"
+                     if cfg.estimate_rig_roll else "",
                      f"estimating it from now on (|c0| >= {cfg.rig_offset_gate_px} px)"
                      if self.offset_decision else "not estimated (below the gate)")
 
