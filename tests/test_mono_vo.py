@@ -6,7 +6,8 @@ import cv2
 import numpy as np
 import pytest
 from conftest import shared_path
-from test_stereo_vo import corridor_sequence, end_drift, load_kitti_snippet
+from test_stereo_vo import corridor_sequence, end_drift
+from test_stereo_vo_kitti import load_kitti_snippet
 
 from odometry.config import MonoVOConfig
 from odometry.geometry import se3_exp, se3_inverse, se3_log, so3_log, transform_points
