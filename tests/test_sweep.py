@@ -128,8 +128,11 @@ def _run_grid(world: Path, sigmas: list[float], extra_configs: list | None = Non
 
 
 def _finished(out: Path) -> dict[str, float]:
-    """Cells with a result.json (their mtimes)."""
-    return {p.parent.name: p.stat().st_mtime_ns for p in (out / "cells").glob("*/result.json")}
+    """Cells with a result.json (their mtimes). Not the driver's hidden temporaries
+    (`.NAME.saving-PID`, being written or left by the kill): pathlib's glob matches dot names,
+    and counting them read a half-written result.json once (a flaky JSONDecodeError)."""
+    return {p.parent.name: p.stat().st_mtime_ns for p in (out / "cells").glob("*/result.json")
+            if not p.parent.name.startswith(".")}
 
 
 @pytest.mark.slow
