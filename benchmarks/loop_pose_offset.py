@@ -15,8 +15,6 @@ Prints a table and writes benchmarks/results/loop_pose_offset.json (about 15 min
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import json
 import platform
 import sys
@@ -28,24 +26,11 @@ sys.path.insert(0, str(REPO))
 
 from loopclosure.splits import split_of
 from slam.config import SlamConfig
-from slam.datasets.factory import load_sequence
-from slam.datasets.synthetic.rig_offset import offset_world_right_images
-from slam.datasets.synthetic.write import synth_command
+from slam.datasets.synthetic.rig_offset import write_offset_world
 from slam.run import run_sequence
 from slam.run_folder import atomic_write_text
 
 RESULTS = REPO / "benchmarks" / "results" / "loop_pose_offset.json"
-
-
-def world(root: Path, seed: int, frames: int, offset: bool) -> Path:
-    """Stereo-only select town `seed` (rendered once); its right images offset if asked."""
-    if not (root / "poses" / "00.txt").is_file():
-        with contextlib.redirect_stdout(io.StringIO()):
-            synth_command(root, frames=frames, seed=seed, lidar=False, progress=False)
-        if offset:
-            K = load_sequence("kitti", root, sequence="00").calibration.K
-            offset_world_right_images(root, K)
-    return root
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -59,7 +44,8 @@ def main(argv: list[str] | None = None) -> dict:
     for seed in args.seeds:
         assert split_of(f"synthetic/seed{seed}") == "select"
         for rig in ("offset", "clean"):
-            root = world(args.work / f"world{seed}_{rig}", seed, args.frames, rig == "offset")
+            root = write_offset_world(args.work / f"world{seed}_{rig}", seed, args.frames,
+                                      (1.0, 1.0) if rig == "offset" else None, lidar=False)
             for use in (True, False):
                 cfg = SlamConfig.model_validate({"loop_pose": {"use_rig_offset": use}})
                 s = run_sequence("kitti", root, args.work / f"run{seed}_{rig}_{use}", config=cfg,

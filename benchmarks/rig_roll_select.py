@@ -50,8 +50,10 @@ from odometry.config import StereoVOConfig
 from odometry.stereo import StereoOdometry
 from slam.datasets.synthetic import make_sequence
 from slam.datasets.synthetic.rig_offset import offset_right_images
-from slam.metrics import kitti_segment_errors
 from slam.run_folder import atomic_write_text
+
+sys.path.insert(0, str(REPO / "benchmarks"))
+from rig_offset_probe import drift
 
 RESULTS = REPO / "benchmarks" / "results" / "rig_roll_select.json"
 SYSTEM_RESULTS = REPO / "benchmarks" / "results" / "rig_roll_system.json"
@@ -69,39 +71,25 @@ def run(K, b, lefts, rights, gt, local_ba: dict) -> dict:
         if i:
             poses.append(poses[-1] @ st.T_prev_curr)
     est = np.array(poses)
-    g = np.linalg.inv(gt[0])[None] @ gt
-    length = float(np.linalg.norm(np.diff(g[:, :3, 3], axis=0), axis=1).sum())
-    seg = kitti_segment_errors(est, g, lengths=(50.0, 100.0), step=1)
     w = vo.window
     probe_roll = (w.probe_sum_roll / w.probe_windows).round(3).tolist() if w.probe_windows else []
     return {"status": w.offset_status, "rig_offset_px": vo.rig_offset.round(3).tolist(),
             "probe_windows": w.probe_windows, "probe_mean_roll_model_px": probe_roll,
-            "end_drift_percent": 100 * float(np.linalg.norm(est[-1][:3, 3] - g[-1][:3, 3]))
-            / length, "t_rel_percent": seg.t_rel_percent,
-            "ms_per_frame": 1e3 * (time.perf_counter() - t0) / len(lefts), "_poses": est}
+            **drift(est, gt), "ms_per_frame": 1e3 * (time.perf_counter() - t0) / len(lefts), "_poses": est}
 
 
 def system(work: Path, frames: int) -> None:
     """The `--system` study (module doc)."""
-    import contextlib
-    import io
-
     from slam.config import SlamConfig
-    from slam.datasets.factory import load_sequence
-    from slam.datasets.synthetic.rig_offset import offset_world_right_images
-    from slam.datasets.synthetic.write import synth_command
+    from slam.datasets.synthetic.rig_offset import write_offset_world
     from slam.run import run_sequence
 
     rows, t0 = [], time.perf_counter()
     for seed in SELECT_SEEDS:
         assert split_of(f"synthetic/seed{seed}") == "select"
         for rig in ("offset_1_1", "offset_1_1_roll_1"):
-            root = work / f"world{seed}_{rig}"
-            if not (root / "poses" / "00.txt").is_file():
-                with contextlib.redirect_stdout(io.StringIO()):
-                    synth_command(root, frames=frames, seed=seed, lidar=False, progress=False)
-                K = load_sequence("kitti", root, sequence="00").calibration.K
-                offset_world_right_images(root, K, c=RIGS[rig])
+            root = write_offset_world(work / f"world{seed}_{rig}", seed, frames, RIGS[rig],
+                                      lidar=False)
             for label, local_ba in VARIANTS.items():
                 cfg = SlamConfig.model_validate({"stereo_vo": {"local_ba": local_ba}})
                 s = run_sequence("kitti", root, work / f"run{seed}_{rig}_{label}", config=cfg,

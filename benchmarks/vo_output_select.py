@@ -17,8 +17,6 @@ Writes benchmarks/results/vo_output_select.json (about 15 min on 2 cores).
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import json
 import os
 import platform
@@ -34,23 +32,12 @@ sys.path.insert(0, str(REPO))
 
 from loopclosure.splits import split_of
 from slam.config import SlamConfig
-from slam.datasets.factory import load_sequence
-from slam.datasets.synthetic.rig_offset import offset_world_right_images
-from slam.datasets.synthetic.write import synth_command
+from slam.datasets.synthetic.rig_offset import write_offset_world
 from slam.run import run_sequence
 from slam.run_folder import atomic_write_text
 
 RESULTS = REPO / "benchmarks" / "results" / "vo_output_select.json"
 MODES = ("relative", "latest", "auto")
-
-
-def offset_world(root: Path, seed: int, frames: int) -> Path:
-    """Render select town `seed` into root and resample its right images by c = (1, 1) px."""
-    with contextlib.redirect_stdout(io.StringIO()):
-        synth_command(root, frames=frames, seed=seed, progress=False)
-    K = load_sequence("kitti", root, sequence="00").calibration.K
-    offset_world_right_images(root, K)
-    return root
 
 
 def main() -> None:
@@ -63,7 +50,7 @@ def main() -> None:
         for seed in args.seeds:
             assert split_of(f"synthetic/seed{seed}") == "select"
             t0 = time.perf_counter()
-            world = offset_world(Path(tmp) / f"world_{seed}", seed, args.frames)
+            world = write_offset_world(Path(tmp) / f"world_{seed}", seed, args.frames)
             print(f"seed {seed}: offset world rendered ({time.perf_counter() - t0:.0f} s)",
                   flush=True)
             for mode in MODES:

@@ -384,3 +384,31 @@ def test_offset_right_images_moves_points_as_the_rig_model_says():
         np.testing.assert_allclose(got, want, atol=0.1, err_msg=str(c))  # 2nd order: < 0.08
     with pytest.raises(ValueError, match="rig offset"):
         offset_right_images([img], K, (0.0, 0.0, 0.0, 1.0))
+
+
+def test_write_offset_world_renders_once_and_redoes_a_different_or_unfinished_one(tmp_path):
+    """The benchmarks' offset towns: the right images are `offset_right_images` of the clean
+    render; the same call reuses the world, another offset (or a world without the record of
+    a finished one) renders it again."""
+    from slam.datasets.synthetic.rig_offset import offset_right_images, write_offset_world
+
+    small = {"lidar": False, "width": 160, "height": 64}
+    clean = write_offset_world(tmp_path / "clean", 3, 4, None, **small)
+    shifted = write_offset_world(tmp_path / "w", 3, 4, (1.0, 1.0), **small)
+    K = load_sequence("kitti", clean, sequence="00").calibration.K
+
+    def rights(root):
+        files = sorted((root / "sequences" / "00" / "image_1").glob("*.png"))
+        return files, [cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in files]
+
+    files, imgs = rights(shifted)
+    assert len(files) == 4 and all(np.array_equal(a, b) for a, b in zip(
+        imgs, offset_right_images(rights(clean)[1], K), strict=True))
+    mtimes = [f.stat().st_mtime_ns for f in files]
+    write_offset_world(tmp_path / "w", 3, 4, (1.0, 1.0), **small)
+    assert [f.stat().st_mtime_ns for f in files] == mtimes  # reused
+    write_offset_world(tmp_path / "w", 3, 4, (1.0, 1.0, 1.0), **small)
+    assert not np.array_equal(rights(shifted)[1][0], imgs[0])  # another offset: rendered again
+    (shifted / "rig_offset.json").unlink()  # as a kill before the record leaves it
+    write_offset_world(tmp_path / "w", 3, 4, (1.0, 1.0), **small)
+    assert all(np.array_equal(a, b) for a, b in zip(rights(shifted)[1], imgs, strict=True))

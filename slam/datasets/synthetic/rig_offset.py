@@ -4,12 +4,17 @@ The stereo VO models `u_r = u_r_ideal + c0 + c1 (u_r_ideal - cx) / fx` (odometry
 optionally `+ c2 (v - cy) / fy`: the column shift of a right camera rolled about its optical
 axis, whose rows then also tilt, `v_r = v - c2 (u - cx) / fx` (the stereo VO does not model
 that part: its BA takes v from the left image). `offset_right_images` resamples ideal right
-images so they carry that offset;
-`offset_world_right_images` does it in place to a world written by `fildslam synth`.
+images so they carry that offset; `offset_world_right_images` does it in place to a world
+written by `fildslam synth`; `write_offset_world` renders such a world with its offset (the
+benchmarks' offset towns), once.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
+import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -45,3 +50,32 @@ def offset_world_right_images(root: str | Path, K: np.ndarray, sequence: str = "
     for f, img in zip(files, offset_right_images(rights, K, c), strict=True):
         if not cv2.imwrite(str(f), img):
             raise OSError(f"{f}: could not write the offset right image")
+
+
+def write_offset_world(root: str | Path, seed: int, frames: int,
+                       c: tuple[float, ...] | None = (1.0, 1.0), **synth) -> Path:
+    """Synthetic town `seed` (`fildslam synth` layout; `synth`: its other arguments, e.g.
+    lidar) in root, right images resampled by the rig offset c (None: as rendered).
+    A finished world records its arguments in `rig_offset.json` and a later call with the
+    same ones reuses it; anything else in root (another world, or one a kill left half
+    offset) is rendered again."""
+    from slam.datasets.factory import load_sequence
+    from slam.datasets.synthetic.write import synth_command
+    from slam.run_folder import atomic_write_text
+
+    root = Path(root)
+    spec = {"seed": seed, "frames": frames, "c": None if c is None else list(c), **synth}
+    marker = root / "rig_offset.json"
+    try:
+        if json.loads(marker.read_text()) == spec:
+            return root
+    except (OSError, json.JSONDecodeError):
+        pass
+    shutil.rmtree(root, ignore_errors=True)
+    with contextlib.redirect_stdout(io.StringIO()):
+        synth_command(root, frames=frames, seed=seed, progress=False, **synth)
+    if c is not None:
+        K = load_sequence("kitti", root, sequence="00").calibration.K
+        offset_world_right_images(root, K, c=tuple(c))
+    atomic_write_text(marker, json.dumps(spec))
+    return root
