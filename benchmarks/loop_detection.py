@@ -25,13 +25,12 @@ os.environ.setdefault("OMP_NUM_THREADS", "2")
 
 import argparse
 import json
-import platform
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from machine import describe as describe_machine  # benchmarks/machine.py
 
 from loopclosure.config import DetectorConfig
 from loopclosure.database import PlaceDatabase
@@ -339,9 +338,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     out = _load_previous()
     out.setdefault("pipeline", [])
-    out["machine"] = {"platform": platform.platform(), "python": sys.version.split()[0],
-                      "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
-                      "load_avg_start": os.getloadavg()}
+    out["machine"] = dict(describe_machine(), torch_threads=torch.get_num_threads())
     frames = kitti_frames(args.pipeline_frames)
     synth = synthetic_frames(args.synthetic_frames)
     globals_real, locals_real = None, None

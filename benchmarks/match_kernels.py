@@ -11,8 +11,9 @@
   passes (argmax, max) any exact 2-NN needs after the product, and `bf16_screened`, an exact
   matcher built on the bf16 product (per-row error bound, `ratio_match` re-check of the rows
   it leaves undecided; asserted to give `ratio_match`'s pairs) timed against `ratio_match`;
-  `int8_onnxruntime_screened` likewise on ONNX Runtime's int8 product against the local
-  store's int8 codes (asserted to give `ratio_match`'s pairs on the decoded codes).
+  and the project's int8 kernel (`ratio_match(kernel="int8")`, loopclosure/match_int8.py, on
+  ONNX Runtime's int8 product; asserted to give the float32 pairs) on float stored rows and
+  on the local store's decoded codes.
 - `findFundamentalMat` (the detector's RANSAC config) on n point pairs, half of them on a
   true epipolar geometry and half random, and on all-random pairs (non-loops).
 - The top-N feature cap on the held-out EuRoC loop pairs: inliers at N = 1000 and 400, and
@@ -33,10 +34,13 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import cv2
 import numpy as np
 import torch
+from machine import describe as describe_machine  # benchmarks/machine.py
 
 from loopclosure.config import DetectorConfig
 from loopclosure.features import FeatureConfig, build_extractor
 from loopclosure.local_store import LocalStore
+from loopclosure.match_int8 import int8_product
+from loopclosure.types import LocalFeatures
 from loopclosure.verification import estimate_fundamental, ratio_match, verify
 from slam.run_folder import atomic_write_text
 
@@ -89,37 +93,6 @@ def bf16_screened(q: np.ndarray, m: np.ndarray, ratio: float = 0.7) -> np.ndarra
     return out[np.argsort(out[:, 0], kind="stable")]
 
 
-def int8_screened(q: np.ndarray, codes: np.ndarray, ort_mm, ratio: float = 0.7) -> np.ndarray:
-    """Ratio-test pairs against stored int8 codes (the local store's; decoded they are
-    codes / |codes|) from ONNX Runtime's exact integer product with the query rounded to
-    int8: |s - codes.q8 / 127^2| <= max_j |1 - |codes_j| / 127| + |q - q8 / 127| (1 + that),
-    so a row is decided when no similarity within that bound could change its test, else it
-    is re-checked by ratio_match on the decoded codes."""
-    stored = codes.astype(np.float32)
-    norms = np.maximum(np.linalg.norm(stored, axis=1), 1e-12)
-    stored /= norms[:, None]
-    q8 = np.clip(np.rint(q * 127.0), -127, 127)
-    prod = ort_mm((q8 + 128).astype(np.uint8), np.ascontiguousarray(codes.T))
-    dev = float(np.max(np.abs(1.0 - norms / 127.0)))
-    eps = dev + np.linalg.norm(q - q8 / 127.0, axis=1) * (1.0 + dev) + 1e-5
-    rows = np.arange(len(q))
-    best = prod.argmax(1)
-    s1 = prod[rows, best] / 127.0**2
-    prod[rows, best] = np.iinfo(np.int32).min
-    s2 = prod.max(1) / 127.0**2
-    r2 = ratio * ratio
-
-    def fails(a, b):
-        return np.maximum(1 - a, 0) >= r2 * np.maximum(1 - b, 0)
-
-    s1_exact = np.einsum("ij,ij->i", q, stored[best])  # the float path's value, if best is it
-    sure = (s1 - s2 > 2 * eps) & ~fails(s1_exact - 1e-5, s2 + eps)
-    undecided = np.nonzero(~sure & ~fails(s1 + eps, s2 - eps))[0]
-    exact = ratio_match(q[undecided], stored, ratio)
-    out = np.r_[np.c_[rows[sure], best[sure]], np.c_[undecided[exact[:, 0]], exact[:, 1]]]
-    return out[np.argsort(out[:, 0], kind="stable")]
-
-
 def real_pairs(rng) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Descriptors of a KITTI loop-like pair (seq1 frames 0, 2) and a non-loop pair (seq1 0
     vs seq2 0), 1000 features each; random unit vectors without the data."""
@@ -137,30 +110,10 @@ def real_pairs(rng) -> dict[str, tuple[np.ndarray, np.ndarray]]:
             "kitti seq1 0 vs seq2 0 (non-loop)": (q, desc("seq2", 0))}
 
 
-def _ort_int8_product():
-    """ONNX Runtime MatMulInteger (uint8 query with zero point 128 x int8 stored -> int32),
-    one thread: MLAS has AVX2 u8 x s8 kernels where torch's int8 product has none."""
-    import onnxruntime as ort
-    from onnx import TensorProto, helper
-
-    a = helper.make_tensor_value_info("a", TensorProto.UINT8, [None, None])
-    b = helper.make_tensor_value_info("b", TensorProto.INT8, [None, None])
-    y = helper.make_tensor_value_info("y", TensorProto.INT32, [None, None])
-    zero = helper.make_tensor("za", TensorProto.UINT8, [], [128])
-    graph = helper.make_graph([helper.make_node("MatMulInteger", ["a", "b", "za"], ["y"])],
-                              "int8_product", [a, b], [y], initializer=[zero])
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = opts.inter_op_num_threads = 1
-    sess = ort.InferenceSession(model.SerializeToString(), opts,
-                                providers=["CPUExecutionProvider"])
-    return lambda qa, mb: sess.run(None, {"a": qa, "b": mb})[0]
-
-
 def product_kernels(q: np.ndarray, m: np.ndarray) -> dict:
     """The pieces of an exact 2-NN: products (float32 / int8 / bf16) and the row passes."""
     sim = q @ m.T
-    ort_mm = _ort_int8_product()
+    ort_mm = int8_product()  # ONNX Runtime MatMulInteger, one thread
     qa = (np.rint(q * 127).astype(np.int16) + 128).astype(np.uint8)
     mt = np.ascontiguousarray(np.rint(m * 127).astype(np.int8).T)
     exact = (qa.astype(np.int32) - 128) @ mt.astype(np.int32)
@@ -183,20 +136,29 @@ def product_kernels(q: np.ndarray, m: np.ndarray) -> dict:
 def nn_kernels(rng) -> dict:
     """Per candidate: the matchers and, for the first pair, the product / pass kernels."""
     out = {}
-    ort_mm = _ort_int8_product()
     for k, (name, (q, m)) in enumerate(real_pairs(rng).items()):
         assert np.array_equal(bf16_screened(q, m), ratio_match(q, m, 0.7))
-        codes = np.clip(np.rint(m * 127.0), -127, 127).astype(np.int8)  # as the local store
-        decoded = codes.astype(np.float32)
-        decoded /= np.maximum(np.linalg.norm(decoded, axis=1, keepdims=True), 1e-12)
-        assert np.array_equal(int8_screened(q, codes, ort_mm), ratio_match(q, decoded, 0.7))
+        store = LocalStore(DetectorConfig().store, dim=m.shape[1])
+        store.put(0, LocalFeatures(np.zeros((len(m), 2), np.float32), m,
+                                   np.ones(len(m), np.float32)))
+        decoded = store.get(0).descriptors  # the detector's path: int8 codes, decoded
+        for stored in (m, decoded):
+            assert np.array_equal(ratio_match(q, stored, 0.7, kernel="int8"),
+                                  ratio_match(q, stored, 0.7, kernel="float32"))
         row = {"n_query_features": len(q), "n_stored_features": len(m),
                "ratio_matches": len(ratio_match(q, m, 0.7)),
-               "ratio_match_ms": ms(lambda q=q, m=m: ratio_match(q, m, 0.7)),
+               "ratio_match_ms": ms(lambda q=q, m=m: ratio_match(q, m, 0.7, kernel="float32")),
                "bf16_screened_ms": ms(lambda q=q, m=m: bf16_screened(q, m)),
-               "ratio_match_int8_store_ms": ms(lambda q=q, d=decoded: ratio_match(q, d, 0.7)),
-               "int8_onnxruntime_screened_ms": ms(
-                   lambda q=q, c=codes: int8_screened(q, c, ort_mm)),
+               "ratio_match_int8_store_ms": ms(
+                   lambda q=q, d=decoded: ratio_match(q, d, 0.7, kernel="float32")),
+               # the project's int8 kernel (loopclosure/match_int8.py): float stored rows,
+               # the store's decoded codes, and the same with a query not seen before (its
+               # quantisation included; a query is matched against 5 candidates)
+               "int8_kernel_ms": ms(lambda q=q, m=m: ratio_match(q, m, 0.7, kernel="int8")),
+               "int8_kernel_store_ms": ms(
+                   lambda q=q, d=decoded: ratio_match(q, d, 0.7, kernel="int8")),
+               "int8_kernel_store_new_query_ms": ms(
+                   lambda q=q, d=decoded: ratio_match(q.copy(), d, 0.7, kernel="int8")),
                "matmul_only_ms": ms(lambda q=q, m=m: q @ m.T)}
         if k == 0:
             row.update(product_kernels(q, m))
@@ -255,6 +217,7 @@ def main() -> None:
     load_start = list(os.getloadavg())
     res = {"nn_1000x1000x40": nn_kernels(rng), "fundamental_ransac": ransac_kernels(rng),
            "euroc_feature_cap_inliers": feature_cap(), "load_avg_start": load_start,
+           "machine": describe_machine(),
            "load_avg": list(os.getloadavg()),
            "note": "2-core machine shared with other agents: timings can be inflated; "
                    "compare rows of one run"}

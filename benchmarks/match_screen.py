@@ -8,15 +8,17 @@ candidate's sample first, then by sampled matches):
   seen again; most candidates verify);
 - new place: frame k against 5 frames of the other snippet (nothing verifies);
 - random: 5 frames drawn from the pool (the 52,480-frame benchmark's pairing).
-For each screen_fraction (None = every row, in similarity order), and for 0.3 with the early
-stop at 3 x tau (the default until the screened walk), it reports match + RANSAC
-ms per query (mean / p95), and against None: the share of queries with the same kept candidate
+For each similarity kernel (--kernels: float32, int8; matching.kernel) and screen_fraction (None =
+every row, in similarity order), and for 0.3 with the early stop at 3 x tau (the default
+until the screened walk), it reports match + RANSAC
+ms per query (mean / p95), and against the first kernel's None row: the share of queries with the same kept candidate
 and inlier count, the same verified decision (>= tau), and candidates screened out that had
 the matches they were screened for (the loss alpha bounds). EuRoC img_0/img_1 and img_2/img_3 inliers
 through the detector's path (need = tau) for each fraction. Prints a table and writes
 benchmarks/results/match_screen.json.
 
     .venv/bin/python benchmarks/match_screen.py [--fractions 0.2 0.3 0.4 0.5] [--repeats 3]
+        [--kernels float32 int8]
 """
 
 from __future__ import annotations
@@ -27,7 +29,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
 import json
-import platform
 import sys
 import time
 from pathlib import Path
@@ -37,6 +38,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 DATA = Path(os.environ.get("FILDSLAM_SHARED_DATA", ROOT.parent / "shared" / "data"))
+
+from machine import describe as describe_machine  # benchmarks/machine.py
 
 from loopclosure.config import DetectorConfig
 from loopclosure.database import PlaceDatabase
@@ -78,9 +81,11 @@ def query_sets(groups: dict[str, list[int]], rng: np.random.Generator) -> dict[s
     return sets
 
 
-def run_policy(fraction, feats, db, sets, repeats: int, early_stop: float | None = None) -> dict:
+def run_policy(fraction, feats, db, sets, repeats: int, early_stop: float | None = None,
+               kernel: str = "float32") -> dict:
     cfg = DetectorConfig.model_validate({"verification": {"screen_fraction": fraction,
-                                                          "early_stop_tau_factor": early_stop}})
+                                                          "early_stop_tau_factor": early_stop},
+                                         "matching": {"kernel": kernel}})
     det = LoopDetector(cfg, fps=10.0, extractor=object())
     out = {}
     for name, queries in sets.items():
@@ -104,6 +109,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fractions", type=float, nargs="+", default=[0.2, 0.3, 0.4, 0.5])
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--kernels", nargs="+", default=["float32", "int8"],
+                    choices=["float32", "int8"], help="similarity products (matching.kernel)")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
     apply_thread_budget(1)
@@ -117,14 +124,16 @@ def main(argv: list[str] | None = None) -> dict:
         db.push(i, np.ones(1, np.float32), lf)
     stored = [db.local(i) for i in range(len(feats))]
     sets = query_sets(groups, np.random.default_rng(0))
-    policies = [(None, None), *((f, None) for f in args.fractions), (0.3, 3.0)]
-    results = {f"{f}/{e}": run_policy(f, feats, db, sets, args.repeats, e) for f, e in policies}
-    ref = results["None/None"]
+    policies = [(k, f, e) for k in args.kernels
+                for f, e in [(None, None), *((f, None) for f in args.fractions), (0.3, 3.0)]]
+    results = {f"{k}/{f}/{e}": run_policy(f, feats, db, sets, args.repeats, e, k)
+               for k, f, e in policies}
+    ref = results[f"{args.kernels[0]}/None/None"]  # every row is compared with this one
     rows = []
-    for f, stop in policies:
-        row = {"screen_fraction": f, "early_stop_tau_factor": stop}
+    for kernel, f, stop in policies:
+        row = {"kernel": kernel, "screen_fraction": f, "early_stop_tau_factor": stop}
         for name in sets:
-            r = results[f"{f}/{stop}"][name]
+            r = results[f"{kernel}/{f}/{stop}"][name]
             ms = np.asarray(r["ms"])
             same_best = np.mean([a["best"] == b["best"] and a["inliers"] == b["inliers"]
                                  for a, b in zip(r["kept"], ref[name]["kept"], strict=True)])
@@ -140,19 +149,20 @@ def main(argv: list[str] | None = None) -> dict:
                          "screened_yet_reaching_need": int(lost), "queries": len(ms)}
         screen = None if f is None else (f, cfg.verification.screen_alpha)
         e = groups["euroc"]
+        matching = cfg.matching.model_copy(update={"kernel": kernel})
         row["euroc_inliers"] = {
-            f"{a}-{b}": verify(feats[e[a]], stored[e[b]], cfg.matching, cfg.ransac, cfg.seed,
+            f"{a}-{b}": verify(feats[e[a]], stored[e[b]], matching, cfg.ransac, cfg.seed,
                                min_matches=tau, screen=screen).n_inliers
             for a, b in ((1, 0), (0, 1), (3, 2), (2, 3), (0, 2))}
         rows.append(row)
-        print(f"fraction {f!s:5s} stop {stop!s:4s} " + "  ".join(
+        print(f"{kernel:7s} fraction {f!s:5s} stop {stop!s:4s} " + "  ".join(
             f"{n}: {row[n]['ms_mean']:5.2f}/{row[n]['ms_p95']:5.2f} ms same {row[n]['same_kept']:.3f}"
             f" lost {row[n]['screened_yet_reaching_need']}" for n in sets)
             + f"  EuRoC {row['euroc_inliers']}", flush=True)
     report = {"rows": rows, "tau": tau, "alpha": cfg.verification.screen_alpha,
               "pool_frames": len(feats), "repeats": args.repeats,
-              "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                          "cpu_count": os.cpu_count(), "load_avg_end": os.getloadavg()}}
+              "reference": f"{args.kernels[0]}, every row (screen_fraction None)",
+              "machine": dict(describe_machine(), load_avg_end=os.getloadavg())}
     atomic_write_text(args.out, json.dumps(report, indent=1))
     print(f"wrote {args.out}")
     return report

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -37,6 +36,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from machine import describe as describe_machine  # benchmarks/machine.py
 
 from slam.run_folder import atomic_write_text
 
@@ -173,8 +174,7 @@ def main(argv: list[str] | None = None) -> dict:
                       f"{st['loop_pose']['mean']:5.1f}  graph {st['graph']['mean']:4.1f}  cpu "
                       f"{r['cpu_cores_used']:.2f} cores  {r['peak_rss_mb']:.0f} MB", flush=True)
     report = {"runs": runs, "targets": TARGETS, "overlap": not args.no_overlap,
-              "machine": platform.processor() or platform.machine(),
-              "cpu_count": os.cpu_count(), "argv": argv if argv is not None else sys.argv[1:]}
+              "machine": describe_machine(), "argv": argv if argv is not None else sys.argv[1:]}
     atomic_write_text(args.out, json.dumps(report, indent=1))
     return report
 

@@ -48,6 +48,11 @@ class MatchingConfig(_Strict):
 
     ratio: float = Field(0.7, gt=0.0, le=1.0, description="paper epsilon: d1 < ratio * d2")
     mutual: bool = Field(False, description="also require the match to be mutual best")
+    kernel: Literal["auto", "int8", "float32"] = Field(
+        "auto", description="similarity product: int8 (ONNX Runtime's exact integer product, "
+        "rows its rounding could flip re-checked in float32: the same pairs, faster; "
+        "loopclosure/match_int8.py), float32 (BLAS), auto = int8 where ONNX Runtime is "
+        "installed")
 
 
 class RansacConfig(_Strict):

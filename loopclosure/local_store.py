@@ -16,6 +16,7 @@ import numpy as np
 
 from loopclosure.config import StoreConfig
 from loopclosure.disk_store import DiskStore
+from loopclosure.match_int8 import remember_stored
 from loopclosure.types import LocalFeatures
 
 _KP_SCALE = 2.0
@@ -85,7 +86,9 @@ class LocalStore:
     def decode(self, kp_q: np.ndarray, desc_q: np.ndarray, sc: np.ndarray) -> LocalFeatures:
         desc = desc_q.astype(np.float32)
         if self._desc_dtype == np.int8:
-            desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
+            norms = np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
+            desc /= norms
+            remember_stored(desc, desc_q, norms[:, 0])  # the int8 matcher reuses the codes
         kp = kp_q.astype(np.float32) / np.float32(_KP_SCALE)
         return LocalFeatures(keypoints=kp, descriptors=desc, scores=sc.astype(np.float32))
 

@@ -5,13 +5,13 @@ descriptors with Lowe's ratio test, then a RANSAC fundamental matrix.
 Convention: F maps match points to epipolar lines in the query, x_query^T F x_match = 0
 (OpenCV's findFundamentalMat(p1, p2) satisfies p2^T F p1 = 0, so p1 = match, p2 = query).
 
-The matcher is the float32 product plus two row passes (argmax, max). Cheaper products were
-measured (benchmarks/match_kernels.py: int8 x int8 -> int32 via torch._int_mm, bf16 via
-AMX): an exact 2-NN still needs the two passes over the 1M-entry result and float re-checks
-of the rows whose ratio test the quantisation could flip, which left little of the gain end
-to end (the figures are in benchmarks/results/match_kernels.json); the time is saved
-instead by matching fewer candidates (detector.py) and by screening each candidate on a sample
-of the query's rows first (`screened_ratio_match`).
+The matcher is a similarity product plus two row passes (argmax, max). `kernel` "float32" is
+the float32 BLAS product; "int8" (`match_int8.py`, what "auto" picks where ONNX Runtime is
+installed) ONNX Runtime's exact int8 product with a per-row rounding bound, re-checking in
+float32 the rows whose ratio test the rounding could flip, so both give the same pairs
+(benchmarks/match_kernels.py measures them). Time is also saved by matching fewer candidates
+(detector.py) and by screening each candidate on a sample of the query's rows first
+(`screened_ratio_match`).
 
 Screening: the ratio test of a query row depends only on that row's similarities, so the
 matches of a random subset of rows are exactly the full result's matches on those rows. A
@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 
 from loopclosure.config import MatchingConfig, RansacConfig
+from loopclosure.match_int8 import resolve_kernel, top2_pairs_int8
 from loopclosure.types import LocalFeatures
 
 log = logging.getLogger(__name__)
@@ -102,19 +103,38 @@ def _top2_pairs(sim: np.ndarray, ratio: float, mutual: bool) -> tuple[np.ndarray
     return rows[keep], best[keep]
 
 
+def _float_top2(sim: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    return _top2_pairs(sim, ratio, mutual=False)
+
+
+def _nn_pairs(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, mutual: bool,
+              kernel: str, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(query rows, columns) of `_top2_pairs(desc_q[rows] @ desc_m.T)` (rows None: all; row
+    indices into desc_q) through the named kernel: the same pairs with each. The mutual check
+    needs every column's argmax, so it always takes the float32 product."""
+    if not mutual and resolve_kernel(kernel) == "int8":
+        return top2_pairs_int8(desc_q, desc_m, ratio, _float_top2, rows)
+    if rows is None:
+        return _top2_pairs(desc_q @ desc_m.T, ratio, mutual)
+    q, best = _top2_pairs(desc_q[rows] @ desc_m.T, ratio, mutual)
+    return rows[q], best
+
+
 def ratio_match(
-    desc_q: np.ndarray, desc_m: np.ndarray, ratio: float = 0.7, mutual: bool = False
+    desc_q: np.ndarray, desc_m: np.ndarray, ratio: float = 0.7, mutual: bool = False,
+    kernel: str = "float32",
 ) -> np.ndarray:
     """(M, 2) index pairs whose nearest neighbour passes d1 < ratio * d2 (L2 distances).
 
-    Descriptors are L2-normalised, so d^2 = 2 - 2 s with s the dot product.
+    Descriptors are L2-normalised, so d^2 = 2 - 2 s with s the dot product. kernel: the
+    similarity product ("float32", "int8", "auto"; the module doc): the same pairs with each.
     """
     desc_q = np.asarray(desc_q, np.float32)
     desc_m = np.asarray(desc_m, np.float32)
     _check_pair(desc_q, desc_m)
     if desc_q.shape[0] == 0 or desc_m.shape[0] < 2:
         return np.zeros((0, 2), np.int64)
-    q, best = _top2_pairs(desc_q @ desc_m.T, ratio, mutual)
+    q, best = _nn_pairs(desc_q, desc_m, ratio, mutual, kernel)
     return np.stack([q, best], axis=1).astype(np.int64)
 
 
@@ -159,7 +179,7 @@ class RowSample:
 
 
 def sample_ratio_match(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, fraction: float,
-                       seed: int = 0) -> RowSample | None:
+                       seed: int = 0, kernel: str = "float32") -> RowSample | None:
     """The ratio-test matches of the `screen_rows` sample; None where screening cannot apply
     (no query rows, fewer than 2 stored features, or a sample of every row)."""
     desc_q = np.asarray(desc_q, np.float32)
@@ -170,12 +190,13 @@ def sample_ratio_match(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, fra
     rows, rest = screen_rows(desc_q.shape[0], float(fraction), int(seed))
     if len(rest) == 0:
         return None
-    q_s, best_s = _top2_pairs(desc_q[rows] @ desc_m.T, ratio, mutual=False)
-    return RowSample(rows, rest, rows[q_s], best_s)
+    q_s, best_s = _nn_pairs(desc_q, desc_m, ratio, False, kernel, rows)
+    return RowSample(rows, rest, q_s, best_s)
 
 
 def complete_ratio_match(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, mutual: bool,
-                         need: int, alpha: float, sample: RowSample) -> tuple[np.ndarray, str]:
+                         need: int, alpha: float, sample: RowSample,
+                         kernel: str = "float32") -> tuple[np.ndarray, str]:
     """Finish a sampled match: (the sample's pairs, why) when it holds fewer than the floor
     `need` sets, else the pairs of `ratio_match` exactly (same rows, same order) and ""."""
     n = desc_q.shape[0]
@@ -185,11 +206,11 @@ def complete_ratio_match(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, m
         return pairs, (f"screened: {sample.n_matches} of {len(sample.rows)} sampled rows match "
                        f"(< {floor} for {need} matches)")
     if mutual:  # the column check needs every row: the full product
-        return ratio_match(desc_q, desc_m, ratio, mutual=True), ""
+        return ratio_match(desc_q, desc_m, ratio, mutual=True, kernel=kernel), ""
     desc_q = np.asarray(desc_q, np.float32)
     desc_m = np.asarray(desc_m, np.float32)
-    q_r, best_r = _top2_pairs(desc_q[sample.rest] @ desc_m.T, ratio, mutual=False)
-    q_all = np.concatenate([sample.query_rows, sample.rest[q_r]])
+    q_r, best_r = _nn_pairs(desc_q, desc_m, ratio, False, kernel, sample.rest)
+    q_all = np.concatenate([sample.query_rows, q_r])
     b_all = np.concatenate([sample.match_cols, best_r])
     order = np.argsort(q_all, kind="stable")
     return np.stack([q_all[order], b_all[order]], axis=1).astype(np.int64), ""
@@ -197,17 +218,17 @@ def complete_ratio_match(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, m
 
 def screened_ratio_match(
     desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, mutual: bool, need: int,
-    fraction: float, alpha: float, seed: int = 0,
+    fraction: float, alpha: float, seed: int = 0, kernel: str = "float32",
 ) -> tuple[np.ndarray, str]:
     """`ratio_match`, unless a row sample shows the pair cannot reach `need` matches.
 
     Returns (pairs, why screened out or ""). Screened out: the sample's pairs only. Otherwise
     the pairs equal `ratio_match`'s exactly (same rows, same order).
     """
-    sample = sample_ratio_match(desc_q, desc_m, ratio, fraction, seed)
+    sample = sample_ratio_match(desc_q, desc_m, ratio, fraction, seed, kernel)
     if sample is None:
-        return ratio_match(desc_q, desc_m, ratio, mutual), ""
-    return complete_ratio_match(desc_q, desc_m, ratio, mutual, need, alpha, sample)
+        return ratio_match(desc_q, desc_m, ratio, mutual, kernel), ""
+    return complete_ratio_match(desc_q, desc_m, ratio, mutual, need, alpha, sample, kernel)
 
 
 # ------------------------------------------------------------------------- RANSAC
@@ -289,14 +310,15 @@ def verify(
     if sample is not None and screen is not None:  # below 8 matches nothing is screened:
         need = min_matches if min_matches > MIN_POINTS_F else 0  # need 0 sets floor 0
         pairs, why = complete_ratio_match(query.descriptors, match.descriptors, matching.ratio,
-                                          matching.mutual, need, screen[1], sample)
+                                          matching.mutual, need, screen[1], sample,
+                                          matching.kernel)
     elif screen is None or min_matches <= MIN_POINTS_F:
         pairs, why = ratio_match(query.descriptors, match.descriptors, matching.ratio,
-                                 matching.mutual), ""
+                                 matching.mutual, matching.kernel), ""
     else:
         pairs, why = screened_ratio_match(query.descriptors, match.descriptors, matching.ratio,
                                           matching.mutual, min_matches, screen[0], screen[1],
-                                          seed)
+                                          seed, matching.kernel)
     t1 = time.perf_counter()
     return _geometry(pairs, query.keypoints, match.keypoints, ransac, seed, t0, t1, min_matches,
                      screened=why)

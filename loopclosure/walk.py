@@ -41,7 +41,8 @@ def verification_walk(
     for rank, (cand_index, similarity, features) in enumerate(stored):
         t0 = time.perf_counter()
         sample = None if screen is None else sample_ratio_match(
-            local.descriptors, features.descriptors, cfg.matching.ratio, frac, cfg.seed)
+            local.descriptors, features.descriptors, cfg.matching.ratio, frac, cfg.seed,
+            cfg.matching.kernel)
         timings["match"] += (time.perf_counter() - t0) * 1e3
         prepared.append((rank, cand_index, similarity, features, sample))
     # most sampled matches first, ties in similarity order: a strong candidate early raises

@@ -1,0 +1,58 @@
+"""What machine a timing came from: CPU model, cores and the vector instructions that decide
+the CNN's and the matcher's speed (AVX2 against AVX-512 / VNNI / bf16 changed the same
+pipeline's KITTI rate by 2x between two VMs of the same size), recorded in each timing
+benchmark's JSON so that figures from different days can be compared only where they may be.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import sys
+from pathlib import Path
+
+ISA_FLAGS = ("avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni",
+             "avx512_bf16", "amx_tile", "amx_int8", "amx_bf16")
+
+
+def cpu_info(cpuinfo: Path = Path("/proc/cpuinfo")) -> tuple[str, list[str]]:
+    """(model name, the ISA_FLAGS this CPU has); ("unknown", []) where /proc/cpuinfo is not
+    readable (not Linux)."""
+    try:
+        text = cpuinfo.read_text()
+    except OSError:
+        return platform.processor() or "unknown", []
+    model, flags = "unknown", set()
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key == "model name" and model == "unknown":
+            model = value.strip()
+        elif key == "flags" and not flags:
+            flags = set(value.split())
+    return model, [f for f in ISA_FLAGS if f in flags]
+
+
+def describe() -> dict:
+    """The machine record every timing benchmark stores under "machine"."""
+    model, isa = cpu_info()
+    return {"cpu_model": model, "cpu_count": os.cpu_count(), "isa": isa,
+            "arch": platform.machine(), "platform": platform.platform(),
+            "python": sys.version.split()[0], "load_avg_start": os.getloadavg()}
+
+
+def label(machine: dict) -> str:
+    """A short name for tables: 'AMD EPYC, 2 cores, AVX-512 VNNI bf16' or '..., AVX2'."""
+    isa = set(machine.get("isa", []))
+    if "avx512f" in isa:
+        extra = [n for f, n in (("avx512_vnni", "VNNI"), ("avx512_bf16", "bf16"),
+                                ("amx_tile", "AMX")) if f in isa]
+        vec = " ".join(["AVX-512", *extra])
+    else:
+        vec = "AVX2" if "avx2" in isa else "no AVX2"
+    return f"{machine.get('cpu_model', 'unknown')}, {machine.get('cpu_count')} cores, {vec}"
+
+
+if __name__ == "__main__":
+    m = describe()
+    print(label(m))
