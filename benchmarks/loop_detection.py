@@ -35,6 +35,7 @@ from machine import describe as describe_machine  # benchmarks/machine.py
 from loopclosure.config import DetectorConfig
 from loopclosure.database import PlaceDatabase
 from loopclosure.detector import STAGES, LoopDetector
+from loopclosure.types import LocalFeatures
 from slam.run_folder import atomic_write_text
 
 REPO = Path(__file__).resolve().parents[1]
@@ -169,12 +170,14 @@ POLICIES = {
                                "screen_fraction": None}},
     "no_screen": {"verification": {"screen_fraction": None}},
     "early_stop_3": {"verification": {"early_stop_tau_factor": 3.0}},
+    "default_int8": {"matching": {"kernel": "int8"}},
     "default": {},
 }
 """Verification policies timed on the same queries: the paper's (every candidate matched,
 RANSAC from 8 matches), the default without row screening (similarity order), the default
-with an early stop at 3 x tau (on by default until the screened walk), and the default (RANSAC
-only where it can matter; row screening: every candidate's sample, then by sampled matches)."""
+with an early stop at 3 x tau (on by default until the screened walk), the default with the
+int8 similarity kernel instead of float32 (the same pairs), and the default (RANSAC only where it can matter; row screening: every
+candidate's sample, then by sampled matches)."""
 
 
 def scaling_run(globals_real, locals_real, n_frames: int, verify_every: int, seed=0) -> dict:
@@ -220,7 +223,10 @@ def scaling_run(globals_real, locals_real, n_frames: int, verify_every: int, see
             pool_hits = [(int(c), s) for c, (_, s) in zip(cands, hits, strict=True)]
             names = list(dets) if (i // verify_every) % 2 == 0 else list(dets)[::-1]
             for name in names:  # alternate the order: load drifts hit both policies alike
-                cands_out, _, t = dets[name].verify_candidates(q, pool_hits, database=pool_db)
+                fresh = LocalFeatures(q.keypoints, q.descriptors.copy(), q.scores)  # no
+                # policy reuses another's cached query quantisation (int8 kernel)
+                cands_out, _, t = dets[name].verify_candidates(fresh, pool_hits,
+                                                               database=pool_db)
                 per[name]["match"].append(t["match"])
                 per[name]["ransac"].append(t["ransac"])
                 per[name]["matched"].append(sum(not c.status.startswith("not matched")

@@ -45,6 +45,7 @@ from loopclosure.config import DetectorConfig
 from loopclosure.database import PlaceDatabase
 from loopclosure.detector import LoopDetector
 from loopclosure.features.extractor import build_extractor
+from loopclosure.types import LocalFeatures
 from loopclosure.verification import ratio_match, verify
 from slam.datasets.images import read_grey
 from slam.run_folder import atomic_write_text
@@ -94,7 +95,9 @@ def run_policy(fraction, feats, db, sets, repeats: int, early_stop: float | None
             hits = [(int(c), 1.0 - 0.01 * j) for j, c in enumerate(cands)]
             best_t = np.inf
             for _ in range(repeats):  # the fastest of `repeats`: load spikes hit all alike
-                res, best, t = det.verify_candidates(feats[q], hits, database=db)
+                f = feats[q]  # a fresh query array: no cached int8 quantisation carries over
+                fresh = LocalFeatures(f.keypoints, f.descriptors.copy(), f.scores)
+                res, best, t = det.verify_candidates(fresh, hits, database=db)
                 best_t = min(best_t, t["match"] + t["ransac"])
             times.append(best_t)
             kept.append({"best": None if best is None else best.index,

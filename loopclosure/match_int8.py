@@ -49,12 +49,30 @@ def _build_product():
     opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     sess = ort.InferenceSession(model.SerializeToString(), opts,
                                 providers=["CPUExecutionProvider"])
-    return lambda qa, mb: sess.run(None, {"a": qa, "b": mb})[0]
+    buffers = threading.local()
+
+    def run(qa: np.ndarray, mb: np.ndarray) -> np.ndarray:
+        # into a per-thread buffer that is reused, not a fresh one per call: the products are
+        # megabytes, and fresh pages cost more than the product itself when caches are cold
+        size = qa.shape[0] * mb.shape[1]
+        buf = getattr(buffers, "out", None)
+        if buf is None or buf.size < size:
+            buf = buffers.out = np.empty(max(size, 1), np.int32)
+        out = buf[:size].reshape(qa.shape[0], mb.shape[1])
+        io = sess.io_binding()
+        io.bind_cpu_input("a", np.ascontiguousarray(qa))
+        io.bind_cpu_input("b", np.ascontiguousarray(mb))
+        io.bind_output("y", "cpu", 0, np.int32, out.shape, out.ctypes.data)
+        sess.run_with_iobinding(io)
+        return out
+
+    return run
 
 
 def int8_product():
     """The product as a callable (uint8 (n, d) with zero point 128, int8 (d, k)) -> int32
-    (n, k), or None without ONNX Runtime; built once per process."""
+    (n, k), or None without ONNX Runtime; built once per process. The result is a view of a
+    per-thread buffer, valid until the thread's next call."""
     with _LOCK:
         if not _SESSION:
             _SESSION.append(_build_product())
@@ -67,11 +85,9 @@ def int8_available() -> bool:
 
 
 def resolve_kernel(kernel: str) -> str:
-    """"auto" -> "int8" where it can run, else "float32"; other names are checked."""
-    if kernel == "auto":
-        return "int8" if int8_available() else "float32"
+    """The kernel name, checked: "float32" or "int8" (which needs ONNX Runtime)."""
     if kernel not in ("int8", "float32"):
-        raise ValueError(f"unknown match kernel {kernel!r}; known: auto, int8, float32")
+        raise ValueError(f"unknown match kernel {kernel!r}; known: float32, int8")
     if kernel == "int8" and not int8_available():
         raise RuntimeError("match kernel 'int8' needs onnxruntime and onnx (pip install "
                            "onnxruntime onnx), or set matching.kernel: float32")
@@ -136,6 +152,7 @@ def _quantise_stored(m: np.ndarray) -> tuple[np.ndarray, float, float]:
 
 _QUERIES = _QuantisationCache()
 _STORED = _QuantisationCache()
+_USED: list[bool] = []  # set once the int8 kernel has run in this process
 
 
 def remember_stored(descriptors: np.ndarray, codes: np.ndarray, norms: np.ndarray) -> None:
@@ -143,7 +160,7 @@ def remember_stored(descriptors: np.ndarray, codes: np.ndarray, norms: np.ndarra
     local store's), so that matching against them uses the codes themselves: for
     m = codes / |codes| in float32, |m - codes / 127| <= |1 - |codes| / 127| up to float32
     rounding, which the margins below cover."""
-    if len(norms) == 0:
+    if len(norms) == 0 or not _USED:  # nothing to prepare until the int8 kernel runs
         return
     m_err = float(np.abs(1.0 - norms.astype(np.float64) / 127.0).max()) * (1.0 + 1e-5) + 1e-5
     value = (np.ascontiguousarray(codes.T), m_err, 1.0 + 1e-5)
@@ -156,32 +173,65 @@ def top2_pairs_int8(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, float_
     pass the ratio test against desc_m (k >= 2, d), float32 rows, equal to
     `float_top2(desc_q[rows] @ desc_m.T, ratio)` (verification._top2_pairs), which also
     re-checks the rows the bound leaves undecided. Row indices are into desc_q."""
+    return top2_pairs_int8_many(desc_q, [desc_m], ratio, float_top2, rows)[0]
+
+
+def top2_pairs_int8_many(desc_q: np.ndarray, stored: list[np.ndarray], ratio: float,
+                         float_top2, rows: np.ndarray | None = None
+                         ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """`top2_pairs_int8` against each of several stored arrays, with one product for all
+    (a query's candidates: one call, one pass over the stacked similarities)."""
     product = int8_product()
+    if not _USED:
+        _USED.append(True)
     rows = np.arange(desc_q.shape[0]) if rows is None else np.asarray(rows)
-    if product is None or len(rows) == 0 or desc_m.shape[0] < 2:
-        r, b = float_top2(desc_q[rows] @ desc_m.T, ratio)
-        return rows[r], b
+    small = [m.shape[0] < 2 for m in stored]
+    if product is None or len(rows) == 0 or all(small):
+        return [_float_rows(desc_q, m, rows, ratio, float_top2) for m in stored]
+    big = [m for m, sm in zip(stored, small, strict=True) if not sm]
     q_codes, info = _QUERIES.get(desc_q, _quantise_query)
     q_codes, info = q_codes[rows], info[rows]
-    inv_scale, q_err, q_hat_norm, q_norm = info.T
-    m_codes_t, m_err, m_max = _STORED.get(desc_m, _quantise_stored)
+    inv_scale, q_err, q_hat_norm, q_norm = (c[:, None] for c in info.T)
+    quants = [_STORED.get(m, _quantise_stored) for m in big]
+    m_err = np.array([qt[1] for qt in quants])[None, :]
+    m_max = np.array([qt[2] for qt in quants])[None, :]
     # the float32 path's own rounding (a d-term dot product), the divisions, float32 norms
-    slack = 4.0 * desc_q.shape[1] * _FLOAT_EPS * q_norm * m_max + 1e-6
+    slack = 4.0 * desc_q.shape[1] * _FLOAT_EPS * q_norm * m_max + 1e-6  # (rows, candidates)
     bound = (q_err * m_max + q_hat_norm * m_err) * (1.0 + 1e-4) + slack
-    prod = product(q_codes, m_codes_t)
-    local = np.arange(len(rows))
-    best = prod.argmax(axis=1)
-    p1 = prod[local, best] * inv_scale
-    prod[local, best] = np.iinfo(np.int32).min
-    p2 = prod.max(axis=1) * inv_scale
-    gap = np.nonzero(p1 - p2 > 2.0 * bound)[0]  # the nearest column is sure
-    s1 = np.einsum("ij,ij->i", desc_q[rows[gap]], desc_m[best[gap]])  # float32, as the path
-    sure_pass = np.zeros(len(rows), bool)
-    sure_pass[gap] = _passes(s1 - slack[gap], p2[gap] + bound[gap], ratio)
+    width = max(m.shape[0] for m in big)
+    if len(big) == 1:
+        codes_t = quants[0][0]
+    else:  # stacked, each padded to `width` columns
+        codes_t = np.zeros((desc_q.shape[1], len(big) * width), np.int8)
+        for c, qt in enumerate(quants):
+            codes_t[:, c * width:c * width + qt[0].shape[1]] = qt[0]
+    prod = product(q_codes, codes_t).reshape(len(rows), len(big), width)
+    for c, m in enumerate(big):
+        prod[:, c, m.shape[0]:] = np.iinfo(np.int32).min  # padding never wins
+    best = prod.argmax(axis=2)  # (rows, candidates)
+    top = np.take_along_axis(prod, best[:, :, None], axis=2)
+    p1 = top[:, :, 0] * inv_scale
+    np.put_along_axis(prod, best[:, :, None], np.iinfo(np.int32).min, axis=2)
+    p2 = prod.max(axis=2) * inv_scale
     sure_fail = ~_passes(p1 + bound, p2 - bound, ratio)
-    undecided = np.nonzero(~sure_pass & ~sure_fail)[0]
-    r_und, b_und = float_top2(desc_q[rows[undecided]] @ desc_m.T, ratio)
-    out_rows = np.concatenate([rows[sure_pass], rows[undecided[r_und]]])
-    out_best = np.concatenate([best[sure_pass], b_und])
-    order = np.argsort(out_rows, kind="stable")
-    return out_rows[order], out_best[order]
+    gap = p1 - p2 > 2.0 * bound  # the nearest column is sure
+    out = []
+    for c, m in enumerate(big):
+        g = np.nonzero(gap[:, c])[0]
+        s1 = np.einsum("ij,ij->i", desc_q[rows[g]], m[best[g, c]])  # float32, as the path
+        sure_pass = np.zeros(len(rows), bool)
+        sure_pass[g] = _passes(s1 - slack[g, c], p2[g, c] + bound[g, c], ratio)
+        undecided = np.nonzero(~sure_pass & ~sure_fail[:, c])[0]
+        r_und, b_und = float_top2(desc_q[rows[undecided]] @ m.T, ratio)
+        out_rows = np.concatenate([rows[sure_pass], rows[undecided[r_und]]])
+        out_best = np.concatenate([best[sure_pass, c], b_und])
+        order = np.argsort(out_rows, kind="stable")
+        out.append((out_rows[order], out_best[order]))
+    results = iter(out)
+    return [_float_rows(desc_q, m, rows, ratio, float_top2) if sm else next(results)
+            for m, sm in zip(stored, small, strict=True)]
+
+
+def _float_rows(desc_q, desc_m, rows, ratio, float_top2) -> tuple[np.ndarray, np.ndarray]:
+    r, b = float_top2(desc_q[rows] @ desc_m.T, ratio)
+    return rows[r], b

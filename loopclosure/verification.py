@@ -5,11 +5,11 @@ descriptors with Lowe's ratio test, then a RANSAC fundamental matrix.
 Convention: F maps match points to epipolar lines in the query, x_query^T F x_match = 0
 (OpenCV's findFundamentalMat(p1, p2) satisfies p2^T F p1 = 0, so p1 = match, p2 = query).
 
-The matcher is a similarity product plus two row passes (argmax, max). `kernel` "float32" is
-the float32 BLAS product; "int8" (`match_int8.py`, what "auto" picks where ONNX Runtime is
-installed) ONNX Runtime's exact int8 product with a per-row rounding bound, re-checking in
-float32 the rows whose ratio test the rounding could flip, so both give the same pairs
-(benchmarks/match_kernels.py measures them). Time is also saved by matching fewer candidates
+The matcher is a similarity product plus two row passes (argmax, max). `kernel` "float32"
+(default) is the float32 BLAS product; "int8" (`match_int8.py`) ONNX Runtime's exact int8
+product with a per-row rounding bound, re-checking in float32 the rows whose ratio test the
+rounding could flip, so both give the same pairs (benchmarks/match_kernels.py,
+match_screen.py and loop_detection.py time them; docs/RESULTS.md says where int8 is faster). Time is also saved by matching fewer candidates
 (detector.py) and by screening each candidate on a sample of the query's rows first
 (`screened_ratio_match`).
 
@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 
 from loopclosure.config import MatchingConfig, RansacConfig
-from loopclosure.match_int8 import resolve_kernel, top2_pairs_int8
+from loopclosure.match_int8 import resolve_kernel, top2_pairs_int8, top2_pairs_int8_many
 from loopclosure.types import LocalFeatures
 
 log = logging.getLogger(__name__)
@@ -127,7 +127,7 @@ def ratio_match(
     """(M, 2) index pairs whose nearest neighbour passes d1 < ratio * d2 (L2 distances).
 
     Descriptors are L2-normalised, so d^2 = 2 - 2 s with s the dot product. kernel: the
-    similarity product ("float32", "int8", "auto"; the module doc): the same pairs with each.
+    similarity product ("float32", "int8"; the module doc): the same pairs with each.
     """
     desc_q = np.asarray(desc_q, np.float32)
     desc_m = np.asarray(desc_m, np.float32)
@@ -192,6 +192,25 @@ def sample_ratio_match(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, fra
         return None
     q_s, best_s = _nn_pairs(desc_q, desc_m, ratio, False, kernel, rows)
     return RowSample(rows, rest, q_s, best_s)
+
+
+def sample_ratio_matches(desc_q: np.ndarray, stored: list[np.ndarray], ratio: float,
+                         fraction: float, seed: int = 0,
+                         kernel: str = "float32") -> list[RowSample | None]:
+    """`sample_ratio_match` against each stored array (a query's candidates), the int8
+    kernel's products in one call: the same samples as one call per candidate."""
+    desc_q = np.asarray(desc_q, np.float32)
+    stored = [np.asarray(m, np.float32) for m in stored]
+    for m in stored:
+        _check_pair(desc_q, m)
+    if resolve_kernel(kernel) != "int8" or len(stored) < 2 or desc_q.shape[0] == 0:
+        return [sample_ratio_match(desc_q, m, ratio, fraction, seed, kernel) for m in stored]
+    rows, rest = screen_rows(desc_q.shape[0], float(fraction), int(seed))
+    if len(rest) == 0:
+        return [None] * len(stored)
+    pairs = top2_pairs_int8_many(desc_q, stored, ratio, _float_top2, rows)
+    return [None if m.shape[0] < 2 else RowSample(rows, rest, q_s, best_s)
+            for m, (q_s, best_s) in zip(stored, pairs, strict=True)]
 
 
 def complete_ratio_match(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, mutual: bool,

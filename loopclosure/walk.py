@@ -16,7 +16,7 @@ import numpy as np
 
 from loopclosure.config import DetectorConfig
 from loopclosure.types import Candidate, LocalFeatures
-from loopclosure.verification import MIN_POINTS_F, Verification, sample_ratio_match, verify
+from loopclosure.verification import MIN_POINTS_F, Verification, sample_ratio_matches, verify
 
 
 def verification_walk(
@@ -37,14 +37,14 @@ def verification_walk(
     stop = None if factor is None else factor * tau
     frac = cfg.verification.screen_fraction
     screen = None if frac is None else (frac, cfg.verification.screen_alpha)
-    prepared = []
-    for rank, (cand_index, similarity, features) in enumerate(stored):
-        t0 = time.perf_counter()
-        sample = None if screen is None else sample_ratio_match(
-            local.descriptors, features.descriptors, cfg.matching.ratio, frac, cfg.seed,
-            cfg.matching.kernel)
-        timings["match"] += (time.perf_counter() - t0) * 1e3
-        prepared.append((rank, cand_index, similarity, features, sample))
+    t0 = time.perf_counter()
+    samples = [None] * len(stored) if screen is None else sample_ratio_matches(
+        local.descriptors, [features.descriptors for _, _, features in stored],
+        cfg.matching.ratio, frac, cfg.seed, cfg.matching.kernel)
+    timings["match"] += (time.perf_counter() - t0) * 1e3
+    prepared = [(rank, cand_index, similarity, features, sample) for rank, (
+        (cand_index, similarity, features), sample) in enumerate(zip(stored, samples,
+                                                                      strict=True))]
     # most sampled matches first, ties in similarity order: a strong candidate early raises
     # what the others need, so their samples screen them out
     prepared.sort(key=lambda p: (-(p[4].n_matches if p[4] is not None else 0), p[0]))

@@ -137,17 +137,16 @@ def test_an_array_changed_in_place_is_quantised_again():
 
 
 def test_kernel_names_and_a_missing_onnxruntime(monkeypatch):
-    assert match_int8.resolve_kernel("auto") == "int8"
+    assert MatchingConfig().kernel == "float32"
+    assert match_int8.resolve_kernel("int8") == "int8"
     with pytest.raises(ValueError, match="unknown match kernel"):
-        match_int8.resolve_kernel("fp16")
+        match_int8.resolve_kernel("auto")
     with pytest.raises(ValueError):
         MatchingConfig(kernel="fp16")
     monkeypatch.setattr(match_int8, "_SESSION", [None])  # as if onnxruntime were absent
-    assert match_int8.resolve_kernel("auto") == "float32"
     with pytest.raises(RuntimeError, match="onnxruntime"):
-        match_int8.resolve_kernel("int8")
-    a = _unit(np.random.default_rng(0).normal(size=(50, 40)))
-    assert np.array_equal(ratio_match(a, a, kernel="auto"), ratio_match(a, a))
+        ratio_match(np.eye(4, dtype=np.float32), np.eye(4, dtype=np.float32), kernel="int8")
+    assert match_int8.resolve_kernel("float32") == "float32"
 
 
 def test_detector_walk_keeps_the_same_candidates_with_either_kernel(real_features):
