@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/detector_splits.py [--split select|test|all] [--heads FILE]
                                                    [--label NAME] [--cache FILE]
+                                                   [--precision f32|bf16]
     .venv/bin/python benchmarks/detector_splits.py --table [--label NAME]
 
 For each item the detector runs once with every top-5 candidate verified (inlier counts down
@@ -331,6 +332,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--work", type=Path, default=Path("/tmp/fildslam_splits"))
     parser.add_argument("--cache", type=Path, default=None,
                         help="JSON of gathered candidates to reuse / write")
+    parser.add_argument("--precision", choices=["f32", "bf16"], default="f32",
+                        help="CNN precision (features.precision; bf16: label <label>_bf16, "
+                             "a runtime comparison, never a heads candidate)")
     parser.add_argument("--table", action="store_true",
                         help="print the markdown table of the run LABEL (default shipped) "
                              "from the results file and stop")
@@ -344,6 +348,9 @@ def main(argv: list[str] | None = None) -> dict:
         layer = torch.load(args.heads, weights_only=True)["meta"].get("layer")
         cfg = cfg.model_copy(update={"features": cfg.features.model_copy(
             update={"heads_path": args.heads, "local_layer": layer})})
+    if args.precision != "f32":
+        cfg = cfg.model_copy(update={"features": cfg.features.model_copy(
+            update={"precision": args.precision})})
     names = [i.name for i in ITEMS if i.split != "fit" and args.split in ("all", i.split)]
     cache = {}
     if args.cache is not None and args.cache.is_file():
@@ -371,11 +378,16 @@ def main(argv: list[str] | None = None) -> dict:
     heads_file = args.heads or Path(cfg.features.heads_path or DEFAULT_HEADS)
     meta = torch.load(heads_file, weights_only=True)["meta"]
     label = args.label or ("shipped" if args.heads is None else args.heads.stem)
+    if args.precision != "f32":
+        label = f"{label}_{args.precision}"
     saved = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"runs": {}}
     run = saved["runs"].get(label, {"results": {}})
     run.update({"heads": str(heads_file), "heads_sha256": file_sha256(heads_file),
                 "heads_fit_items": meta.get("fit_items"), "heads_layer": meta.get("layer"),
-                "heads_sources": meta.get("attention_training", {}).get("sources")})
+                "heads_sources": meta.get("attention_training", {}).get("sources"),
+                "precision": args.precision})
+    if args.precision != "f32":  # tests/test_splits.py: a note keeps it out of the candidates
+        run["note"] = f"the same heads with the CNN in {args.precision} (benchmarks/precision.py)"
     run["results"].update({name: {"split": split_of(name), **results[name]} for name in names})
     saved["runs"][label] = run
     saved["machine"] = platform.platform()

@@ -322,3 +322,42 @@ def test_the_cnn_runtime_gets_its_own_thread_count(tmp_path, images):
     finally:
         apply_thread_budget(before)
         runtime.set_cnn_threads(None)
+
+
+def test_bf16_precision_is_openvino_only():
+    with pytest.raises(ValidationError, match="OpenVINO only"):
+        FeatureConfig(precision="bf16", runtime="torch")
+    with pytest.raises(ValidationError, match="OpenVINO only"):
+        FeatureConfig(precision="bf16", runtime="onnxruntime")
+    with pytest.raises(ValueError, match="OpenVINO only"):
+        runtime.make_runner({}, None, "torch", "cpu", None, 1, "bf16")
+    assert FeatureConfig().precision == "f32"
+
+
+def test_bf16_precision_changes_outputs_a_little_and_keeps_the_loop_decisions(
+        cache_dir, images, caplog):
+    """bf16 (benchmarks/precision.py measures its accuracy): where the CPU has native bf16 the
+    outputs move (global descriptors stay within cosine 0.999 of f32's) and the EuRoC loop
+    pair img_2/img_3 stays above tau while the non-loop img_0/img_2 stays at 0; elsewhere
+    OpenVINO runs f32, says so, and the outputs equal f32's."""
+    from loopclosure.config import DetectorConfig
+    from loopclosure.verification import verify
+
+    f32 = build_extractor(FeatureConfig(runtime="openvino", cache_dir=cache_dir))
+    with caplog.at_level(logging.WARNING, logger="loopclosure.features.runtime"):
+        bf16 = build_extractor(FeatureConfig(precision="bf16", cache_dir=cache_dir))
+        g16 = bf16.extract_global(images["kitti06_1226x370"])
+    g32 = f32.extract_global(images["kitti06_1226x370"])
+    assert bf16.runner.compiled_precision in ("bf16", "f32")
+    if bf16.runner.compiled_precision == "f32":
+        assert "no native bf16" in caplog.text
+        assert rel_err(g32, g16) <= RTOL
+        return
+    cos = float(g32 @ g16 / (np.linalg.norm(g32) * np.linalg.norm(g16)))
+    assert 0.999 < cos < 1.0 - 1e-7  # changed, a little
+    cfg = DetectorConfig()
+    grey = {k: cv2.imread(str(shared_path("euroc_loop_pairs", f"left_img_{k}.png")),
+                          cv2.IMREAD_GRAYSCALE) for k in (0, 2, 3)}
+    feats = {k: bf16.extract_local(img) for k, img in grey.items()}
+    assert verify(feats[3], feats[2], cfg.matching, cfg.ransac, cfg.seed).n_inliers >= 30
+    assert verify(feats[2], feats[0], cfg.matching, cfg.ransac, cfg.seed).n_inliers < 8

@@ -145,7 +145,7 @@ class FeatureExtractor:
                                     self.cfg.gem_p),
                 "local": LocalNet(self.backbone, self.local_layer, self._attention)}
         self.runner = make_runner(nets, self.backbone, self.runtime, self.device,
-                                  self.cfg.cache_dir, self.cfg.num_threads)
+                                  self.cfg.cache_dir, self.cfg.num_threads, self.cfg.precision)
 
     def _warn_fallbacks(self) -> None:
         if self.cfg.local_method != "attention":
@@ -294,6 +294,10 @@ def build_extractor(cfg: FeatureConfig | None = None) -> FeatureExtractor:
     cfg = cfg or FeatureConfig()
     device = resolve_device(cfg.device)
     runtime = resolve_runtime(cfg.runtime, device)
+    if cfg.precision != "f32" and runtime != "openvino":
+        raise ValueError(f"precision {cfg.precision} runs through OpenVINO only, and the CNN "
+                         f"would run on {runtime} ({device}); install openvino or set "
+                         "precision: f32")
     if cfg.num_threads is not None and runtime == "torch":
         torch.set_num_threads(cfg.num_threads)  # process-wide torch setting
     backbone = build_backbone(cfg)

@@ -6,8 +6,10 @@ BatchNorm folding): the global pass (backbone tap + pooling) and the local pass 
 + attention scores), each traced once with symbolic SAME padding, so one graph serves every
 input size (OpenVINO then compiles a static-shape copy per input size, kept in a small LRU;
 ONNX Runtime runs the dynamic graph). Exports are cached on disk (export_cache.py). Both run in
-float32: OpenVINO's `INFERENCE_PRECISION_HINT` is forced to f32 (its default on CPUs with
-AMX/AVX512-BF16 is bf16, which changes the outputs) and checked after compiling.
+float32 by default: OpenVINO's `INFERENCE_PRECISION_HINT` is set to f32 (its default on CPUs
+with AMX/AVX512-BF16 is bf16, which changes the outputs) and checked after compiling.
+`FeatureConfig.precision = "bf16"` asks OpenVINO for bf16 instead (about twice as fast where
+the CPU has it; its accuracy is measured in docs/RESULTS.md, 'Reduced precision').
 
 Threads: `set_cnn_threads(n)` sets the process-wide default for OpenVINO's
 INFERENCE_NUM_THREADS and ONNX Runtime's intra-op threads (slam/threads.py calls it together
@@ -231,11 +233,16 @@ class OpenVINORunner(_ExportedRunner):
     files = ("model.xml", "model.bin")
     pinning = False  # threads not pinned to cores: the cores are shared with other stages
 
-    def __init__(self, nets, backbone, cache_dir: Path, threads: int) -> None:
+    def __init__(self, nets, backbone, cache_dir: Path, threads: int,
+                 precision: str = "f32") -> None:
         # OpenVINO's usage telemetry is opt-out and starts at import: opt out before it (no
         # network use, no files written under ~/intel).
         os.environ.setdefault("OPENVINO_TELEMETRY_OPTOUT", "1")
         super().__init__(nets, backbone, cache_dir, threads)
+        if precision not in ("f32", "bf16"):
+            raise ValueError(f"OpenVINO precision must be f32 or bf16, got {precision!r}")
+        self.precision = precision
+        self.compiled_precision: str | None = None  # what the CPU plugin chose, once compiled
         import openvino as ov
 
         self._ov = ov
@@ -256,7 +263,8 @@ class OpenVINORunner(_ExportedRunner):
             raise ValueError(f"{folder / 'model.xml'}: OpenVINO cannot read it ({exc})") from exc
 
     def config(self) -> dict:
-        return {"INFERENCE_PRECISION_HINT": "f32", "INFERENCE_NUM_THREADS": self.threads,
+        return {"INFERENCE_PRECISION_HINT": self.precision,
+                "INFERENCE_NUM_THREADS": self.threads,
                 "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
                 "ENABLE_CPU_PINNING": self.pinning}
 
@@ -269,8 +277,13 @@ class OpenVINORunner(_ExportedRunner):
         model.reshape(list(shape))
         compiled = self._core.compile_model(model, "CPU", self.config())
         precision = str(compiled.get_property("INFERENCE_PRECISION_HINT"))
-        if "f32" not in precision and "float32" not in precision:
+        is_f32 = "f32" in precision or "float32" in precision
+        if self.precision == "f32" and not is_f32:
             raise ValueError(f"OpenVINO compiled the CNN in {precision}, not f32")
+        if self.precision == "bf16" and is_f32 and self.compiled_precision is None:
+            log.warning("CNN precision bf16 asked for, but this CPU has no native bf16: "
+                        "OpenVINO runs it in f32 (outputs as the f32 default)")
+        self.compiled_precision = "f32" if is_f32 else "bf16"
         self._compiled[key] = compiled
         if len(self._compiled) > MAX_COMPILED_SHAPES:
             self._compiled.popitem(last=False)
@@ -324,11 +337,14 @@ class OnnxRuntimeRunner(_ExportedRunner):
 
 
 def make_runner(nets: dict[str, nn.Module], backbone, runtime: str, device: str,
-                cache_dir: Path | None, threads: int | None):
+                cache_dir: Path | None, threads: int | None, precision: str = "f32"):
     """The runner of `nets` ({"global": GlobalNet, "local": LocalNet}) for a resolved runtime
-    and device (see resolve_runtime, resolve_device)."""
+    and device (see resolve_runtime, resolve_device); precision "bf16": OpenVINO only."""
+    if precision != "f32" and runtime != "openvino":
+        raise ValueError(f"precision {precision} runs through OpenVINO only, not {runtime}")
     if runtime == "torch":
         return TorchRunner(nets, backbone, device)
     root = Path(cache_dir) if cache_dir is not None else export_cache.default_cache_dir()
-    cls = OpenVINORunner if runtime == "openvino" else OnnxRuntimeRunner
-    return cls(nets, backbone, root, cnn_threads(threads))
+    if runtime == "openvino":
+        return OpenVINORunner(nets, backbone, root, cnn_threads(threads), precision)
+    return OnnxRuntimeRunner(nets, backbone, root, cnn_threads(threads))
