@@ -35,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 from machine import describe as describe_machine  # benchmarks/machine.py
 
 from loopclosure.config import DetectorConfig
+from loopclosure.evaluation import place_recall_at_1
 from loopclosure.features import FeatureConfig, build_extractor
 from loopclosure.local_store import LocalStore
 from loopclosure.splits import vpr_places
@@ -71,17 +72,9 @@ def vpr_recall(precision: str, cfg: DetectorConfig) -> dict:
     truth = {int(q): {int(r) for r in refs} for q, refs in gt}
     q = [ext.extract(read_grey(f)) for f in sorted((root / "query").glob("*.jpg"))]
     r = [ext.extract(read_grey(f)) for f in sorted((root / "ref").glob("*.jpg"))]
-    G_r = np.stack([g for g, _ in r])
     test = vpr_places("test")
-    hit_g = hit_r = 0
-    for i in test:
-        g, local = q[i]
-        top = np.argsort(-(G_r @ g))[:5]
-        n_in = [verify(local, r[j][1], cfg.matching, cfg.ransac, cfg.seed).n_inliers for j in top]
-        rerank = top[int(np.argmax(n_in))] if max(n_in) > 0 else top[0]
-        hit_g += int(top[0]) in truth[i]
-        hit_r += int(rerank) in truth[i]
-    return {"recall_at_1_global": hit_g / len(test), "recall_at_1_reranked": hit_r / len(test),
+    r_global, r_rerank = place_recall_at_1(q, r, truth, test, cfg)
+    return {"recall_at_1_global": r_global, "recall_at_1_reranked": r_rerank,
             "queries": len(test)}
 
 

@@ -168,3 +168,27 @@ def temporal_scores(
         if np.all(np.abs(np.diff(m[lo : k + 1])) <= tolerance_frames):
             out[k] = n[lo : k + 1].min()
     return out
+
+
+def place_recall_at_1(queries: list, references: list, truth: dict[int, set[int]],
+                      query_ids, config, k: int = 5) -> tuple[float, float]:
+    """Place recognition recall@1 of the global descriptor, and after re-ranking its top k
+    references by verified inliers (the detector's verification, `config`: a DetectorConfig).
+
+    queries / references: (global descriptor, LocalFeatures) per image; truth: query index ->
+    the reference indices that show its place; query_ids: the queries scored.
+    """
+    from loopclosure.verification import verify
+
+    G_r = np.stack([g for g, _ in references])
+    hit_global = hit_rerank = 0
+    for i in query_ids:
+        g, local = queries[i]
+        top = np.argsort(-(G_r @ g))[:k]
+        n_in = [verify(local, references[j][1], config.matching, config.ransac,
+                       config.seed).n_inliers for j in top]
+        rerank = top[int(np.argmax(n_in))] if max(n_in) > 0 else top[0]
+        hit_global += int(top[0]) in truth[i]
+        hit_rerank += int(rerank) in truth[i]
+    n = max(len(query_ids), 1)
+    return hit_global / n, hit_rerank / n

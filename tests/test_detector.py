@@ -354,22 +354,12 @@ def test_vpr_corridor_recall_at_1_global_and_reranked():
     pixel count of a KITTI frame at the paper's 0.5; at 0.5 they shrink to 80x60 and
     recall@1 falls to ~0.37). Measured values: docs/RESULTS.md.
     """
+    from loopclosure.evaluation import place_recall_at_1
     from loopclosure.features import FeatureConfig, build_extractor
     from loopclosure.splits import vpr_places
 
     truth, q, r = _vpr(build_extractor(FeatureConfig(global_scale=2.0)))
-    cfg = DetectorConfig()
-    G_r = np.stack([g for g, _ in r])
-    test = vpr_places("test")
-    hit_global, hit_rerank = 0, 0
-    for i in test:
-        g, local = q[i]
-        top = np.argsort(-(G_r @ g))[:5]
-        n_in = [verify(local, r[j][1], cfg.matching, cfg.ransac, cfg.seed).n_inliers for j in top]
-        rerank = top[int(np.argmax(n_in))] if max(n_in) > 0 else top[0]
-        hit_global += int(top[0]) in truth[i]
-        hit_rerank += int(rerank) in truth[i]
-    r_global, r_rerank = hit_global / len(test), hit_rerank / len(test)
+    r_global, r_rerank = place_recall_at_1(q, r, truth, vpr_places("test"), DetectorConfig())
     print(f"vpr_corridor test places, recall@1: global {r_global:.3f}, "
           f"re-ranked top-5 {r_rerank:.3f}")
     assert r_global >= 0.70
