@@ -126,7 +126,10 @@ class _QuantisationCache:
 
 def _quantise_query(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(uint8 codes with zero point 128, per row [1 / (scale 127), |q - q8 / a|, |q8 / a|,
-    |q|]): each row scaled to a = 127 / max|q| before rounding."""
+    |q|]): each row scaled to a = 127 / max|q| before rounding; (None, None) when q holds a
+    NaN or an infinity (the float32 path then decides, as it would)."""
+    if not np.isfinite(q).all():
+        return None, None
     amax = np.abs(q).max(axis=1)
     scale = np.float32(127.0) / np.where(amax > 0, amax, np.float32(1.0))
     q8 = np.rint(q * scale[:, None])
@@ -141,7 +144,10 @@ def _quantise_query(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _quantise_stored(m: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """(int8 codes^T (x127), max_j |m_j - m8_j / 127|, max_j |m_j|)."""
+    """(int8 codes^T (x127), max_j |m_j - m8_j / 127|, max_j |m_j|); (None, nan, nan) when m
+    holds a NaN or an infinity."""
+    if not np.isfinite(m).all():
+        return None, float("nan"), float("nan")
     m8 = np.rint(m * np.float32(127.0))
     np.clip(m8, -127, 127, out=m8)
     err = m - m8 / np.float32(127.0)
@@ -190,9 +196,11 @@ def top2_pairs_int8_many(desc_q: np.ndarray, stored: list[np.ndarray], ratio: fl
         return [_float_rows(desc_q, m, rows, ratio, float_top2) for m in stored]
     big = [m for m, sm in zip(stored, small, strict=True) if not sm]
     q_codes, info = _QUERIES.get(desc_q, _quantise_query)
+    quants = [_STORED.get(m, _quantise_stored) for m in big]
+    if q_codes is None or any(qt[0] is None for qt in quants):  # not finite: float32 decides
+        return [_float_rows(desc_q, m, rows, ratio, float_top2) for m in stored]
     q_codes, info = q_codes[rows], info[rows]
     inv_scale, q_err, q_hat_norm, q_norm = (c[:, None] for c in info.T)
-    quants = [_STORED.get(m, _quantise_stored) for m in big]
     m_err = np.array([qt[1] for qt in quants])[None, :]
     m_max = np.array([qt[2] for qt in quants])[None, :]
     # the float32 path's own rounding (a d-term dot product), the divisions, float32 norms

@@ -126,6 +126,18 @@ def test_shapes_and_scales_give_the_float32_pairs(n, k, d, scale):
     _same(q, centres * np.float32(scale))
 
 
+def test_non_finite_descriptors_are_decided_as_float32():
+    rng = np.random.default_rng(8)
+    m = _unit(rng.normal(size=(300, 40)))
+    q = _unit(m[:100] + 0.05 * rng.normal(size=(100, 40)))
+    q[3, 5] = np.nan
+    m_bad = m.copy()
+    m_bad[7, 0] = np.inf
+    with np.errstate(invalid="ignore"):
+        for a, b in ((q, m), (_unit(m[:100]), m_bad)):
+            assert np.array_equal(ratio_match(a, b, kernel="int8"), ratio_match(a, b))
+
+
 def test_an_array_changed_in_place_is_quantised_again():
     rng = np.random.default_rng(5)
     m = _unit(rng.normal(size=(400, 40)))
