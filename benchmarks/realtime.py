@@ -7,7 +7,8 @@ composition as `fildslam run`) over
   RANSAC run on every frame as they do deep into a real sequence;
 - the 640x192 synthetic revisit town (--synthetic-frames, rendered once into a temporary
   folder, or --world DIR), with its real loops, loop poses and graph corrections;
-for each CNN runtime side by side (torch and the fast one), each (runtime, data set) in its own
+for each CNN runtime side by side (torch and the fast one; OpenVINO also in bf16 with
+--precisions f32 bf16), each (runtime, precision, data set) in its own
 process so thread pools and export caches never mix. Frame loading is part of the front half.
 
 Reports per run: fps (frames / wall time of Pipeline.run), ms per frame mean / p95 (the
@@ -15,8 +16,8 @@ pipeline's delivered time per frame), each stage's mean / p95 (odometry, detecto
 sub-stages, loop pose, graph), CPU utilisation (process CPU time / wall time, in cores), the
 thread budget and the load average. Prints a table and writes benchmarks/results/realtime.json.
 
-    .venv/bin/python benchmarks/realtime.py [--runtimes torch openvino] [--no-overlap]
-        [--threads N] [--synthetic-frames 300] [--world DIR] [--sets kitti synthetic]
+    .venv/bin/python benchmarks/realtime.py [--runtimes torch openvino] [--precisions f32 bf16]
+        [--no-overlap] [--threads N] [--synthetic-frames 300] [--world DIR] [--sets kitti synthetic]
         [--set detector.local_features=lazy] [--set run.cnn_threads=1] [--out FILE]
 """
 
@@ -77,6 +78,7 @@ def worker(spec: dict) -> dict:
     data["run"]["overlap"] = spec["overlap"]
     data["run"]["threads"] = spec["threads"]
     data["detector"]["features"]["runtime"] = spec["runtime"]
+    data["detector"]["features"]["precision"] = spec.get("precision", "f32")
     if spec.get("psi_s") is not None:
         data["detector"]["psi_s"] = spec["psi_s"]
     for item in spec["set"]:
@@ -104,6 +106,7 @@ def worker(spec: dict) -> dict:
     image = seq[0].left.shape
     return {
         "name": spec["name"], "runtime": spec["runtime"], "overlap": spec["overlap"],
+        "precision": spec.get("precision", "f32"),
         "resolution": f"{image[1]}x{image[0]}", "frames": n, "wall_s": wall,
         "fps": n / wall, "cpu_cores_used": cpu / wall,
         "frame_ms": stats(frame["total"]),
@@ -130,6 +133,8 @@ def synthetic_world(frames: int, folder: Path) -> Path:
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runtimes", nargs="+", default=["torch", "openvino"])
+    parser.add_argument("--precisions", nargs="+", default=["f32"], choices=["f32", "bf16"],
+                        help="CNN precisions (features.precision; bf16 for OpenVINO only)")
     parser.add_argument("--no-overlap", action="store_true")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--kitti-psi", type=float, default=2.0)
@@ -156,18 +161,21 @@ def main(argv: list[str] | None = None) -> dict:
         sets = [s for s in sets if s[0].split()[0] in args.sets]
         runs = []
         for name, path, sequence, psi in sets:
-            for runtime in args.runtimes:
+            for runtime, precision in [(r, p) for r in args.runtimes for p in args.precisions
+                                       if p == "f32" or r == "openvino"]:
                 spec = {"name": name, "path": str(path), "sequence": sequence, "psi_s": psi,
-                        "runtime": runtime, "overlap": not args.no_overlap,
+                        "runtime": runtime, "precision": precision,
+                        "overlap": not args.no_overlap,
                         "threads": args.threads, "set": args.set, "warm_up": True}
                 proc = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)],
                                       capture_output=True, text=True, check=False)
                 if proc.returncode != 0:
-                    raise RuntimeError(f"{name} / {runtime} failed:\n{proc.stderr[-3000:]}")
+                    raise RuntimeError(f"{name} / {runtime} / {precision} failed:\n{proc.stderr[-3000:]}")
                 r = json.loads(proc.stdout.strip().splitlines()[-1])
                 runs.append(r)
                 st = r["stages_ms"]
-                print(f"{name:11s} {r['resolution']:>9s} {runtime:9s} {r['fps']:5.1f} Hz  frame "
+                print(f"{name:11s} {r['resolution']:>9s} {runtime:9s} {precision:4s} "
+                      f"{r['fps']:5.1f} Hz  frame "
                       f"{r['frame_ms']['mean']:6.1f}/{r['frame_ms']['p95']:6.1f} ms  odo "
                       f"{st['odometry']['mean']:5.1f}  det {st['detector']['mean']:6.1f} "
                       f"(local {r['detector_stages_ms']['local']['mean']:6.1f})  pose "
