@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/detector_splits.py [--split select|test|all] [--heads FILE]
                                                    [--label NAME] [--cache FILE]
-                                                   [--precision f32|bf16]
+                                                   [--precision f32|bf16|int8]
     .venv/bin/python benchmarks/detector_splits.py --table [--label NAME]
 
 For each item the detector runs once with every top-5 candidate verified (inlier counts down
@@ -332,8 +332,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--work", type=Path, default=Path("/tmp/fildslam_splits"))
     parser.add_argument("--cache", type=Path, default=None,
                         help="JSON of gathered candidates to reuse / write")
-    parser.add_argument("--precision", choices=["f32", "bf16"], default="f32",
-                        help="CNN precision (features.precision; bf16: label <label>_bf16, "
+    parser.add_argument("--precision", choices=["f32", "bf16", "int8"], default="f32",
+                        help="CNN precision (features.precision; bf16 / int8: label <label>_<precision>, "
                              "a runtime comparison, never a heads candidate)")
     parser.add_argument("--table", action="store_true",
                         help="print the markdown table of the run LABEL (default shipped) "

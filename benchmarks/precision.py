@@ -1,9 +1,10 @@
-"""The CNN in bf16 (`features.precision: bf16`, OpenVINO) against f32: speed and accuracy.
+"""The CNN in bf16 or int8 (`features.precision`, OpenVINO) against f32: speed and accuracy.
 
     .venv/bin/python benchmarks/precision.py [--repeats 10]
 
-bf16 changes the CNN's outputs, so it is an option only with its accuracy measured (issue
-10). For each precision, with the default extractor otherwise:
+bf16 and int8 (the local pass quantised by NNCF on generated calibration images) change the
+CNN's outputs, so they are options only with their accuracy measured (issue 10). For each
+precision, with the default extractor otherwise:
 - speed: global and local pass ms (mean of --repeats calls after a warm-up, 2 CNN threads) at
   KITTI resolution (seq1, 1226x370) and at 640x192 (the same frame resized);
 - output change: cosine between the f32 and bf16 global descriptors of every 5th KITTI frame;
@@ -12,7 +13,8 @@ bf16 changes the CNN's outputs, so it is an option only with its accuracy measur
 - EuRoC loop pairs: inliers through the detector's path (stored side through the int8 local
   store), both directions, and the non-loop img_0 / img_2;
 - KITTI same-place pairs 5 frames apart (both snippets): median inliers.
-Synthetic recall at 100 % precision per split: `benchmarks/detector_splits.py --precision bf16`.
+Synthetic recall at 100 % precision per split: `benchmarks/detector_splits.py --precision bf16`
+(or int8).
 Writes benchmarks/results/precision.json (with the machine: bf16 needs AVX512-BF16 or AMX,
 and runs in f32 elsewhere, which the record says).
 """
@@ -45,7 +47,7 @@ from slam.run_folder import atomic_write_text
 
 DATA = Path(os.environ.get("FILDSLAM_SHARED_DATA", ROOT.parent / "shared" / "data"))
 RESULTS = ROOT / "benchmarks" / "results" / "precision.json"
-PRECISIONS = ("f32", "bf16")
+PRECISIONS = ("f32", "bf16", "int8")
 
 
 def timed(f, repeats: int) -> float:
@@ -106,8 +108,11 @@ def global_agreement(exts: dict) -> dict:
     g = {p: np.stack([e.extract_global(i) for i in imgs]) for p, e in exts.items()}
     cos = np.sum(g["f32"] * g["bf16"], axis=1) / (
         np.linalg.norm(g["f32"], axis=1) * np.linalg.norm(g["bf16"], axis=1))
-    return {"global_cosine_min": float(cos.min()), "global_cosine_mean": float(cos.mean()),
-            "frames": len(imgs)}
+    out = {"global_cosine_min": float(cos.min()), "global_cosine_mean": float(cos.mean()),
+           "frames": len(imgs)}
+    if "int8" in g:  # int8 quantises the local pass only: the global pass stays f32
+        out["int8_global_equal_f32"] = bool(np.array_equal(g["f32"], g["int8"]))
+    return out
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -16,7 +16,7 @@ pipeline's delivered time per frame), each stage's mean / p95 (odometry, detecto
 sub-stages, loop pose, graph), CPU utilisation (process CPU time / wall time, in cores), the
 thread budget and the load average. Prints a table and writes benchmarks/results/realtime.json.
 
-    .venv/bin/python benchmarks/realtime.py [--runtimes torch openvino] [--precisions f32 bf16]
+    .venv/bin/python benchmarks/realtime.py [--runtimes torch openvino] [--precisions f32 bf16 int8]
         [--no-overlap] [--threads N] [--synthetic-frames 300] [--world DIR] [--sets kitti synthetic]
         [--set detector.local_features=lazy] [--set run.cnn_threads=1] [--out FILE]
 """
@@ -133,8 +133,9 @@ def synthetic_world(frames: int, folder: Path) -> Path:
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runtimes", nargs="+", default=["torch", "openvino"])
-    parser.add_argument("--precisions", nargs="+", default=["f32"], choices=["f32", "bf16"],
-                        help="CNN precisions (features.precision; bf16 for OpenVINO only)")
+    parser.add_argument("--precisions", nargs="+", default=["f32"],
+                        choices=["f32", "bf16", "int8"],
+                        help="CNN precisions (features.precision; bf16, int8: OpenVINO only)")
     parser.add_argument("--no-overlap", action="store_true")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--kitti-psi", type=float, default=2.0)

@@ -361,3 +361,58 @@ def test_bf16_precision_changes_outputs_a_little_and_keeps_the_loop_decisions(
     feats = {k: bf16.extract_local(img) for k, img in grey.items()}
     assert verify(feats[3], feats[2], cfg.matching, cfg.ransac, cfg.seed).n_inliers >= 30
     assert verify(feats[2], feats[0], cfg.matching, cfg.ransac, cfg.seed).n_inliers < 8
+
+
+def test_int8_precision_rules_and_a_missing_nncf(monkeypatch):
+    with pytest.raises(ValidationError, match="OpenVINO only"):
+        FeatureConfig(precision="int8", runtime="torch")
+    with pytest.raises(ValidationError, match="local pass"):
+        FeatureConfig(precision="int8", local_method="sift")
+    monkeypatch.setitem(__import__("sys").modules, "nncf", None)  # as if not installed
+    with pytest.raises(ValueError, match="pip install nncf"):
+        runtime._import_nncf()
+
+
+def test_int8_calibration_images_are_generated_the_same_everywhere():
+    from loopclosure.features.calibration import calibration_image, calibration_images
+
+    a, b = calibration_images(3), calibration_images(3)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    assert a[0].shape == (192, 640) and a[0].dtype == np.uint8
+    assert not np.array_equal(calibration_image(0), calibration_image(1))
+    assert 20 < a[0].std() < 90  # textured, not flat or saturated
+
+
+@pytest.mark.slow
+def test_int8_local_pass_is_cached_deterministic_and_keeps_the_loop_decisions(tmp_path, images):
+    """precision int8 (benchmarks/precision.py measures its accuracy): the local pass is
+    quantised once per cache (the same model files from two fresh caches: deterministic), the
+    global pass stays f32 exactly, and the EuRoC loop pair img_2/img_3 stays above tau while
+    the non-loop img_0/img_2 stays under 8 inliers."""
+    pytest.importorskip("nncf")
+    from loopclosure.config import DetectorConfig
+    from loopclosure.verification import verify
+
+    def build(cache):
+        return build_extractor(FeatureConfig(precision="int8", cache_dir=cache))
+
+    f32 = build_extractor(FeatureConfig(runtime="openvino", cache_dir=tmp_path / "a"))
+    int8 = build(tmp_path / "a")
+    img = images["kitti06_1226x370"]
+    assert np.array_equal(int8.extract_global(img), f32.extract_global(img))
+    local8 = int8.extract_local(img)
+    assert int8.runner.compiled_precision == "int8"
+    count = export_cache.EXPORT_COUNT["openvino"]
+    again = build(tmp_path / "a")
+    assert np.array_equal(again.extract_local(img).descriptors, local8.descriptors)
+    assert export_cache.EXPORT_COUNT["openvino"] == count  # read from the cache
+    fresh = build(tmp_path / "b")
+    fresh.extract_local(img)
+    files = [(e.runner.entries["local-int8"] / "model.bin").read_bytes() for e in (int8, fresh)]
+    assert files[0] == files[1]
+    cfg = DetectorConfig()
+    grey = {k: cv2.imread(str(shared_path("euroc_loop_pairs", f"left_img_{k}.png")),
+                          cv2.IMREAD_GRAYSCALE) for k in (0, 2, 3)}
+    feats = {k: int8.extract_local(g) for k, g in grey.items()}
+    assert verify(feats[3], feats[2], cfg.matching, cfg.ransac, cfg.seed).n_inliers >= 30
+    assert verify(feats[2], feats[0], cfg.matching, cfg.ransac, cfg.seed).n_inliers < 8

@@ -68,17 +68,21 @@ class FeatureConfig(BaseModel):
         "~/.cache/fildslam")
     num_threads: int | None = Field(
         None, ge=1, description="CNN threads; None = the process thread budget")
-    precision: Literal["f32", "bf16"] = Field(
-        "f32", description="CNN arithmetic: f32 (outputs equal torch's), or bf16 through "
+    precision: Literal["f32", "bf16", "int8"] = Field(
+        "f32", description="CNN arithmetic: f32 (outputs equal torch's); bf16 through "
         "OpenVINO on CPUs with native bf16 (AVX512-BF16 / AMX; elsewhere it runs in f32 and "
-        "says so): about twice as fast, outputs changed, its accuracy measured in "
-        "docs/RESULTS.md ('Reduced precision')")
+        "says so); int8: the local pass quantised by NNCF (pip install nncf) on generated "
+        "calibration images (features/calibration.py), the global pass f32. Both faster, "
+        "outputs changed, accuracy measured in docs/RESULTS.md ('Reduced precision')")
 
     @model_validator(mode="after")
     def _check(self) -> FeatureConfig:
         if self.device not in ("auto", "cpu") and not self.device.startswith("cuda"):
             raise ValueError(f"device must be 'auto', 'cpu' or 'cuda[:N]', got {self.device!r}")
-        if self.precision == "bf16" and self.runtime not in ("auto", "openvino"):
-            raise ValueError(f"precision bf16 runs through OpenVINO only; runtime is "
-                             f"{self.runtime!r} (set runtime: openvino, or precision: f32)")
+        if self.precision != "f32" and self.runtime not in ("auto", "openvino"):
+            raise ValueError(f"precision {self.precision} runs through OpenVINO only; runtime "
+                             f"is {self.runtime!r} (set runtime: openvino, or precision: f32)")
+        if self.precision == "int8" and self.local_method != "attention":
+            raise ValueError(f"precision int8 quantises the CNN's local pass; local_method "
+                             f"{self.local_method!r} has none (set precision: f32 or bf16)")
         return self

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from loopclosure.features.backbones import DEFAULT_LAYERS, Backbone, build_backbone
+from loopclosure.features.calibration import calibration_images
 from loopclosure.features.config import FeatureConfig
 from loopclosure.features.heads import PCA, AttentionHead, Heads, l2n, load_heads, split_heads
 from loopclosure.features.runtime import (
@@ -145,7 +146,14 @@ class FeatureExtractor:
                                     self.cfg.gem_p),
                 "local": LocalNet(self.backbone, self.local_layer, self._attention)}
         self.runner = make_runner(nets, self.backbone, self.runtime, self.device,
-                                  self.cfg.cache_dir, self.cfg.num_threads, self.cfg.precision)
+                                  self.cfg.cache_dir, self.cfg.num_threads, self.cfg.precision,
+                                  self._calibration_inputs)
+
+    def _calibration_inputs(self) -> list[np.ndarray]:
+        """The int8 local pass's calibration inputs: the generated images
+        (features/calibration.py) at this extractor's local scale, normalised."""
+        return [self.backbone.normalise_numpy(resize(img, self.local_scale_for(img.shape)))
+                for img in calibration_images()]
 
     def _warn_fallbacks(self) -> None:
         if self.cfg.local_method != "attention":
@@ -294,7 +302,7 @@ def build_extractor(cfg: FeatureConfig | None = None) -> FeatureExtractor:
     cfg = cfg or FeatureConfig()
     device = resolve_device(cfg.device)
     runtime = resolve_runtime(cfg.runtime, device)
-    if cfg.precision != "f32" and runtime != "openvino":
+    if cfg.precision != "f32" and runtime != "openvino":  # bf16 / int8: OpenVINO only
         raise ValueError(f"precision {cfg.precision} runs through OpenVINO only, and the CNN "
                          f"would run on {runtime} ({device}); install openvino or set "
                          "precision: f32")

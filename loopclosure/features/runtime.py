@@ -9,7 +9,9 @@ ONNX Runtime runs the dynamic graph). Exports are cached on disk (export_cache.p
 float32 by default: OpenVINO's `INFERENCE_PRECISION_HINT` is set to f32 (its default on CPUs
 with AMX/AVX512-BF16 is bf16, which changes the outputs) and checked after compiling.
 `FeatureConfig.precision = "bf16"` asks OpenVINO for bf16 instead (about twice as fast where
-the CPU has it; its accuracy is measured in docs/RESULTS.md, 'Reduced precision').
+the CPU has it); "int8" quantises the local pass with NNCF on the generated calibration images
+of calibration.py, cached like an export (its key adds the calibration and NNCF's version).
+Their accuracy is measured in docs/RESULTS.md, 'Reduced precision'.
 
 Threads: `set_cnn_threads(n)` sets the process-wide default for OpenVINO's
 INFERENCE_NUM_THREADS and ONNX Runtime's intra-op threads (slam/threads.py calls it together
@@ -21,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import importlib
 import importlib.util
+import io
 import logging
 import os
 import warnings
@@ -32,6 +35,7 @@ import torch
 from torch import nn
 
 from loopclosure.features import export_cache
+from loopclosure.features.calibration import CALIBRATION_VERSION
 
 log = logging.getLogger(__name__)
 
@@ -234,14 +238,16 @@ class OpenVINORunner(_ExportedRunner):
     pinning = False  # threads not pinned to cores: the cores are shared with other stages
 
     def __init__(self, nets, backbone, cache_dir: Path, threads: int,
-                 precision: str = "f32") -> None:
+                 precision: str = "f32", calibration=None) -> None:
         # OpenVINO's usage telemetry is opt-out and starts at import: opt out before it (no
         # network use, no files written under ~/intel).
         os.environ.setdefault("OPENVINO_TELEMETRY_OPTOUT", "1")
         super().__init__(nets, backbone, cache_dir, threads)
-        if precision not in ("f32", "bf16"):
-            raise ValueError(f"OpenVINO precision must be f32 or bf16, got {precision!r}")
-        self.precision = precision
+        if precision not in ("f32", "bf16", "int8"):
+            raise ValueError(f"OpenVINO precision must be f32, bf16 or int8, got {precision!r}")
+        if precision == "int8" and calibration is None:
+            raise ValueError("precision int8 needs calibration inputs for the local pass")
+        self.precision, self.calibration = precision, calibration
         self.compiled_precision: str | None = None  # what the CPU plugin chose, once compiled
         import openvino as ov
 
@@ -263,7 +269,8 @@ class OpenVINORunner(_ExportedRunner):
             raise ValueError(f"{folder / 'model.xml'}: OpenVINO cannot read it ({exc})") from exc
 
     def config(self) -> dict:
-        return {"INFERENCE_PRECISION_HINT": self.precision,
+        # int8: the quantised ops run in int8, the rest (and the global pass) in f32
+        return {"INFERENCE_PRECISION_HINT": "bf16" if self.precision == "bf16" else "f32",
                 "INFERENCE_NUM_THREADS": self.threads,
                 "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
                 "ENABLE_CPU_PINNING": self.pinning}
@@ -278,22 +285,59 @@ class OpenVINORunner(_ExportedRunner):
         compiled = self._core.compile_model(model, "CPU", self.config())
         precision = str(compiled.get_property("INFERENCE_PRECISION_HINT"))
         is_f32 = "f32" in precision or "float32" in precision
-        if self.precision == "f32" and not is_f32:
+        if self.precision != "bf16" and not is_f32:
             raise ValueError(f"OpenVINO compiled the CNN in {precision}, not f32")
         if self.precision == "bf16" and is_f32 and self.compiled_precision is None:
             log.warning("CNN precision bf16 asked for, but this CPU has no native bf16: "
                         "OpenVINO runs it in f32 (outputs as the f32 default)")
-        self.compiled_precision = "f32" if is_f32 else "bf16"
+        self.compiled_precision = ("int8" if self.precision == "int8" else
+                                   "f32" if is_f32 else "bf16")
         self._compiled[key] = compiled
         if len(self._compiled) > MAX_COMPILED_SHAPES:
             self._compiled.popitem(last=False)
         return compiled
+
+    def model(self, name: str):
+        """The pass's model; with precision int8 the local pass quantised by NNCF on the
+        calibration inputs, cached beside the f32 export (its key adds the calibration)."""
+        if self.precision != "int8" or name != "local":
+            return super().model(name)
+        if "local-int8" not in self._models:
+            base = super().model(name)
+            nncf = _import_nncf()
+            key = dict(self.key(name), precision="int8", calibration=CALIBRATION_VERSION,
+                       nncf_version=nncf.__version__)
+            folder = export_cache.cached_export(self.cache_dir, key, self.files,
+                                                lambda out: self._quantise(nncf, base, out))
+            self.entries["local-int8"] = folder
+            self._models["local-int8"] = self._load(folder)
+        return self._models["local-int8"]
+
+    def _quantise(self, nncf, base, out: Path) -> None:
+        inputs = self.calibration()
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            # its progress bars, once per cache entry
+            quantised = nncf.quantize(base.clone(), nncf.Dataset(inputs),
+                                      subset_size=len(inputs))
+        self._ov.save_model(quantised, out / "model.xml", compress_to_fp16=False)
 
     def run(self, name: str, img: np.ndarray) -> list[np.ndarray]:
         x = self.backbone.normalise_numpy(img)
         res = self.compiled(name, x.shape)(x)
         # The output buffers are reused by the next call: copy.
         return [np.array(res[i], np.float32, copy=True) for i in range(len(res))]
+
+
+def _import_nncf():
+    """NNCF, quiet (it logs its statistics passes at INFO), or a clear error."""
+    try:
+        import nncf
+        from nncf.common.logging.logger import set_log_level
+    except ImportError as exc:
+        raise ValueError("precision int8 needs NNCF: pip install nncf (or the project's "
+                         "'int8' extra), or set precision: f32 / bf16") from exc
+    set_log_level(logging.ERROR)
+    return nncf
 
 
 class OnnxRuntimeRunner(_ExportedRunner):
@@ -337,14 +381,17 @@ class OnnxRuntimeRunner(_ExportedRunner):
 
 
 def make_runner(nets: dict[str, nn.Module], backbone, runtime: str, device: str,
-                cache_dir: Path | None, threads: int | None, precision: str = "f32"):
+                cache_dir: Path | None, threads: int | None, precision: str = "f32",
+                calibration=None):
     """The runner of `nets` ({"global": GlobalNet, "local": LocalNet}) for a resolved runtime
-    and device (see resolve_runtime, resolve_device); precision "bf16": OpenVINO only."""
+    and device (see resolve_runtime, resolve_device); precision "bf16" / "int8": OpenVINO
+    only; calibration: () -> list of local-pass inputs (1, 3, H, W), for int8."""
     if precision != "f32" and runtime != "openvino":
         raise ValueError(f"precision {precision} runs through OpenVINO only, not {runtime}")
     if runtime == "torch":
         return TorchRunner(nets, backbone, device)
     root = Path(cache_dir) if cache_dir is not None else export_cache.default_cache_dir()
     if runtime == "openvino":
-        return OpenVINORunner(nets, backbone, root, cnn_threads(threads), precision)
+        return OpenVINORunner(nets, backbone, root, cnn_threads(threads), precision,
+                              calibration)
     return OnnxRuntimeRunner(nets, backbone, root, cnn_threads(threads))
