@@ -340,8 +340,6 @@ def test_bf16_precision_changes_outputs_a_little_and_keeps_the_loop_decisions(
     outputs move (global descriptors stay within cosine 0.999 of f32's) and the EuRoC loop
     pair img_2/img_3 stays above tau while the non-loop img_0/img_2 stays at 0; elsewhere
     OpenVINO runs f32, says so, and the outputs equal f32's."""
-    from loopclosure.config import DetectorConfig
-    from loopclosure.verification import verify
 
     f32 = build_extractor(FeatureConfig(runtime="openvino", cache_dir=cache_dir))
     with caplog.at_level(logging.WARNING, logger="loopclosure.features.runtime"):
@@ -355,10 +353,18 @@ def test_bf16_precision_changes_outputs_a_little_and_keeps_the_loop_decisions(
         return
     cos = float(g32 @ g16 / (np.linalg.norm(g32) * np.linalg.norm(g16)))
     assert 0.999 < cos < 1.0 - 1e-7  # changed, a little
+    assert_euroc_loop_decisions(bf16)
+
+
+def assert_euroc_loop_decisions(extractor) -> None:
+    """The EuRoC loop pair img_2/img_3 clears tau = 30; the non-loop img_0/img_2 has < 8."""
+    from loopclosure.config import DetectorConfig
+    from loopclosure.verification import verify
+
     cfg = DetectorConfig()
     grey = {k: cv2.imread(str(shared_path("euroc_loop_pairs", f"left_img_{k}.png")),
                           cv2.IMREAD_GRAYSCALE) for k in (0, 2, 3)}
-    feats = {k: bf16.extract_local(img) for k, img in grey.items()}
+    feats = {k: extractor.extract_local(img) for k, img in grey.items()}
     assert verify(feats[3], feats[2], cfg.matching, cfg.ransac, cfg.seed).n_inliers >= 30
     assert verify(feats[2], feats[0], cfg.matching, cfg.ransac, cfg.seed).n_inliers < 8
 
@@ -390,8 +396,6 @@ def test_int8_local_pass_is_cached_deterministic_and_keeps_the_loop_decisions(tm
     global pass stays f32 exactly, and the EuRoC loop pair img_2/img_3 stays above tau while
     the non-loop img_0/img_2 stays under 8 inliers."""
     pytest.importorskip("nncf")
-    from loopclosure.config import DetectorConfig
-    from loopclosure.verification import verify
 
     def build(cache):
         return build_extractor(FeatureConfig(precision="int8", cache_dir=cache))
@@ -410,9 +414,4 @@ def test_int8_local_pass_is_cached_deterministic_and_keeps_the_loop_decisions(tm
     fresh.extract_local(img)
     files = [(e.runner.entries["local-int8"] / "model.bin").read_bytes() for e in (int8, fresh)]
     assert files[0] == files[1]
-    cfg = DetectorConfig()
-    grey = {k: cv2.imread(str(shared_path("euroc_loop_pairs", f"left_img_{k}.png")),
-                          cv2.IMREAD_GRAYSCALE) for k in (0, 2, 3)}
-    feats = {k: int8.extract_local(g) for k, g in grey.items()}
-    assert verify(feats[3], feats[2], cfg.matching, cfg.ransac, cfg.seed).n_inliers >= 30
-    assert verify(feats[2], feats[0], cfg.matching, cfg.ransac, cfg.seed).n_inliers < 8
+    assert_euroc_loop_decisions(int8)
