@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/detector_splits.py [--split select|test|all] [--heads FILE]
                                                    [--label NAME] [--cache FILE]
                                                    [--precision f32|bf16|int8]
-    .venv/bin/python benchmarks/detector_splits.py --table [--label NAME]
+    .venv/bin/python benchmarks/detector_splits.py --table [--label NAME] [--precision P]
 
 For each item the detector runs once with every top-5 candidate verified (inlier counts down
 to 8, no early stop) and the candidates are kept, with each query's inliers against the frame
@@ -27,6 +27,9 @@ and the recall at 100 % precision of the sweep.
 Updates benchmarks/results/detector_splits.json: one entry per heads file (`runs.shipped`,
 `runs.heads_e20`, ...: the file's sha256, fit items and local layer, each item's split and
 curves); a heads file runs at its own local layer. `--table` prints a run's markdown table.
+Runs with `--precision bf16 | int8` (the shipped heads with the CNN in reduced precision, a
+runtime comparison) go to benchmarks/results/detector_splits_precision.json instead, same
+schema, so that neither file grows past a few MB; `--table --precision P` reads it.
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ from slam.run_folder import atomic_write_text
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 RESULTS = Path(__file__).resolve().parent / "results" / "detector_splits.json"
+PRECISION_RESULTS = RESULTS.with_name("detector_splits_precision.json")
 DEFAULT_HEADS = (Path(__file__).resolve().parents[1] / "loopclosure" / "weights"
                  / "efficientnet_lite0_heads.pt")
 TAUS = list(range(8, 121, 2))
@@ -333,15 +337,20 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--cache", type=Path, default=None,
                         help="JSON of gathered candidates to reuse / write")
     parser.add_argument("--precision", choices=["f32", "bf16", "int8"], default="f32",
-                        help="CNN precision (features.precision; bf16 / int8: label <label>_<precision>, "
-                             "a runtime comparison, never a heads candidate)")
+                        help="CNN precision (features.precision; bf16 / int8: label "
+                             "<label>_<precision> in detector_splits_precision.json, a "
+                             "runtime comparison, never a heads candidate)")
     parser.add_argument("--table", action="store_true",
                         help="print the markdown table of the run LABEL (default shipped) "
                              "from the results file and stop")
     args = parser.parse_args(argv)
     cfg = DetectorConfig()
+    results_file = RESULTS if args.precision == "f32" else PRECISION_RESULTS
     if args.table:
-        run = json.loads(RESULTS.read_text())["runs"][args.label or "shipped"]
+        label = args.label or "shipped"
+        if args.precision != "f32" and not label.endswith(f"_{args.precision}"):
+            label = f"{label}_{args.precision}"
+        run = json.loads(results_file.read_text())["runs"][label]
         print(markdown_table(run, cfg))
         return run
     if args.heads is not None:  # the heads' own layer (a layer candidate carries its own)
@@ -380,7 +389,7 @@ def main(argv: list[str] | None = None) -> dict:
     label = args.label or ("shipped" if args.heads is None else args.heads.stem)
     if args.precision != "f32":
         label = f"{label}_{args.precision}"
-    saved = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"runs": {}}
+    saved = json.loads(results_file.read_text()) if results_file.is_file() else {"runs": {}}
     run = saved["runs"].get(label, {"results": {}})
     run.update({"heads": str(heads_file), "heads_sha256": file_sha256(heads_file),
                 "heads_fit_items": meta.get("fit_items"), "heads_layer": meta.get("layer"),
@@ -391,8 +400,8 @@ def main(argv: list[str] | None = None) -> dict:
     run["results"].update({name: {"split": split_of(name), **results[name]} for name in names})
     saved["runs"][label] = run
     saved["machine"] = platform.platform()
-    atomic_write_text(RESULTS, json.dumps(saved, indent=1) + "\n")
-    print(f"wrote {RESULTS} ({label})")
+    atomic_write_text(results_file, json.dumps(saved, indent=1) + "\n")
+    print(f"wrote {results_file} ({label})")
     result = run
     return result
 

@@ -176,8 +176,8 @@ POLICIES = {
 """Verification policies timed on the same queries: the paper's (every candidate matched,
 RANSAC from 8 matches), the default without row screening (similarity order), the default
 with an early stop at 3 x tau (on by default until the screened walk), the default with the
-int8 similarity kernel instead of float32 (the same pairs), and the default (RANSAC only where it can matter; row screening: every
-candidate's sample, then by sampled matches)."""
+int8 similarity kernel instead of float32 (the same pairs), and the default (RANSAC only
+where it can matter; row screening: every candidate's sample, then by sampled matches)."""
 
 
 def scaling_run(globals_real, locals_real, n_frames: int, verify_every: int, seed=0) -> dict:

@@ -8,11 +8,11 @@ candidate's sample first, then by sampled matches):
   seen again; most candidates verify);
 - new place: frame k against 5 frames of the other snippet (nothing verifies);
 - random: 5 frames drawn from the pool (the 52,480-frame benchmark's pairing).
-For each similarity kernel (--kernels: float32, int8; matching.kernel) and screen_fraction (None =
-every row, in similarity order), and for 0.3 with the early stop at 3 x tau (the default
-until the screened walk), it reports match + RANSAC
-ms per query (mean / p95), and against the first kernel's None row: the share of queries with the same kept candidate
-and inlier count, the same verified decision (>= tau), and candidates screened out that had
+For each similarity kernel (--kernels: float32, int8; matching.kernel) and screen_fraction
+(None = every row, in similarity order), and for 0.3 with the early stop at 3 x tau (the
+default until the screened walk), it reports match + RANSAC ms per query (mean / p95), and
+against the first kernel's None row: the share of queries with the same kept candidate and
+inlier count, the same verified decision (>= tau), and candidates screened out that had
 the matches they were screened for (the loss alpha bounds). EuRoC img_0/img_1 and img_2/img_3 inliers
 through the detector's path (need = tau) for each fraction. Prints a table and writes
 benchmarks/results/match_screen.json.

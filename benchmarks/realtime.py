@@ -7,8 +7,8 @@ composition as `fildslam run`) over
   RANSAC run on every frame as they do deep into a real sequence;
 - the 640x192 synthetic revisit town (--synthetic-frames, rendered once into a temporary
   folder, or --world DIR), with its real loops, loop poses and graph corrections;
-for each CNN runtime side by side (torch and the fast one; OpenVINO also in bf16 with
---precisions f32 bf16), each (runtime, precision, data set) in its own
+for each CNN runtime side by side (torch and the fast one; OpenVINO also in bf16 / int8 with
+--precisions f32 bf16 int8), each (runtime, precision, data set) in its own
 process so thread pools and export caches never mix. Frame loading is part of the front half.
 
 Reports per run: fps (frames / wall time of Pipeline.run), ms per frame mean / p95 (the
@@ -16,8 +16,9 @@ pipeline's delivered time per frame), each stage's mean / p95 (odometry, detecto
 sub-stages, loop pose, graph), CPU utilisation (process CPU time / wall time, in cores), the
 thread budget and the load average. Prints a table and writes benchmarks/results/realtime.json.
 
-    .venv/bin/python benchmarks/realtime.py [--runtimes torch openvino] [--precisions f32 bf16 int8]
-        [--no-overlap] [--threads N] [--synthetic-frames 300] [--world DIR] [--sets kitti synthetic]
+    .venv/bin/python benchmarks/realtime.py [--runtimes torch openvino]
+        [--precisions f32 bf16 int8] [--no-overlap] [--threads N] [--synthetic-frames 300]
+        [--world DIR] [--sets kitti synthetic]
         [--set detector.local_features=lazy] [--set run.cnn_threads=1] [--out FILE]
 """
 
@@ -171,7 +172,8 @@ def main(argv: list[str] | None = None) -> dict:
                 proc = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)],
                                       capture_output=True, text=True, check=False)
                 if proc.returncode != 0:
-                    raise RuntimeError(f"{name} / {runtime} / {precision} failed:\n{proc.stderr[-3000:]}")
+                    raise RuntimeError(f"{name} / {runtime} / {precision} failed:\n"
+                                       f"{proc.stderr[-3000:]}")
                 r = json.loads(proc.stdout.strip().splitlines()[-1])
                 runs.append(r)
                 st = r["stages_ms"]

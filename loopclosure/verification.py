@@ -199,12 +199,12 @@ def sample_ratio_matches(desc_q: np.ndarray, stored: list[np.ndarray], ratio: fl
                          kernel: str = "float32") -> list[RowSample | None]:
     """`sample_ratio_match` against each stored array (a query's candidates), the int8
     kernel's products in one call: the same samples as one call per candidate."""
+    if resolve_kernel(kernel) != "int8" or len(stored) < 2 or len(desc_q) == 0:
+        return [sample_ratio_match(desc_q, m, ratio, fraction, seed, kernel) for m in stored]
     desc_q = np.asarray(desc_q, np.float32)
     stored = [np.asarray(m, np.float32) for m in stored]
     for m in stored:
         _check_pair(desc_q, m)
-    if resolve_kernel(kernel) != "int8" or len(stored) < 2 or desc_q.shape[0] == 0:
-        return [sample_ratio_match(desc_q, m, ratio, fraction, seed, kernel) for m in stored]
     rows, rest = screen_rows(desc_q.shape[0], float(fraction), int(seed))
     if len(rest) == 0:
         return [None] * len(stored)
