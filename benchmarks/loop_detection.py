@@ -171,16 +171,13 @@ POLICIES = {
     "no_screen": {"verification": {"screen_fraction": None}},
     "early_stop_3": {"verification": {"early_stop_tau_factor": 3.0}},
     "default_int8": {"matching": {"kernel": "int8"}},
-    "one_stage_screen": {"verification": {"screen_first_fraction": None}},
     "default": {},
 }
 """Verification policies timed on the same queries: the paper's (every candidate matched,
 RANSAC from 8 matches), the default without row screening (similarity order), the default
 with an early stop at 3 x tau (on by default until the screened walk), the default with the
-int8 similarity kernel instead of float32 (the same pairs), the default with one screening
-stage (the 30 % sample only; the default until 2026-12-24, second session), and the default
-(RANSAC only where it can matter; row screening: every candidate's 10 % sample, then by
-sampled matches, each through the 30 % stage)."""
+int8 similarity kernel instead of float32 (the same pairs), and the default (RANSAC only
+where it can matter; row screening: every candidate's sample, then by sampled matches)."""
 
 
 def scaling_run(globals_real, locals_real, n_frames: int, verify_every: int, seed=0) -> dict:

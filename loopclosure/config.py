@@ -108,17 +108,6 @@ class VerificationConfig(_Strict):
         "(verification.screened_ratio_match); None matches every row (the paper). Picked on "
         "match time alone (benchmarks/match_screen.py): the loss is bounded by screen_alpha",
     )
-    screen_first_fraction: float | None = Field(
-        0.1,
-        gt=0.0,
-        lt=1.0,
-        description="staged screening: every candidate is first matched on this smaller "
-        "sample (a prefix of screen_fraction's), which rules out most candidates once a "
-        "strong one has raised what they need; only those it cannot rule out go on to "
-        "screen_fraction (each stage tests at screen_alpha / 2). None: one stage. Ignored "
-        "when screen_fraction is None or not larger. Picked on match time alone "
-        "(benchmarks/match_screen.py, loop_detection.py)",
-    )
     screen_alpha: float = Field(
         1e-3,
         gt=0.0,
@@ -126,14 +115,6 @@ class VerificationConfig(_Strict):
         description="screening: the most probability with which a candidate that has the "
         "matches it needs is dropped (a hypergeometric tail, data-independent; not tuned)",
     )
-    def screen_stages(self) -> tuple[float, ...]:
-        """Screening fractions in order: () without screening, else (first, final) or
-        (final,) (verification.py's staged screening)."""
-        final, first = self.screen_fraction, self.screen_first_fraction
-        if final is None:
-            return ()
-        return (first, final) if first is not None and first < final else (final,)
-
     early_stop_tau_factor: float | None = Field(
         None,
         ge=1.0,

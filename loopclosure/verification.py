@@ -20,10 +20,6 @@ give the inliers that would change the decision). If it had `need` matches, the 
 in a uniformly random sample of n of the N rows is hypergeometric (N, need, n), so rejecting
 when the sample holds fewer than its alpha quantile drops such a candidate with probability
 <= alpha, whatever the data. The sample is a fixed seeded permutation (deterministic runs).
-Screening may run in stages of growing fractions (e.g. 0.1 then 0.3): the samples are
-prefixes of one permutation, so each stage only matches the rows the previous one did not,
-and each stage tests at alpha / (number of stages), so the union bound keeps the total at
-alpha. A small first stage is enough once a strong candidate has raised what the others need.
 """
 
 from __future__ import annotations
@@ -217,54 +213,21 @@ def sample_ratio_matches(desc_q: np.ndarray, stored: list[np.ndarray], ratio: fl
             for m, (q_s, best_s) in zip(stored, pairs, strict=True)]
 
 
-def extend_sample(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, sample: RowSample,
-                  fraction: float, seed: int = 0, kernel: str = "float32") -> RowSample:
-    """The `screen_rows(fraction)` sample's matches, given the matches of a smaller sample of
-    the same seed (a prefix of the same permutation): only the new rows are matched."""
-    rows, rest = screen_rows(desc_q.shape[0], float(fraction), int(seed))
-    new = np.setdiff1d(rows, sample.rows, assume_unique=True)
-    if len(new) + len(sample.rows) != len(rows):
-        raise ValueError("extend_sample: the sample is not a prefix of this fraction's sample")
-    q_n, best_n = _nn_pairs(desc_q, desc_m, ratio, False, kernel, new)
-    q_all = np.concatenate([sample.query_rows, q_n])
-    b_all = np.concatenate([sample.match_cols, best_n])
-    order = np.argsort(q_all, kind="stable")
-    return RowSample(rows, rest, q_all[order], b_all[order])
-
-
-def _fractions(fraction: float | tuple[float, ...]) -> tuple[float, ...]:
-    """Screening stages as a strictly increasing tuple of fractions."""
-    stages = tuple(float(f) for f in np.atleast_1d(fraction))
-    if not stages or any(b <= a for a, b in zip(stages, stages[1:], strict=False)):
-        raise ValueError(f"screening fractions must increase: {fraction}")
-    return stages
-
-
 def complete_ratio_match(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, mutual: bool,
                          need: int, alpha: float, sample: RowSample,
-                         kernel: str = "float32", then: tuple[float, ...] = (),
-                         seed: int = 0) -> tuple[np.ndarray, str]:
+                         kernel: str = "float32") -> tuple[np.ndarray, str]:
     """Finish a sampled match: (the sample's pairs, why) when it holds fewer than the floor
-    `need` sets, else the pairs of `ratio_match` exactly (same rows, same order) and "".
-
-    then: larger screening fractions to pass first (staged screening, module doc); alpha is
-    the total, each of the 1 + len(then) tests uses alpha / (1 + len(then))."""
+    `need` sets, else the pairs of `ratio_match` exactly (same rows, same order) and ""."""
     n = desc_q.shape[0]
-    stage_alpha = float(alpha) / (1 + len(then))
-    desc_q = np.asarray(desc_q, np.float32)
-    desc_m = np.asarray(desc_m, np.float32)
-    for next_fraction in (*then, None) if need > 0 else ():
-        floor = min_sample_passes(n, len(sample.rows), need, stage_alpha)
-        if sample.n_matches < floor:
-            pairs = np.stack([sample.query_rows, sample.match_cols], axis=1).astype(np.int64)
-            return pairs, (f"screened: {sample.n_matches} of {len(sample.rows)} sampled rows "
-                           f"match (< {floor} for {need} matches)")
-        if next_fraction is not None:
-            if math.ceil(next_fraction * n) >= n:
-                break  # the next stage is every row: the completion below
-            sample = extend_sample(desc_q, desc_m, ratio, sample, next_fraction, seed, kernel)
+    floor = min_sample_passes(n, len(sample.rows), need, float(alpha))
+    if sample.n_matches < floor:
+        pairs = np.stack([sample.query_rows, sample.match_cols], axis=1).astype(np.int64)
+        return pairs, (f"screened: {sample.n_matches} of {len(sample.rows)} sampled rows match "
+                       f"(< {floor} for {need} matches)")
     if mutual:  # the column check needs every row: the full product
         return ratio_match(desc_q, desc_m, ratio, mutual=True, kernel=kernel), ""
+    desc_q = np.asarray(desc_q, np.float32)
+    desc_m = np.asarray(desc_m, np.float32)
     q_r, best_r = _nn_pairs(desc_q, desc_m, ratio, False, kernel, sample.rest)
     q_all = np.concatenate([sample.query_rows, q_r])
     b_all = np.concatenate([sample.match_cols, best_r])
@@ -274,20 +237,17 @@ def complete_ratio_match(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, m
 
 def screened_ratio_match(
     desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, mutual: bool, need: int,
-    fraction: float | tuple[float, ...], alpha: float, seed: int = 0, kernel: str = "float32",
+    fraction: float, alpha: float, seed: int = 0, kernel: str = "float32",
 ) -> tuple[np.ndarray, str]:
     """`ratio_match`, unless a row sample shows the pair cannot reach `need` matches.
 
-    fraction: the sample, or increasing stages (module doc); alpha: the total drop bound.
     Returns (pairs, why screened out or ""). Screened out: the sample's pairs only. Otherwise
     the pairs equal `ratio_match`'s exactly (same rows, same order).
     """
-    stages = _fractions(fraction)
-    sample = sample_ratio_match(desc_q, desc_m, ratio, stages[0], seed, kernel)
+    sample = sample_ratio_match(desc_q, desc_m, ratio, fraction, seed, kernel)
     if sample is None:
         return ratio_match(desc_q, desc_m, ratio, mutual, kernel), ""
-    return complete_ratio_match(desc_q, desc_m, ratio, mutual, need, alpha, sample, kernel,
-                                then=stages[1:], seed=seed)
+    return complete_ratio_match(desc_q, desc_m, ratio, mutual, need, alpha, sample, kernel)
 
 
 # ------------------------------------------------------------------------- RANSAC
@@ -355,24 +315,22 @@ def verify(
     ransac: RansacConfig,
     seed: int = 0,
     min_matches: int = MIN_POINTS_F,
-    screen: tuple[float | tuple[float, ...], float] | None = None,
+    screen: tuple[float, float] | None = None,
     sample: RowSample | None = None,
 ) -> Verification:
     """Ratio-test matching then RANSAC F between a query and one candidate.
 
     RANSAC runs only with >= max(min_matches, 8) matches (the detector's pre-checks).
-    screen = (row fraction or increasing stages, alpha): first match a row sample and stop
-    there when it shows fewer than min_matches matches are likely (`screened_ratio_match`;
-    then no RANSAC); `sample`: the first stage's sample, already matched
-    (`sample_ratio_match`, same fraction and seed).
+    screen = (row fraction, alpha): first match a row sample and stop there when it shows
+    fewer than min_matches matches are likely (`screened_ratio_match`; then no RANSAC);
+    `sample`: that row sample, already matched (`sample_ratio_match`, same fraction).
     """
     t0 = time.perf_counter()
     if sample is not None and screen is not None:  # below 8 matches nothing is screened:
         need = min_matches if min_matches > MIN_POINTS_F else 0  # need 0 sets floor 0
-        stages = _fractions(screen[0])
         pairs, why = complete_ratio_match(query.descriptors, match.descriptors, matching.ratio,
                                           matching.mutual, need, screen[1], sample,
-                                          matching.kernel, then=stages[1:], seed=seed)
+                                          matching.kernel)
     elif screen is None or min_matches <= MIN_POINTS_F:
         pairs, why = ratio_match(query.descriptors, match.descriptors, matching.ratio,
                                  matching.mutual, matching.kernel), ""

@@ -1,10 +1,8 @@
 """The verification walk of one query: which candidates are matched, in which order, and
 which is kept (detector.py's module docstring says why).
 
-Every candidate's row sample is matched first (`screen_first_fraction`, else
-`screen_fraction`), then the candidates are completed in order of sampled matches, ties in
-similarity order, each through the screening stages (a candidate the first sample cannot rule
-out is matched on `screen_fraction` of the rows and tested again). Each must beat the best so
+Every candidate's row sample is matched first (`screen_fraction`), then the candidates are
+completed in order of sampled matches, ties in similarity order. Each must beat the best so
 far (one more inlier, or a tie from a more similar rank) to be kept, so RANSAC runs only where
 it can change the decision, and the kept candidate equals verifying every candidate (up to
 screening's alpha). `early_stop_tau_factor` (off by default) stops at that many times tau.
@@ -37,12 +35,12 @@ def verification_walk(
     min_m = cfg.verification.ransac_min_matches or tau
     factor = cfg.verification.early_stop_tau_factor
     stop = None if factor is None else factor * tau
-    stages = cfg.verification.screen_stages()
-    screen = None if not stages else (stages, cfg.verification.screen_alpha)
+    frac = cfg.verification.screen_fraction
+    screen = None if frac is None else (frac, cfg.verification.screen_alpha)
     t0 = time.perf_counter()
     samples = [None] * len(stored) if screen is None else sample_ratio_matches(
         local.descriptors, [features.descriptors for _, _, features in stored],
-        cfg.matching.ratio, stages[0], cfg.seed, cfg.matching.kernel)
+        cfg.matching.ratio, frac, cfg.seed, cfg.matching.kernel)
     timings["match"] += (time.perf_counter() - t0) * 1e3
     prepared = [(rank, cand_index, similarity, features, sample) for rank, (
         (cand_index, similarity, features), sample) in enumerate(zip(stored, samples,

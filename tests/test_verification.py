@@ -9,10 +9,8 @@ from conftest import shared_path
 
 from loopclosure.config import MatchingConfig, RansacConfig
 from loopclosure.types import LocalFeatures
-from loopclosure.config import VerificationConfig
 from loopclosure.verification import (
     estimate_fundamental,
-    extend_sample,
     min_sample_passes,
     ratio_match,
     sample_ratio_match,
@@ -214,70 +212,6 @@ def test_screen_drops_a_pair_with_the_needed_matches_at_most_alpha_often():
     assert rate >= 0.005  # the floor sits at the quantile, not far below it
 
 
-def test_a_staged_sample_extends_to_the_larger_sample_exactly():
-    """0.1 extended to 0.3 gives the 0.3 sample's rows and pairs: the stages are prefixes of
-    one permutation, so only the new rows are matched."""
-    a, b, _ = _planted(1000, 150, seed=9)
-    small = sample_ratio_match(a, b, 0.7, 0.1)
-    direct = sample_ratio_match(a, b, 0.7, 0.3)
-    extended = extend_sample(a, b, 0.7, small, 0.3)
-    assert set(small.rows.tolist()) < set(direct.rows.tolist())
-    for field in ("rows", "rest", "query_rows", "match_cols"):
-        assert np.array_equal(getattr(extended, field), getattr(direct, field))
-    with pytest.raises(ValueError, match="prefix"):
-        extend_sample(a, b, 0.7, sample_ratio_match(a, b, 0.7, 0.1, seed=1), 0.3)
-
-
-@pytest.mark.parametrize("mutual", [False, True])
-def test_staged_screening_equals_the_full_match_when_it_goes_on(mutual):
-    a, b, rows = _planted(1000, 120, seed=7)
-    pairs, why = screened_ratio_match(a, b, 0.7, mutual, need=30, fraction=(0.1, 0.3),
-                                      alpha=1e-3)
-    assert why == "" and np.array_equal(pairs, ratio_match(a, b, 0.7, mutual))
-    q = LocalFeatures(np.zeros((1000, 2), np.float32), a, np.ones(1000, np.float32))
-    m = LocalFeatures(np.zeros((800, 2), np.float32), b, np.ones(800, np.float32))
-    ver = verify(q, m, MatchingConfig(mutual=mutual), RansacConfig(), min_matches=30,
-                 screen=((0.1, 0.3), 1e-3), sample=sample_ratio_match(a, b, 0.7, 0.1))
-    assert not ver.ransac_skipped.startswith("screened")
-    assert np.array_equal(ver.matches, ratio_match(a, b, 0.7, mutual))
-
-
-def test_staged_screening_stops_at_the_first_stage_once_the_need_is_high():
-    """A pair with 120 matches cannot reach 500: the 100-row sample already shows it (each
-    stage at alpha / 2), so the 0.3 stage is never matched."""
-    a, b, _ = _planted(1000, 120, seed=7)
-    pairs, why = screened_ratio_match(a, b, 0.7, False, need=500, fraction=(0.1, 0.3),
-                                      alpha=1e-3)
-    floor = min_sample_passes(1000, 100, 500, 5e-4)
-    assert why == f"screened: {len(pairs)} of 100 sampled rows match (< {floor} for 500 matches)"
-    assert set(pairs[:, 0]) <= set(screen_rows(1000, 0.1, 0)[0].tolist())
-    # at need 30 the first stage cannot rule it out (floor 0): the second stage decides
-    a2, b2, _ = _planted(1000, 2, seed=8)
-    _, why = screened_ratio_match(a2, b2, 0.7, False, need=30, fraction=(0.1, 0.3), alpha=1e-3)
-    assert min_sample_passes(1000, 100, 30, 5e-4) == 0
-    assert why.startswith("screened") and "of 300 sampled rows" in why
-
-
-def test_staged_screening_drops_a_pair_with_the_needed_matches_at_most_alpha_often():
-    """The union bound over two stages at alpha / 2 each, pairs with exactly `need` matches."""
-    alpha, need, trials = 0.05, 60, 600
-    dropped = sum(
-        screened_ratio_match(*_planted(1000, need, seed=300 + k, n_stored=200)[:2], 0.7, False,
-                             need, (0.1, 0.3), alpha)[1] != "" for k in range(trials))
-    rate = dropped / trials
-    assert rate <= alpha + 3 * np.sqrt(alpha * (1 - alpha) / trials)
-    assert rate >= 0.005
-
-
-def test_screen_stages_follow_the_config():
-    assert VerificationConfig().screen_stages() == (0.1, 0.3)
-    assert VerificationConfig(screen_first_fraction=None).screen_stages() == (0.3,)
-    assert VerificationConfig(screen_first_fraction=0.5).screen_stages() == (0.3,)
-    assert VerificationConfig(screen_fraction=None).screen_stages() == ()
-    with pytest.raises(ValueError, match="increase"):
-        screened_ratio_match(np.eye(4), np.eye(4), 0.7, False, 30, (0.3, 0.1), 1e-3)
-
-
 def test_ratio_match_rejects_bad_shapes():
     with pytest.raises(ValueError, match="shapes"):
         ratio_match(np.zeros((5, 40)), np.zeros((5, 32)))
@@ -303,9 +237,8 @@ def test_real_euroc_loop_pair_verifies_and_non_loop_does_not():
     assert non02.n_inliers < 20
     assert non02.n_inliers < min(loop01.n_inliers, loop23.n_inliers) / 3
     for (a, b), ref in (((0, 1), loop01), ((2, 3), loop23)):  # the detector's screened path
-        for fractions in (0.3, (0.1, 0.3)):
-            screened = verify(f[a], f[b], m, r, min_matches=30, screen=(fractions, 1e-3))
-            assert screened.n_inliers == ref.n_inliers and screened.ransac_skipped == ""
+        screened = verify(f[a], f[b], m, r, min_matches=30, screen=(0.3, 1e-3))
+        assert screened.n_inliers == ref.n_inliers and screened.ransac_skipped == ""
 
 
 def test_collinear_inliers_give_no_model():
