@@ -13,7 +13,10 @@
    stored local features (their cost does not depend on the database size).
 
 Run: .venv/bin/python benchmarks/loop_detection.py [--frames 52480] [--pipeline-frames 20]
-Writes benchmarks/results/loop_detection.json. Uses at most 2 threads.
+Writes benchmarks/results/loop_detection.json (--out FILE). Uses at most 2 threads. The
+float32 match product depends on OpenBLAS's kernels: the machine record says which ran
+(`openblas_kernels`, and `isa_limits` when OPENBLAS_CORETYPE chose them);
+results/loop_detection_openblas_auto.json is a run with OPENBLAS_CORETYPE unset.
 """
 
 from __future__ import annotations
@@ -299,19 +302,19 @@ def print_stage_table(rows: list[dict]) -> None:
     print("(ms, mean/p95 per query; add/search/match/ransac over queries with a non-empty DB)")
 
 
-def _load_previous() -> dict:
+def _load_previous(path: Path) -> dict:
     """Results of earlier runs (rows of other backbones / datasets are kept)."""
-    if RESULTS.is_file():
+    if path.is_file():
         try:
-            return json.loads(RESULTS.read_text())
+            return json.loads(path.read_text())
         except json.JSONDecodeError:
-            print(f"{RESULTS} unreadable, starting afresh")
+            print(f"{path} unreadable, starting afresh")
     return {}
 
 
-def _save(out: dict) -> None:
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(RESULTS, json.dumps(out, indent=2, default=str))
+def _save(out: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(out, indent=2, default=str))
 
 
 def print_scaling(sc: dict) -> None:
@@ -340,9 +343,11 @@ def main() -> None:
     ap.add_argument("--no-scaling", action="store_true")
     ap.add_argument("--threads", type=int, default=1, choices=(1, 2),
                     help="torch threads (1 measured faster on the shared 2-core machine)")
+    ap.add_argument("--out", type=Path, default=RESULTS,
+                    help="results file (rows of other backbones in it are kept)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    out = _load_previous()
+    out = _load_previous(args.out)
     out.setdefault("pipeline", [])
     out["machine"] = dict(describe_machine(), torch_threads=torch.get_num_threads())
     frames = kitti_frames(args.pipeline_frames)
@@ -359,7 +364,7 @@ def main() -> None:
             row["label"] = f"{name}/{backbone}" + (" (random)" if backbone == "resnet50" else "")
             row["load_avg"] = os.getloadavg()
             out["pipeline"] = [r for r in out["pipeline"] if r["label"] != row["label"]] + [row]
-            _save(out)
+            _save(out, args.out)
             if backbone == "efficientnet-lite0" and name == "kitti_snippets":
                 globals_real = np.stack(det.extractor.globals)
                 locals_real = [det.database.local(i) for i in range(len(fr))]
@@ -377,8 +382,8 @@ def main() -> None:
         sc["load_avg_end"] = os.getloadavg()
         print_scaling(sc)
     out["machine"]["load_avg_end"] = os.getloadavg()
-    _save(out)
-    print(f"\nwrote {RESULTS}")
+    _save(out, args.out)
+    print(f"\nwrote {args.out}")
 
 
 if __name__ == "__main__":

@@ -9,34 +9,25 @@ from __future__ import annotations
 import os
 import platform
 import sys
-from pathlib import Path
 
-ISA_FLAGS = ("avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni",
-             "avx512_bf16", "amx_tile", "amx_int8", "amx_bf16")
+from slam.cpu import cpu_info
 
-
-def cpu_info(cpuinfo: Path = Path("/proc/cpuinfo")) -> tuple[str, list[str]]:
-    """(model name, the ISA_FLAGS this CPU has); ("unknown", []) where /proc/cpuinfo is not
-    readable (not Linux)."""
-    try:
-        text = cpuinfo.read_text()
-    except OSError:
-        return platform.processor() or "unknown", []
-    model, flags = "unknown", set()
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        key = key.strip()
-        if key == "model name" and model == "unknown":
-            model = value.strip()
-        elif key == "flags" and not flags:
-            flags = set(value.split())
-    return model, [f for f in ISA_FLAGS if f in flags]
+ISA_LIMITS = ("ONEDNN_MAX_CPU_ISA", "OPENBLAS_CORETYPE", "OPENCV_CPU_DISABLE")
+"""Environment variables that make OpenVINO / oneDNN, OpenBLAS and OpenCV use a smaller
+instruction set than the CPU has (to measure AVX2 code paths on an AVX-512 CPU)."""
 
 
 def describe() -> dict:
-    """The machine record every timing benchmark stores under "machine"."""
+    """The machine record every timing benchmark stores under "machine"; "isa_limits" holds
+    the ISA_LIMITS set in the environment (empty: each library used what the CPU has)."""
     model, isa = cpu_info()
-    return {"cpu_model": model, "cpu_count": os.cpu_count(), "isa": isa,
+    limits = {k: os.environ[k] for k in ISA_LIMITS if os.environ.get(k)}
+    from threadpoolctl import threadpool_info  # after numpy: OpenBLAS has chosen its kernels
+
+    kernels = sorted({p.get("architecture") or "?" for p in threadpool_info()
+                      if p.get("internal_api") == "openblas"})
+    return {"cpu_model": model, "cpu_count": os.cpu_count(), "isa": isa, "isa_limits": limits,
+            "openblas_kernels": kernels,
             "arch": platform.machine(), "platform": platform.platform(),
             "python": sys.version.split()[0], "load_avg_start": os.getloadavg()}
 
@@ -50,7 +41,9 @@ def label(machine: dict) -> str:
         vec = " ".join(["AVX-512", *extra])
     else:
         vec = "AVX2" if "avx2" in isa else "no AVX2"
-    return f"{machine.get('cpu_model', 'unknown')}, {machine.get('cpu_count')} cores, {vec}"
+    limits = machine.get("isa_limits") or {}
+    limited = f" (limited: {', '.join(f'{k}={v}' for k, v in limits.items())})" if limits else ""
+    return f"{machine.get('cpu_model', 'unknown')}, {machine.get('cpu_count')} cores, {vec}{limited}"
 
 
 if __name__ == "__main__":
