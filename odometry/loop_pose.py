@@ -61,7 +61,7 @@ from scipy.spatial import cKDTree
 
 from odometry.geometry import adjoint, se3_inverse, se3_log
 from odometry.keyframes import correct_right_x
-from odometry.lidar import align_scans
+from odometry.lidar import align_scans, voxel_centroids
 from odometry.loop_config import LoopPoseConfig, elapsed_ms, rejected_pose
 from odometry.loop_matching import (
     epipolar_distance,
@@ -365,11 +365,7 @@ def _off_plane(scan: np.ndarray, cfg: LoopPoseConfig) -> np.ndarray:
     """Voxel centroids (icp_voxel_m) of a scan minus those within icp_plane_band_m of its
     dominant plane (seeded RANSAC over 3-point planes)."""
     xyz = np.asarray(scan, dtype=np.float64)[:, :3]
-    xyz = xyz[np.isfinite(xyz).all(1)]
-    _, inv, cnt = np.unique(np.floor(xyz / cfg.icp_voxel_m).astype(np.int64), axis=0,
-                            return_inverse=True, return_counts=True)
-    inv = inv.ravel()
-    P = np.stack([np.bincount(inv, xyz[:, k]) / cnt for k in range(3)], axis=1)
+    P = voxel_centroids(xyz[np.isfinite(xyz).all(1)], cfg.icp_voxel_m)
     if len(P) < 3:
         return P
     rng = np.random.default_rng(cfg.seed)

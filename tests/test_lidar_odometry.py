@@ -9,7 +9,7 @@ import pytest
 from conftest import shared_path
 
 from odometry.geometry import se3_inverse, so3_log
-from odometry.lidar import LidarOdometry, LidarOdometryConfig
+from odometry.lidar import LidarOdometry, LidarOdometryConfig, voxel_centroids
 
 # KITTI 00 velodyne-to-camera extrinsic (calib.txt Tr), a realistic non-trivial T_cam_lidar.
 TR_KITTI = np.array([
@@ -207,3 +207,22 @@ def test_bootstrap_fixes_the_first_steps(synthetic_kitti):
               "m, truth", [round(float(g), 2) for g in gt_steps])
     assert errors[3].max() < 0.1, errors
     assert errors[0].max() > 2 * errors[3].max(), errors
+
+
+def _voxel_centroids_rowwise(xyz: np.ndarray, voxel: float) -> np.ndarray:
+    """The reference: np.unique over the cells' rows, then per-cell means."""
+    _, inv, cnt = np.unique(np.floor(xyz / voxel).astype(np.int64), axis=0,
+                            return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    return np.stack([np.bincount(inv, xyz[:, k]) / cnt for k in range(3)], axis=1)
+
+
+def test_voxel_centroids_equal_the_rowwise_unique_exactly():
+    """Same cells, same order, same bits: on a real-sized cloud around the origin (negative
+    cells included) and on one wider than the packed key allows (the row-wise fallback)."""
+    rng = np.random.default_rng(3)
+    cloud = rng.normal(0, 30, (50_000, 3))
+    assert np.array_equal(voxel_centroids(cloud, 0.5), _voxel_centroids_rowwise(cloud, 0.5))
+    wide = np.vstack([cloud[:1000], cloud[:10] + [2.0**22, 0, 0]])
+    assert np.array_equal(voxel_centroids(wide, 0.5), _voxel_centroids_rowwise(wide, 0.5))
+    assert voxel_centroids(np.zeros((0, 3)), 0.5).shape == (0, 3)
