@@ -9,8 +9,30 @@ from __future__ import annotations
 import os
 import platform
 import sys
+from pathlib import Path
 
-from slam.cpu import cpu_info
+ISA_FLAGS = ("avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni",
+             "avx512_bf16", "amx_tile", "amx_int8", "amx_bf16")
+
+
+def cpu_info(cpuinfo: Path = Path("/proc/cpuinfo")) -> tuple[str, list[str]]:
+    """(model name, the ISA_FLAGS this CPU has); ("unknown", []) where /proc/cpuinfo is not
+    readable (not Linux)."""
+    try:
+        text = cpuinfo.read_text()
+    except OSError:
+        return platform.processor() or "unknown", []
+    model, flags = "unknown", set()
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key == "model name" and model == "unknown":
+            model = value.strip()
+        elif key == "flags" and not flags:
+            flags = set(value.split())
+    return model, [f for f in ISA_FLAGS if f in flags]
+
+
 
 ISA_LIMITS = ("ONEDNN_MAX_CPU_ISA", "OPENBLAS_CORETYPE", "OPENCV_CPU_DISABLE")
 """Environment variables that make OpenVINO / oneDNN, OpenBLAS and OpenCV use a smaller

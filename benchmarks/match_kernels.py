@@ -3,9 +3,10 @@
     .venv/bin/python benchmarks/match_kernels.py
 
 - 2-NN + ratio test of 1000 x 1000 L2-normalised 40-d descriptors (real KITTI pairs when
-  available: an overlapping one and a non-loop one): the project's `ratio_match` (numpy
-  BLAS), its matrix product alone, OpenCV's BFMatcher.knnMatch and torch mm + topk; GFLOP/s
-  of the product. Then the alternatives measured and not adopted: the int8 x int8 -> int32
+  available: an overlapping one and a non-loop one): the project's `ratio_match`, its
+  float32 product alone (`similarities`, ONNX Runtime's Gemm) beside numpy's (OpenBLAS, as
+  OPENBLAS_CORETYPE leaves it), OpenCV's BFMatcher.knnMatch and torch mm + topk; GFLOP/s of
+  both products. Then the alternatives measured and not adopted: the int8 x int8 -> int32
   (torch._int_mm, exact; ONNX Runtime's MatMulInteger, exact) and bf16 (torch, AMX where
   present) products alone, the two row
   passes (argmax, max) any exact 2-NN needs after the product, and `bf16_screened`, an exact
@@ -40,6 +41,7 @@ from loopclosure.config import DetectorConfig
 from loopclosure.features import FeatureConfig, build_extractor
 from loopclosure.local_store import LocalStore
 from loopclosure.match_int8 import int8_product
+from loopclosure.match_product import similarities
 from loopclosure.types import LocalFeatures
 from loopclosure.verification import estimate_fundamental, ratio_match, verify
 from slam.run_folder import atomic_write_text
@@ -159,10 +161,15 @@ def nn_kernels(rng) -> dict:
                    lambda q=q, d=decoded: ratio_match(q, d, 0.7, kernel="int8")),
                "int8_kernel_store_new_query_ms": ms(
                    lambda q=q, d=decoded: ratio_match(q.copy(), d, 0.7, kernel="int8")),
-               "matmul_only_ms": ms(lambda q=q, m=m: q @ m.T)}
+               "matmul_only_ms": ms(lambda q=q, m=m: q @ m.T),  # numpy (OpenBLAS)
+               # the matcher's own float32 product (loopclosure/match_product.py: ONNX
+               # Runtime's Gemm, whatever OPENBLAS_CORETYPE says)
+               "similarities_only_ms": ms(lambda q=q, m=m: similarities(q, m))}
         if k == 0:
             row.update(product_kernels(q, m))
         row["matmul_gflops"] = 2 * len(q) * len(m) * 40 / (row["matmul_only_ms"] * 1e6)
+        row["similarities_gflops"] = 2 * len(q) * len(m) * 40 / (row["similarities_only_ms"]
+                                                                 * 1e6)
         out[name] = row
     return out
 

@@ -49,7 +49,8 @@ class MatchingConfig(_Strict):
     ratio: float = Field(0.7, gt=0.0, le=1.0, description="paper epsilon: d1 < ratio * d2")
     mutual: bool = Field(False, description="also require the match to be mutual best")
     kernel: Literal["float32", "int8"] = Field(
-        "float32", description="similarity product: float32 (BLAS) or int8 (ONNX Runtime's "
+        "float32", description="similarity product: float32 (ONNX Runtime's Gemm, "
+        "loopclosure/match_product.py) or int8 (ONNX Runtime's "
         "exact integer product, the rows its rounding could flip re-checked in float32: the "
         "same pairs; loopclosure/match_int8.py). int8 matched faster on real features, not "
         "at 52,480 frames with other work between queries (docs/RESULTS.md), so it is an "

@@ -56,6 +56,7 @@ from loopclosure.config import DetectorConfig
 from loopclosure.database import PlaceDatabase, _check_global
 from loopclosure.decision import decide, relative_tau
 from loopclosure.image_cache import ImageCache, image_checksum
+from loopclosure.match_product import prepare as prepare_product
 from loopclosure.types import Candidate, LocalFeatures, LocalPassCounts, LoopResult
 from loopclosure.verification import verify
 from loopclosure.walk import verification_walk
@@ -99,6 +100,7 @@ class LoopDetector:
 
             extractor = build_extractor(config.features)
         self.extractor = extractor
+        prepare_product()  # not in the first query's match time
         self.image_provider = image_provider
         self.lazy = config.local_features == "lazy"
         self._db: PlaceDatabase | None = None

@@ -2,7 +2,7 @@
 
 Most of a match's time is the 1000 x 1000 x 40 similarity product. ONNX Runtime's
 `MatMulInteger` (uint8 x int8 -> int32, exact) computes it several times faster than the
-float32 BLAS product on CPUs with AVX-512 VNNI and about twice as fast on AVX2
+float32 product (`match_product.py`) on CPUs with AVX-512 VNNI
 (benchmarks/match_kernels.py). Rounding the descriptors to int8 moves every similarity by at
 most a bound known per row, so a row's ratio test is decided from the int8 product wherever
 no similarity within that bound could change it; the few rows left undecided are matched
@@ -23,6 +23,8 @@ from __future__ import annotations
 import threading
 
 import numpy as np
+
+from loopclosure.match_product import similarities
 
 _LOCK = threading.Lock()
 _SESSION: list = []  # [callable] once built, [None] when ONNX Runtime is not installed
@@ -230,7 +232,7 @@ def top2_pairs_int8_many(desc_q: np.ndarray, stored: list[np.ndarray], ratio: fl
         sure_pass = np.zeros(len(rows), bool)
         sure_pass[g] = _passes(s1 - slack[g, c], p2[g, c] + bound[g, c], ratio)
         undecided = np.nonzero(~sure_pass & ~sure_fail[:, c])[0]
-        r_und, b_und = float_top2(desc_q[rows[undecided]] @ m.T, ratio)
+        r_und, b_und = float_top2(similarities(desc_q[rows[undecided]], m), ratio)
         out_rows = np.concatenate([rows[sure_pass], rows[undecided[r_und]]])
         out_best = np.concatenate([best[sure_pass, c], b_und])
         order = np.argsort(out_rows, kind="stable")
@@ -241,5 +243,5 @@ def top2_pairs_int8_many(desc_q: np.ndarray, stored: list[np.ndarray], ratio: fl
 
 
 def _float_rows(desc_q, desc_m, rows, ratio, float_top2) -> tuple[np.ndarray, np.ndarray]:
-    r, b = float_top2(desc_q[rows] @ desc_m.T, ratio)
+    r, b = float_top2(similarities(desc_q[rows], desc_m), ratio)
     return rows[r], b

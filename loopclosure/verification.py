@@ -6,7 +6,7 @@ Convention: F maps match points to epipolar lines in the query, x_query^T F x_ma
 (OpenCV's findFundamentalMat(p1, p2) satisfies p2^T F p1 = 0, so p1 = match, p2 = query).
 
 The matcher is a similarity product plus two row passes (argmax, max). `kernel` "float32"
-(default) is the float32 BLAS product; "int8" (`match_int8.py`) ONNX Runtime's exact int8
+(default) is the float32 product (`match_product.py`: ONNX Runtime's Gemm); "int8" (`match_int8.py`) ONNX Runtime's exact int8
 product with a per-row rounding bound, re-checking in float32 the rows whose ratio test the
 rounding could flip, so both give the same pairs (benchmarks/match_kernels.py,
 match_screen.py and loop_detection.py time them; docs/RESULTS.md says where int8 is
@@ -35,6 +35,7 @@ import numpy as np
 
 from loopclosure.config import MatchingConfig, RansacConfig
 from loopclosure.match_int8 import resolve_kernel, top2_pairs_int8, top2_pairs_int8_many
+from loopclosure.match_product import similarities
 from loopclosure.types import LocalFeatures
 
 log = logging.getLogger(__name__)
@@ -115,8 +116,8 @@ def _nn_pairs(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, mutual: bool
     if not mutual and resolve_kernel(kernel) == "int8":
         return top2_pairs_int8(desc_q, desc_m, ratio, _float_top2, rows)
     if rows is None:
-        return _top2_pairs(desc_q @ desc_m.T, ratio, mutual)
-    q, best = _top2_pairs(desc_q[rows] @ desc_m.T, ratio, mutual)
+        return _top2_pairs(similarities(desc_q, desc_m), ratio, mutual)
+    q, best = _top2_pairs(similarities(desc_q[rows], desc_m), ratio, mutual)
     return rows[q], best
 
 

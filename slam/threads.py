@@ -24,8 +24,6 @@ from __future__ import annotations
 import logging
 import os
 
-from slam.cpu import cpu_info, openblas_kernel_warning
-
 log = logging.getLogger(__name__)
 
 _applied: dict | None = None
@@ -97,10 +95,6 @@ def apply_thread_budget(threads: int | None = None, cnn_threads: int | None = No
                 "opencv": cv2.getNumThreads(), "cnn_runtime": n_cnn,
                 "blas": sorted({p["num_threads"] for p in _blas_pools()})}
     log.info("thread budget: %s", _applied)
-    warning = openblas_kernel_warning(cpu_info()[1], _blas_pools(),
-                                      os.environ.get("OPENBLAS_CORETYPE"))
-    if warning:
-        log.warning(warning)
     return dict(_applied)
 
 

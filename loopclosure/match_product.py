@@ -1,0 +1,87 @@
+"""The matcher's float32 similarity product, q @ m.T, through ONNX Runtime's Gemm (MLAS) on
+one thread; numpy's BLAS only where ONNX Runtime is not installed.
+
+Why not numpy: OpenBLAS picks its kernels when numpy is imported, and an OPENBLAS_CORETYPE
+in the environment overrides that choice for the whole process. With the Haswell kernels
+that some build machines force, the product on an AVX-512 CPU is about half as fast as here
+(MLAS dispatches on the CPU itself), which matches OpenBLAS's own AVX-512 kernels
+(docs/RESULTS.md, "Loop detection"). One thread: the pipeline's stages each get their share
+of the thread budget, and the product is too small to split.
+
+Rows are independent: a row's similarities do not depend on which other rows are in the
+product (row screening and the int8 kernel's re-checks rely on it; tested). MLAS rounds a
+one-row product differently (a vector path), so one row is computed as two.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+_LOCK = threading.Lock()
+_SESSION: list = []  # [callable] once built, [None] when ONNX Runtime is not installed
+
+
+def _build():
+    try:
+        import onnxruntime as ort
+        from onnx import TensorProto, helper
+    except ImportError:
+        return None
+    a = helper.make_tensor_value_info("a", TensorProto.FLOAT, [None, None])
+    b = helper.make_tensor_value_info("b", TensorProto.FLOAT, [None, None])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [None, None])
+    node = helper.make_node("Gemm", ["a", "b"], ["y"], transB=1)
+    graph = helper.make_graph([node], "similarity", [a, b], [y])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+    model.ir_version = min(model.ir_version, 9)
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = opts.inter_op_num_threads = 1
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    sess = ort.InferenceSession(model.SerializeToString(), opts,
+                                providers=["CPUExecutionProvider"])
+    buffers = threading.local()
+
+    def run(q: np.ndarray, m: np.ndarray) -> np.ndarray:
+        # a per-thread buffer reused across calls: fresh pages for a 4 MB product cost more
+        # than the product itself when caches are cold
+        size = q.shape[0] * m.shape[0]
+        buf = getattr(buffers, "out", None)
+        if buf is None or buf.size < size:
+            buf = buffers.out = np.empty(max(size, 1), np.float32)
+        out = buf[:size].reshape(q.shape[0], m.shape[0])
+        io = sess.io_binding()
+        io.bind_cpu_input("a", np.ascontiguousarray(q, np.float32))
+        io.bind_cpu_input("b", np.ascontiguousarray(m, np.float32))
+        io.bind_output("y", "cpu", 0, np.float32, out.shape, out.ctypes.data)
+        sess.run_with_iobinding(io)
+        return out
+
+    return run
+
+
+def _product():
+    with _LOCK:
+        if not _SESSION:
+            _SESSION.append(_build())
+    return _SESSION[0]
+
+
+def prepare() -> None:
+    """Import ONNX Runtime and build the product now (a few hundred ms, once per process),
+    so that the first query's match time does not carry it (LoopDetector calls this)."""
+    _product()
+
+
+def similarities(q: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """q (n, d) @ m (k, d).T in float32. The result may be a view of a per-thread buffer:
+    valid until this thread's next call (callers reduce it to pairs at once)."""
+    if q.shape[0] == 0 or m.shape[0] == 0:
+        return np.zeros((q.shape[0], m.shape[0]), np.float32)
+    product = _product()
+    if product is None:
+        return np.asarray(q, np.float32) @ np.asarray(m, np.float32).T
+    if q.shape[0] == 1:  # MLAS takes a vector path for one row, rounded differently: two
+        return product(np.repeat(q, 2, axis=0), m)[:1]  # rows keep rows independent
+    return product(q, m)
