@@ -147,8 +147,10 @@ def _row_search(src: np.ndarray, dst: np.ndarray, x: float, y: float, direction:
     score = cv2.matchTemplate(strip, patch, cv2.TM_CCOEFF_NORMED).ravel()  # D + 1 values
     k = int(np.argmax(score))
     best = float(score[k])
-    others = np.r_[score[: max(k - 2, 0)], score[k + 3:]]
-    if best < cfg.min_ncc or (others.size and others.max() > cfg.uniqueness * best):
+    # the best score outside the peak's +-2 (two slices: cheaper than joining them)
+    second = max((float(part.max()) for part in (score[: max(k - 2, 0)], score[k + 3:])
+                  if part.size), default=-np.inf)
+    if best < cfg.min_ncc or second > cfg.uniqueness * best:
         return float("nan"), best
     off = 0.0
     if 0 < k < len(score) - 1:  # parabola through the peak and its neighbours
