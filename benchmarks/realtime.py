@@ -6,7 +6,9 @@ composition as `fildslam run`) over
   run with a short non-search window (--kitti-psi, default 2 s) so that search, matching and
   RANSAC run on every frame as they do deep into a real sequence;
 - the 640x192 synthetic revisit town (--synthetic-frames, rendered once into a temporary
-  folder, or --world DIR), with its real loops, loop poses and graph corrections;
+  folder, or --world DIR), with its real loops, loop poses and graph corrections; at KITTI
+  resolution with --synthetic-size 1241x376 (the snippets have no revisits, so this is where
+  loop poses run at that size);
 for each CNN runtime side by side (torch and the fast one; OpenVINO also in bf16 / int8 with
 --precisions f32 bf16 int8), each (runtime, precision, data set) in its own
 process so thread pools and export caches never mix. Frame loading is part of the front half.
@@ -18,6 +20,7 @@ thread budget and the load average. Prints a table and writes benchmarks/results
 
     .venv/bin/python benchmarks/realtime.py [--runtimes torch openvino]
         [--precisions f32 bf16 int8] [--no-overlap] [--threads N] [--synthetic-frames 300]
+        [--synthetic-size 1241x376]
         [--world DIR] [--sets kitti synthetic]
         [--set detector.local_features=lazy] [--set run.cnn_threads=1] [--out FILE]
 """
@@ -124,11 +127,22 @@ def worker(spec: dict) -> dict:
     }
 
 
-def synthetic_world(frames: int, folder: Path) -> Path:
+def synthetic_world(frames: int, folder: Path, size: tuple[int, int] = (640, 192)) -> Path:
     from slam.datasets.synthetic import make_sequence, write_kitti_layout
 
-    return write_kitti_layout(make_sequence(n_frames=frames, seed=0, lidar=False), folder,
-                              workers=2)
+    seq = make_sequence(n_frames=frames, seed=0, width=size[0], height=size[1], lidar=False)
+    return write_kitti_layout(seq, folder, workers=2)
+
+
+def image_size(text: str) -> tuple[int, int]:
+    """'WxH' -> (W, H), both positive."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, got {text!r}") from None
+    if w <= 0 or h <= 0:
+        raise argparse.ArgumentTypeError(f"image size must be positive, got {text!r}")
+    return w, h
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -141,6 +155,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--kitti-psi", type=float, default=2.0)
     parser.add_argument("--synthetic-frames", type=int, default=600)
+    parser.add_argument("--synthetic-size", type=image_size, default=(640, 192),
+                        metavar="WxH", help="render the synthetic world at this size "
+                        "(1241x376: its loops and loop poses at KITTI resolution)")
     parser.add_argument("--world", type=Path, default=None, help="a KITTI-layout world to reuse")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="config override, e.g. detector.local_features=lazy")
@@ -155,8 +172,10 @@ def main(argv: list[str] | None = None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         world = args.world
         if world is None and "synthetic" in args.sets:
-            print(f"rendering a {args.synthetic_frames}-frame synthetic world ...", flush=True)
-            world = synthetic_world(args.synthetic_frames, Path(tmp) / "world")
+            print(f"rendering a {args.synthetic_frames}-frame synthetic world at "
+                  f"{args.synthetic_size[0]}x{args.synthetic_size[1]} ...", flush=True)
+            world = synthetic_world(args.synthetic_frames, Path(tmp) / "world",
+                                    args.synthetic_size)
         sets = [("kitti seq1", DATA / "kitti_stereo_snippets" / "seq1", "00", args.kitti_psi),
                 ("kitti seq2", DATA / "kitti_stereo_snippets" / "seq2", "00", args.kitti_psi),
                 ("synthetic", world, "00", None)]
