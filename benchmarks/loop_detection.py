@@ -14,9 +14,9 @@
 
 Run: .venv/bin/python benchmarks/loop_detection.py [--frames 52480] [--pipeline-frames 20]
 Writes benchmarks/results/loop_detection.json (--out FILE). Uses at most 2 threads. The
-float32 match product depends on OpenBLAS's kernels: the machine record says which ran
-(`openblas_kernels`, and `isa_limits` when OPENBLAS_CORETYPE chose them);
-results/loop_detection_openblas_auto.json is a run with OPENBLAS_CORETYPE unset.
+machine record names the OpenBLAS kernels that ran and any ISA-limiting variables
+(`openblas_kernels`, `isa_limits`); results/loop_detection_openblas_auto.json is a run of the
+earlier numpy product (commit 54fb90b) with OPENBLAS_CORETYPE unset (docs/RESULTS.md).
 """
 
 from __future__ import annotations

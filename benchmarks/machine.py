@@ -33,7 +33,6 @@ def cpu_info(cpuinfo: Path = Path("/proc/cpuinfo")) -> tuple[str, list[str]]:
     return model, [f for f in ISA_FLAGS if f in flags]
 
 
-
 ISA_LIMITS = ("ONEDNN_MAX_CPU_ISA", "OPENBLAS_CORETYPE", "OPENCV_CPU_DISABLE")
 """Environment variables that make OpenVINO / oneDNN, OpenBLAS and OpenCV use a smaller
 instruction set than the CPU has (to measure AVX2 code paths on an AVX-512 CPU)."""
@@ -64,8 +63,10 @@ def label(machine: dict) -> str:
     else:
         vec = "AVX2" if "avx2" in isa else "no AVX2"
     limits = machine.get("isa_limits") or {}
-    limited = f" (limited: {', '.join(f'{k}={v}' for k, v in limits.items())})" if limits else ""
-    return f"{machine.get('cpu_model', 'unknown')}, {machine.get('cpu_count')} cores, {vec}{limited}"
+    limited = ", ".join(f"{k}={v}" for k, v in limits.items())
+    limited = f" (limited: {limited})" if limited else ""
+    return (f"{machine.get('cpu_model', 'unknown')}, {machine.get('cpu_count')} cores, "
+            f"{vec}{limited}")
 
 
 if __name__ == "__main__":

@@ -52,9 +52,9 @@ class MatchingConfig(_Strict):
         "float32", description="similarity product: float32 (ONNX Runtime's Gemm, "
         "loopclosure/match_product.py) or int8 (ONNX Runtime's "
         "exact integer product, the rows its rounding could flip re-checked in float32: the "
-        "same pairs; loopclosure/match_int8.py). int8 matched faster on real features, not "
-        "at 52,480 frames with other work between queries (docs/RESULTS.md), so it is an "
-        "option")
+        "same pairs; loopclosure/match_int8.py). int8 had been faster on real features than "
+        "numpy's product; against ONNX Runtime's float32 product it is slower in every "
+        "measurement (docs/RESULTS.md), so it is an option")
 
 
 class RansacConfig(_Strict):

@@ -24,7 +24,7 @@ import threading
 
 import numpy as np
 
-from loopclosure.match_product import similarities
+from loopclosure.match_product import similarities, two_input_product
 
 _LOCK = threading.Lock()
 _SESSION: list = []  # [callable] once built, [None] when ONNX Runtime is not installed
@@ -33,42 +33,8 @@ _FLOAT_EPS = 2.0**-24
 
 def _build_product():
     """(uint8 query with zero point 128, int8 stored^T) -> int32 product, one thread."""
-    try:
-        import onnxruntime as ort
-        from onnx import TensorProto, helper
-    except ImportError:
-        return None
-    a = helper.make_tensor_value_info("a", TensorProto.UINT8, [None, None])
-    b = helper.make_tensor_value_info("b", TensorProto.INT8, [None, None])
-    y = helper.make_tensor_value_info("y", TensorProto.INT32, [None, None])
-    zero = helper.make_tensor("za", TensorProto.UINT8, [], [128])
-    graph = helper.make_graph([helper.make_node("MatMulInteger", ["a", "b", "za"], ["y"])],
-                              "int8_similarity", [a, b], [y], initializer=[zero])
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
-    model.ir_version = min(model.ir_version, 9)
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = opts.inter_op_num_threads = 1
-    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    sess = ort.InferenceSession(model.SerializeToString(), opts,
-                                providers=["CPUExecutionProvider"])
-    buffers = threading.local()
-
-    def run(qa: np.ndarray, mb: np.ndarray) -> np.ndarray:
-        # into a per-thread buffer that is reused, not a fresh one per call: the products are
-        # megabytes, and fresh pages cost more than the product itself when caches are cold
-        size = qa.shape[0] * mb.shape[1]
-        buf = getattr(buffers, "out", None)
-        if buf is None or buf.size < size:
-            buf = buffers.out = np.empty(max(size, 1), np.int32)
-        out = buf[:size].reshape(qa.shape[0], mb.shape[1])
-        io = sess.io_binding()
-        io.bind_cpu_input("a", np.ascontiguousarray(qa))
-        io.bind_cpu_input("b", np.ascontiguousarray(mb))
-        io.bind_output("y", "cpu", 0, np.int32, out.shape, out.ctypes.data)
-        sess.run_with_iobinding(io)
-        return out
-
-    return run
+    return two_input_product("MatMulInteger", "UINT8", "INT8", np.int32,
+                             lambda qa, mb: (qa.shape[0], mb.shape[1]), zero_point_a=128)
 
 
 def int8_product():

@@ -23,17 +23,30 @@ _LOCK = threading.Lock()
 _SESSION: list = []  # [callable] once built, [None] when ONNX Runtime is not installed
 
 
-def _build():
+def two_input_product(op: str, a_type: str, b_type: str, out_dtype, out_shape,
+                      zero_point_a: int | None = None, **attributes):
+    """A callable (a, b) -> the one-node ONNX graph `op` of two 2-D inputs on ONNX Runtime,
+    one thread, into a per-thread buffer reused across calls (fresh pages for a 4 MB product
+    cost more than the product itself when caches are cold): the result is valid until the
+    thread's next call. a_type / b_type: TensorProto names ("FLOAT", "UINT8", "INT8");
+    out_shape(a, b) -> the output's shape; zero_point_a: a constant third input (the uint8
+    zero point of MatMulInteger). None without ONNX Runtime."""
     try:
         import onnxruntime as ort
         from onnx import TensorProto, helper
     except ImportError:
         return None
-    a = helper.make_tensor_value_info("a", TensorProto.FLOAT, [None, None])
-    b = helper.make_tensor_value_info("b", TensorProto.FLOAT, [None, None])
-    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [None, None])
-    node = helper.make_node("Gemm", ["a", "b"], ["y"], transB=1)
-    graph = helper.make_graph([node], "similarity", [a, b], [y])
+    out_type = helper.np_dtype_to_tensor_dtype(np.dtype(out_dtype))
+    a = helper.make_tensor_value_info("a", getattr(TensorProto, a_type), [None, None])
+    b = helper.make_tensor_value_info("b", getattr(TensorProto, b_type), [None, None])
+    y = helper.make_tensor_value_info("y", out_type, [None, None])
+    inputs, initializers = ["a", "b"], []
+    if zero_point_a is not None:
+        inputs.append("za")
+        initializers.append(helper.make_tensor("za", getattr(TensorProto, a_type), [],
+                                               [zero_point_a]))
+    graph = helper.make_graph([helper.make_node(op, inputs, ["y"], **attributes)],
+                              f"{op}_product", [a, b], [y], initializer=initializers)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
     model.ir_version = min(model.ir_version, 9)
     opts = ort.SessionOptions()
@@ -43,22 +56,27 @@ def _build():
                                 providers=["CPUExecutionProvider"])
     buffers = threading.local()
 
-    def run(q: np.ndarray, m: np.ndarray) -> np.ndarray:
-        # a per-thread buffer reused across calls: fresh pages for a 4 MB product cost more
-        # than the product itself when caches are cold
-        size = q.shape[0] * m.shape[0]
+    def run(a_in: np.ndarray, b_in: np.ndarray) -> np.ndarray:
+        shape = out_shape(a_in, b_in)
+        size = shape[0] * shape[1]
         buf = getattr(buffers, "out", None)
         if buf is None or buf.size < size:
-            buf = buffers.out = np.empty(max(size, 1), np.float32)
-        out = buf[:size].reshape(q.shape[0], m.shape[0])
+            buf = buffers.out = np.empty(max(size, 1), out_dtype)
+        out = buf[:size].reshape(shape)
         io = sess.io_binding()
-        io.bind_cpu_input("a", np.ascontiguousarray(q, np.float32))
-        io.bind_cpu_input("b", np.ascontiguousarray(m, np.float32))
-        io.bind_output("y", "cpu", 0, np.float32, out.shape, out.ctypes.data)
+        io.bind_cpu_input("a", np.ascontiguousarray(a_in))
+        io.bind_cpu_input("b", np.ascontiguousarray(b_in))
+        io.bind_output("y", "cpu", 0, out_dtype, out.shape, out.ctypes.data)
         sess.run_with_iobinding(io)
         return out
 
     return run
+
+
+def _build():
+    """q (n, d) float32, m (k, d) float32 -> q @ m.T (Gemm with transB)."""
+    return two_input_product("Gemm", "FLOAT", "FLOAT", np.float32,
+                             lambda q, m: (q.shape[0], m.shape[0]), transB=1)
 
 
 def _product():
@@ -82,6 +100,7 @@ def similarities(q: np.ndarray, m: np.ndarray) -> np.ndarray:
     product = _product()
     if product is None:
         return np.asarray(q, np.float32) @ np.asarray(m, np.float32).T
+    q, m = np.asarray(q, np.float32), np.asarray(m, np.float32)
     if q.shape[0] == 1:  # MLAS takes a vector path for one row, rounded differently: two
         return product(np.repeat(q, 2, axis=0), m)[:1]  # rows keep rows independent
     return product(q, m)

@@ -6,11 +6,11 @@ Convention: F maps match points to epipolar lines in the query, x_query^T F x_ma
 (OpenCV's findFundamentalMat(p1, p2) satisfies p2^T F p1 = 0, so p1 = match, p2 = query).
 
 The matcher is a similarity product plus two row passes (argmax, max). `kernel` "float32"
-(default) is the float32 product (`match_product.py`: ONNX Runtime's Gemm); "int8" (`match_int8.py`) ONNX Runtime's exact int8
-product with a per-row rounding bound, re-checking in float32 the rows whose ratio test the
-rounding could flip, so both give the same pairs (benchmarks/match_kernels.py,
-match_screen.py and loop_detection.py time them; docs/RESULTS.md says where int8 is
-faster). Time is also saved by matching fewer candidates (detector.py) and by screening each
+(default) is the float32 product (`match_product.py`: ONNX Runtime's Gemm); "int8"
+(`match_int8.py`) ONNX Runtime's exact int8 product with a per-row rounding bound,
+re-checking in float32 the rows whose ratio test the rounding could flip, so both give the
+same pairs (benchmarks/match_kernels.py, match_screen.py and loop_detection.py time them;
+docs/RESULTS.md says which is faster where). Time is also saved by matching fewer candidates (detector.py) and by screening each
 candidate on a sample of the query's rows first (`screened_ratio_match`).
 
 Screening: the ratio test of a query row depends only on that row's similarities, so the
