@@ -62,6 +62,25 @@ def occupied_cells(points: np.ndarray, image_size: tuple[int, int],
     return int(np.unique(iy * nx + ix).size)
 
 
+def even_subset(points: np.ndarray, image_size: tuple[int, int], cap: int,
+                grid: tuple[int, int] = (8, 8)) -> np.ndarray:
+    """Sorted indices of at most `cap` of the (N, 2) pixel points, spread over a grid (columns,
+    rows) of the W x H image: round robin over the cells, each cell's points in their given
+    order. All of them when N <= cap."""
+    n = len(points)
+    if n <= cap:
+        return np.arange(n)
+    (w, h), (nx, ny) = image_size, grid
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    ix = np.clip((pts[:, 0] * nx / w).astype(int), 0, nx - 1)
+    iy = np.clip((pts[:, 1] * ny / h).astype(int), 0, ny - 1)
+    cell = iy * nx + ix
+    order = np.argsort(cell, kind="stable")
+    cells = cell[order]
+    rank = np.arange(n) - np.searchsorted(cells, cells)  # position within its cell
+    return np.sort(order[np.lexsort((cells, rank))][:cap])
+
+
 @dataclass(frozen=True)
 class FundamentalMatches:
     """ORB pairs between a query and a match image and the fundamental matrix fitted to them.

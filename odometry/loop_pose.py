@@ -65,6 +65,7 @@ from odometry.lidar import align_scans, voxel_centroids
 from odometry.loop_config import LoopPoseConfig, elapsed_ms, rejected_pose
 from odometry.loop_matching import (
     epipolar_distance,
+    even_subset,
     extra_matches,
     occupied_cells,
     pose_fundamental,
@@ -196,6 +197,9 @@ def _stereo_pose(qi: int, mi: int, kq: np.ndarray, km: np.ndarray, K: np.ndarray
                  F: np.ndarray | None, cfg: LoopPoseConfig, timings: dict,
                  pairs: str = "keypoint pairs", offset: np.ndarray | None = None) -> LoopPose:
     t0 = time.perf_counter()
+    if cfg.max_stereo_points is not None:
+        keep = even_subset(km, match_left.shape[1::-1], cfg.max_stereo_points)
+        kq, km = kq[keep], km[keep]
     ur = stereo_right_x(match_left, match_right, km, cfg)
     if offset is not None:
         ur = correct_right_x(ur, offset, K, km[:, 1])

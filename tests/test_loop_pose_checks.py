@@ -9,7 +9,12 @@ from conftest import shared_path
 
 from odometry.geometry import se3_exp, se3_inverse, so3_log
 from odometry.loop_config import LoopPoseConfig
-from odometry.loop_matching import occupied_cells, orb_fundamental_matches, pose_fundamental
+from odometry.loop_matching import (
+    even_subset,
+    occupied_cells,
+    orb_fundamental_matches,
+    pose_fundamental,
+)
 from odometry.loop_pose import estimate_loop_pose, refine_with_icp, structure_fitness
 from odometry.types import LoopPose
 
@@ -260,3 +265,36 @@ def test_kitti_pairs_36m_apart_still_pass(kitti_seq1):
         assert lp.ok, (q, lp.reason)
         rot, trans = errors(lp.T_match_query, se3_inverse(fm.gt_pose) @ fq.gt_pose)
         assert rot < 0.5 and trans < 0.15, (q, rot, trans)
+
+
+def test_even_subset_caps_and_spreads_the_pairs():
+    """At most `cap` points, every occupied cell kept while the cap allows one each, the
+    densest cells trimmed first; all points (in order) below the cap."""
+    rng = np.random.default_rng(4)
+    dense = rng.uniform([0, 0], [160, 120], (900, 2))  # one corner of a 640 x 480 image
+    sparse = rng.uniform([0, 0], [640, 480], (100, 2))
+    pts = np.vstack([dense, sparse])
+    keep = even_subset(pts, (640, 480), 200)
+    assert len(keep) == 200 and np.all(np.diff(keep) > 0)
+    assert occupied_cells(pts[keep], (640, 480), (8, 8)) == occupied_cells(pts, (640, 480), (8, 8))
+    assert np.mean(keep >= 900) > 0.3  # the sparse points are not crowded out (10 % of input)
+    assert np.array_equal(even_subset(pts, (640, 480), 200), keep)  # deterministic
+    assert np.array_equal(even_subset(pts[:150], (640, 480), 200), np.arange(150))
+
+
+def test_capping_the_stereo_pairs_keeps_the_pose_right(town_pair):
+    """max_stereo_points caps the pairs PnP triangulates: with the pairs of the rendered
+    pair capped at 60 (of several hundred) the pose is still right against the ground truth,
+    PnP runs on those 60 at most, and without a cap every pair is measured."""
+    _, _, orb, gt, K, stereo = town_pair
+    kw = {"F": orb.F, **stereo}
+    assert len(orb.query) > 200
+    full = estimate_loop_pose(14, 10, orb.query, orb.match, K,
+                              config=LoopPoseConfig(max_stereo_points=None), **kw)
+    capped = estimate_loop_pose(14, 10, orb.query, orb.match, K,
+                                config=LoopPoseConfig(max_stereo_points=60), **kw)
+    assert full.ok and capped.ok, (full.reason, capped.reason)
+    assert capped.n_points <= 60 < full.n_points
+    for lp in (full, capped):
+        rot, trans = errors(lp.T_match_query, gt)
+        assert rot < 0.5 and trans < 0.1, (rot, trans)
