@@ -206,8 +206,8 @@ def align_scans(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, *, v
 def voxel_centroids(xyz: np.ndarray, voxel: float) -> np.ndarray:
     """(M, 3) centroids of the points in each occupied cell of a `voxel`-metre grid, cells in
     lexicographic (x, y, z) order: np.unique(cells, axis=0)'s, through one packed int64 key
-    per point (21 bits per axis) where the cells span less than 2**21 per axis, which sorts
-    about 8x faster than the row-wise unique (a 114k-point scan: 62 ms)."""
+    per point (21 bits per axis) where the cells span less than 2**21 per axis: a 1-D sort,
+    several times faster than the row-wise unique (docs/RESULTS.md, "Demo")."""
     if len(xyz) == 0:
         return np.zeros((0, 3))
     cells = np.floor(xyz / voxel).astype(np.int64)

@@ -23,8 +23,8 @@ class LoopPoseConfig(BaseModel):
     min_points: int = Field(20, ge=6)  # 3-D points needed before PnP
     # Pairs triangulated for PnP: at most this many, spread over the match image (an 8 x 8
     # grid, round robin; None: all). The stereo block matching of each pair is most of a
-    # loop pose's time (about 1200 ORB pairs per loop at KITTI size: 63 of 90 ms), and PnP
-    # needs far fewer. Set before measuring; checked on the select towns (docs/RESULTS.md).
+    # loop pose's time when ORB gives many pairs, and PnP needs far fewer. Set before
+    # measuring; checked on the select towns (docs/RESULTS.md, "loops at KITTI resolution").
     max_stereo_points: PositiveInt | None = 500
     min_inliers: int = Field(15, ge=6)  # PnP inliers needed
     reproj_threshold_px: float = Field(3.0, gt=0)
