@@ -20,31 +20,23 @@ max) run on the int32 product itself.
 
 from __future__ import annotations
 
+import functools
 import threading
 
 import numpy as np
 
 from loopclosure.match_product import similarities, two_input_product
 
-_LOCK = threading.Lock()
-_SESSION: list = []  # [callable] once built, [None] when ONNX Runtime is not installed
 _FLOAT_EPS = 2.0**-24
 
 
-def _build_product():
-    """(uint8 query with zero point 128, int8 stored^T) -> int32 product, one thread."""
-    return two_input_product("MatMulInteger", "UINT8", "INT8", np.int32,
-                             lambda qa, mb: (qa.shape[0], mb.shape[1]), zero_point_a=128)
-
-
+@functools.cache
 def int8_product():
     """The product as a callable (uint8 (n, d) with zero point 128, int8 (d, k)) -> int32
-    (n, k), or None without ONNX Runtime; built once per process. The result is a view of a
-    per-thread buffer, valid until the thread's next call."""
-    with _LOCK:
-        if not _SESSION:
-            _SESSION.append(_build_product())
-    return _SESSION[0]
+    (n, k), one thread, or None without ONNX Runtime; built once per process. The result is
+    a view of a per-thread buffer, valid until the thread's next call."""
+    return two_input_product("MatMulInteger", "UINT8", "INT8", np.int32,
+                             lambda qa, mb: (qa.shape[0], mb.shape[1]), zero_point_a=128)
 
 
 def int8_available() -> bool:

@@ -15,12 +15,10 @@ one-row product differently (a vector path), so one row is computed as two.
 
 from __future__ import annotations
 
+import functools
 import threading
 
 import numpy as np
-
-_LOCK = threading.Lock()
-_SESSION: list = []  # [callable] once built, [None] when ONNX Runtime is not installed
 
 
 def two_input_product(op: str, a_type: str, b_type: str, out_dtype, out_shape,
@@ -73,17 +71,12 @@ def two_input_product(op: str, a_type: str, b_type: str, out_dtype, out_shape,
     return run
 
 
-def _build():
-    """q (n, d) float32, m (k, d) float32 -> q @ m.T (Gemm with transB)."""
+@functools.cache
+def _product():
+    """q (n, d) float32, m (k, d) float32 -> q @ m.T (Gemm with transB), built once per
+    process; None without ONNX Runtime."""
     return two_input_product("Gemm", "FLOAT", "FLOAT", np.float32,
                              lambda q, m: (q.shape[0], m.shape[0]), transB=1)
-
-
-def _product():
-    with _LOCK:
-        if not _SESSION:
-            _SESSION.append(_build())
-    return _SESSION[0]
 
 
 def prepare() -> None:

@@ -10,8 +10,9 @@ The matcher is a similarity product plus two row passes (argmax, max). `kernel` 
 (`match_int8.py`) ONNX Runtime's exact int8 product with a per-row rounding bound,
 re-checking in float32 the rows whose ratio test the rounding could flip, so both give the
 same pairs (benchmarks/match_kernels.py, match_screen.py and loop_detection.py time them;
-docs/RESULTS.md says which is faster where). Time is also saved by matching fewer candidates (detector.py) and by screening each
-candidate on a sample of the query's rows first (`screened_ratio_match`).
+docs/RESULTS.md says which is faster where). Time is also saved by matching fewer candidates
+(detector.py) and by screening each candidate on a sample of the query's rows first
+(`screened_ratio_match`).
 
 Screening: the ratio test of a query row depends only on that row's similarities, so the
 matches of a random subset of rows are exactly the full result's matches on those rows. A

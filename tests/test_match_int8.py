@@ -155,7 +155,7 @@ def test_kernel_names_and_a_missing_onnxruntime(monkeypatch):
         match_int8.resolve_kernel("auto")
     with pytest.raises(ValueError):
         MatchingConfig(kernel="fp16")
-    monkeypatch.setattr(match_int8, "_SESSION", [None])  # as if onnxruntime were absent
+    monkeypatch.setattr(match_int8, "int8_product", lambda: None)  # as if onnxruntime were absent
     with pytest.raises(RuntimeError, match="onnxruntime"):
         ratio_match(np.eye(4, dtype=np.float32), np.eye(4, dtype=np.float32), kernel="int8")
     assert match_int8.resolve_kernel("float32") == "float32"

@@ -41,7 +41,7 @@ def test_rows_are_independent_bit_for_bit():
 
 
 def test_without_onnx_runtime_numpy_computes_it(monkeypatch):
-    monkeypatch.setattr(mp, "_SESSION", [None])
+    monkeypatch.setattr(mp, "_product", lambda: None)
     q, m = _unit(30, 40, 5), _unit(20, 40, 6)
     assert np.array_equal(similarities(q, m), q @ m.T)
 
