@@ -3,8 +3,8 @@
 The detector-level choice (benchmarks/detector_splits.py) counts recall at 100 % precision;
 what the product delivers is the corrected trajectory. For each select town (synthetic
 seeds 3-6, 600 frames, stereo + LiDAR, as `make demo` renders) `fildslam run` runs with the
-default SlamConfig and `detector.acceptance.rule` set to `inliers` (tau 30) and to
-`relative` (alpha 0.3); recorded: odometry and corrected ATE, loops accepted.
+default SlamConfig and `detector.acceptance.rule` set to `inliers` (tau 30), `relative`
+(relative_alpha) and `coverage` (min_cells); recorded: odometry and corrected ATE, loops accepted.
 
 Usage: .venv/bin/python benchmarks/acceptance_ate.py [--work /tmp/fildslam_acceptance]
 Prints a table and writes benchmarks/results/acceptance_ate.json.
@@ -29,7 +29,7 @@ from slam.run_folder import atomic_write_text
 
 RESULTS = REPO / "benchmarks" / "results" / "acceptance_ate.json"
 SELECT_SEEDS = (3, 4, 5, 6)
-RULES = ("inliers", "relative")
+RULES = ("inliers", "relative", "coverage")
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -38,6 +38,7 @@ import argparse
 import hashlib
 import json
 import platform
+import re
 import sys
 import time
 from pathlib import Path
@@ -48,7 +49,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from loopclosure.acceptance import log10_nfa
+from loopclosure.acceptance import log10_nfa, pair_inlier_cells
 from loopclosure.config import NFA_MIN_INLIERS, DetectorConfig
 from loopclosure.decision import relative_tau
 from loopclosure.detector import LoopDetector
@@ -62,7 +63,9 @@ RESULTS = Path(__file__).resolve().parent / "results" / "detector_splits.json"
 PRECISION_RESULTS = RESULTS.with_name("detector_splits_precision.json")
 DEFAULT_HEADS = (Path(__file__).resolve().parents[1] / "loopclosure" / "weights"
                  / "efficientnet_lite0_heads.pt")
+SYNTHETIC_SIZE = (640, 192)
 TAUS = list(range(8, 121, 2))
+CELLS = list(range(1, 41))
 NFAS = [float(x) for x in np.arange(-40, 10.5, 1.0)]
 ALPHAS = [round(float(a), 2) for a in np.arange(0.05, 1.51, 0.05)]
 
@@ -94,40 +97,45 @@ def _run_sequence(images, times, cfg: DetectorConfig, fps: float) -> list[dict]:
         rows.append({"query": i, "size": [int(img.shape[1]), int(img.shape[0])],
                      "reference_inliers": r.reference_inliers,
                      "candidates": [[int(c.index), float(c.similarity), int(c.n_matches),
-                                     int(c.n_inliers)] for c in r.candidates]})
+                                     int(c.n_inliers), int(c.n_inlier_cells)]
+                                    for c in r.candidates]})
     return rows
 
 
-def gather_synthetic(seed: int, cfg: DetectorConfig, work: Path) -> dict:
+def gather_synthetic(seed: int, cfg: DetectorConfig, work: Path,
+                     size: tuple[int, int] = SYNTHETIC_SIZE) -> dict:
     from slam.datasets.factory import load_sequence
     from slam.datasets.synthetic.write import synth_command
 
-    root = work / f"seed{seed}"
+    root = work / (f"seed{seed}" if size == SYNTHETIC_SIZE else f"seed{seed}_{size[0]}x{size[1]}")
     if not (root / "poses" / "00.txt").is_file():
-        synth_command(root, frames=600, seed=seed, lidar=False, progress=False)
+        synth_command(root, frames=600, seed=seed, width=size[0], height=size[1], lidar=False,
+                      progress=False)
     seq = load_sequence("kitti", root, sequence="00")
     gt = np.load(root / "loops" / "00.npy", allow_pickle=False)
     rows = _run_sequence([seq[i].left for i in range(len(seq))], seq.timestamps, cfg, seq.fps)
     data = {"rows": rows, "gt_pairs": np.argwhere(gt > 0).tolist(), "n": len(seq)}
-    data["covisible"] = covisible_candidates(seed, data)
+    data["covisible"] = covisible_candidates(seed, data, size)
     return data
 
 
-def covisible_candidates(seed: int, data: dict) -> list[list]:
+def covisible_candidates(seed: int, data: dict,
+                         size: tuple[int, int] = SYNTHETIC_SIZE) -> list[list]:
     """[query, match, fraction] of every verified candidate outside the GT rule that sees
     at least COVISIBLE_FRACTION of the query's view (slam/datasets/synthetic/covisibility.py).
-    The world is rebuilt from its seed; its GT must be the gathered one."""
+    The world is rebuilt from its seed at its image size; its GT must be the gathered one."""
     from slam.datasets.synthetic import make_sequence
     from slam.datasets.synthetic.covisibility import COVISIBLE_FRACTION, Covisibility
 
-    seq = make_sequence(n_frames=data["n"], seed=seed, lidar=False)
+    seq = make_sequence(n_frames=data["n"], seed=seed, width=size[0], height=size[1],
+                        lidar=False)
     if np.argwhere(seq.loop_matrix > 0).tolist() != data["gt_pairs"]:
         raise ValueError(f"synthetic seed {seed}: the rebuilt world's GT loops differ from "
                          "the gathered ones (another world version?)")
     cov, gt = Covisibility(seq), {tuple(p) for p in data["gt_pairs"]}
     out = []
     for row in data["rows"]:
-        for idx, _sim, _n, k in row["candidates"]:
+        for idx, _sim, _n, k, *_cells in row["candidates"]:
             if k > 0 and (row["query"], idx) not in gt:
                 frac = cov.fraction(row["query"], idx)
                 if frac >= COVISIBLE_FRACTION:
@@ -167,10 +175,19 @@ def gather_euroc(cfg: DetectorConfig) -> dict:
     pairs = []
     for a, b, true in [(0, 1, 1), (2, 3, 1), (0, 2, 0), (0, 3, 0), (1, 2, 0), (1, 3, 0)]:
         v = verify(feats[b], feats[a], cfg.matching, cfg.ransac, cfg.seed)
+        cells = pair_inlier_cells(v.matches[v.inliers], feats[b].keypoints,
+                                  feats[a].keypoints, cfg.acceptance.coverage_grid)
         pairs.append({"query": b, "match": a, "true": true, "matches": v.n_matches,
-                      "inliers": v.n_inliers, "size": [int(imgs[b].shape[1]),
-                                                       int(imgs[b].shape[0])]})
+                      "inliers": v.n_inliers, "cells": cells,
+                      "size": [int(imgs[b].shape[1]), int(imgs[b].shape[0])]})
     return {"pairs": pairs}
+
+
+def compact_json(data: dict) -> str:
+    """Indented JSON with each curve point on one line (the file stays under 2 MB)."""
+    text = json.dumps(data, indent=1)
+    return re.sub(r"\{\n\s+(\"threshold\"[^{}]*?)\n\s+\}",
+                  lambda m: "{" + re.sub(r",\n\s+", ", ", m.group(1)) + "}", text) + "\n"
 
 
 def file_sha256(path: Path) -> str:
@@ -178,13 +195,15 @@ def file_sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def score(rule: str, n: int, k: int, size, threshold_px: float) -> float:
-    """Larger is more confident: inliers (rules inliers, relative), or -log10 NFA (with the
-    rule's inlier floor)."""
+def score(rule: str, n: int, k: int, size, threshold_px: float, cells: int = 0) -> float:
+    """Larger is more confident: inliers (rules inliers, relative), -log10 NFA or the
+    inliers' grid cells (coverage), the last two with the rules' inlier floor."""
     if rule in ("inliers", "relative"):
         return float(k)
     if k < NFA_MIN_INLIERS:
         return -np.inf
+    if rule == "coverage":
+        return float(cells)
     return -log10_nfa(n, k, size[0], size[1], threshold_px)
 
 
@@ -193,8 +212,10 @@ def _best(row: dict, rule: str, threshold_px: float) -> tuple[int, float]:
     verified = [c for c in row["candidates"] if c[3] > 0]
     if not verified:
         return -1, -np.inf
-    idx, _sim, n, k = max(verified, key=lambda c: c[3])
-    return idx, score(rule, n, k, row["size"], threshold_px)
+    idx, _sim, n, k, *cells = max(verified, key=lambda c: c[3])
+    if rule == "coverage" and not cells:
+        raise ValueError("coverage rule: candidates gathered without their inlier cells")
+    return idx, score(rule, n, k, row["size"], threshold_px, *cells)
 
 
 def evaluate_sequence(data: dict, rule: str, thresholds: list[float], threshold_px: float,
@@ -244,8 +265,8 @@ def evaluate_sequence(data: dict, rule: str, thresholds: list[float], threshold_
 def evaluate_pairs(data: dict, rule: str, thresholds: list[float], threshold_px: float) -> dict:
     out = []
     for thr in thresholds:
-        acc = [score(rule, p["matches"], p["inliers"], p["size"], threshold_px) >= thr
-               for p in data["pairs"]]
+        acc = [score(rule, p["matches"], p["inliers"], p["size"], threshold_px,
+                     p.get("cells", 0)) >= thr for p in data["pairs"]]
         tp = sum(a and p["true"] for a, p in zip(acc, data["pairs"], strict=True))
         fp = sum(a and not p["true"] for a, p in zip(acc, data["pairs"], strict=True))
         out.append({"threshold": thr, "tp": tp, "fp": fp,
@@ -256,9 +277,19 @@ def evaluate_pairs(data: dict, rule: str, thresholds: list[float], threshold_px:
             "max_fp": max(o["fp"] for o in out)}
 
 
+def synthetic_item(name: str) -> tuple[int, tuple[int, int]]:
+    """'synthetic/seed3' -> (3, (640, 192)); 'synthetic/seed3@320x96' -> (3, (320, 96))."""
+    seed, _, size = name.removeprefix("synthetic/seed").partition("@")
+    if not size:
+        return int(seed), SYNTHETIC_SIZE
+    w, h = size.split("x")
+    return int(seed), (int(w), int(h))
+
+
 def gather(name: str, cfg: DetectorConfig, work: Path) -> dict:
     if name.startswith("synthetic/seed"):
-        return gather_synthetic(int(name.removeprefix("synthetic/seed")), cfg, work)
+        seed, size = synthetic_item(name)
+        return gather_synthetic(seed, cfg, work, size)
     if name.startswith("vpr_corridor/"):
         return gather_vpr(name.split("/")[1], cfg)
     if name == "kitti_snippets/seq2":
@@ -273,7 +304,8 @@ def evaluate(name: str, data: dict, threshold_px: float) -> dict:
     truth (`inliers_covisible`, `nfa_covisible`)."""
     fn = evaluate_pairs if "pairs" in data else evaluate_sequence
     out = {"inliers": fn(data, "inliers", TAUS, threshold_px),
-           "nfa": fn(data, "nfa", [-x for x in NFAS], threshold_px)}
+           "nfa": fn(data, "nfa", [-x for x in NFAS], threshold_px),
+           "coverage": fn(data, "coverage", CELLS, threshold_px)}
     if "pairs" not in data and all("reference_inliers" in r for r in data["rows"]):
         out["relative"] = evaluate_sequence(data, "relative", ALPHAS, threshold_px)
     if "covisible" in data:
@@ -281,6 +313,8 @@ def evaluate(name: str, data: dict, threshold_px: float) -> dict:
                                                      covisible=True)
         out["nfa_covisible"] = evaluate_sequence(data, "nfa", [-x for x in NFAS],
                                                  threshold_px, covisible=True)
+        out["coverage_covisible"] = evaluate_sequence(data, "coverage", CELLS, threshold_px,
+                                                      covisible=True)
         if "relative" in out:
             out["relative_covisible"] = evaluate_sequence(data, "relative", ALPHAS,
                                                           threshold_px, covisible=True)
@@ -295,34 +329,33 @@ def _at_and_best(block: dict, tau: float) -> tuple[dict, dict | None]:
 
 
 def markdown_table(run: dict, cfg: DetectorConfig) -> str:
-    """One row per set: recall and precision (towns: also with the co-visible truth) at the
-    default fixed tau, the recall at 100 % precision of the tau sweep, and the relative rule
-    at its alpha beside it (a set without reference frames, the EuRoC pairs, is held to tau
-    by that rule)."""
-    tau, alpha = cfg.min_inliers, cfg.acceptance.relative_alpha
-    header = (f"| set | split | tau = {tau:g}: recall | precision (co-visible truth) | recall "
-              "at 100 % P (loosest tau; towns: co-visible truth) | relative rule, alpha = "
-              f"{alpha:g}: recall, precision (co-visible truth) |")
-    lines = [header, "|---|---|---|---|---|---|"]
+    """One row per set: recall and precision at the default operating point (the coverage
+    rule at min_cells) and the recall at 100 % precision of its sweep, then the same for the
+    paper's fixed tau (towns: precision with the co-visible truth, the GT rule's in
+    brackets; recall at 100 % P with the co-visible truth)."""
+    cells, tau = cfg.acceptance.min_cells, cfg.min_inliers
+    header = (f"| set | split | coverage >= {cells} cells: recall | precision | recall at "
+              f"100 % P (loosest cells) | tau = {tau}: recall | precision | recall at 100 % P "
+              "(loosest tau) |")
+    lines = [header, "|---|---|---|---|---|---|---|---|"]
 
-    def cells(r: dict, name: str, threshold: float) -> tuple[str, str, str]:
-        block = r.get(name, r["inliers"])
-        at, best = _at_and_best(block, threshold if name in r else tau)
-        cov = r.get(f"{name}_covisible")
+    def cells_of(r: dict, rule: str, threshold: float) -> list[str]:
+        block = r[rule]
+        at, best = _at_and_best(r.get(f"{rule}_covisible", block), threshold)
         prec = f"{at['precision']:.3f}"
-        if cov is not None:  # the towns: precision and best recall with the co-visible truth
-            cov_at, best = _at_and_best(cov, threshold)
-            prec += f" ({cov_at['precision']:.3f})"
+        if f"{rule}_covisible" in r:
+            gt_at, _ = _at_and_best(block, threshold)
+            prec += f" ({gt_at['precision']:.3f})"
         if block["n_gt_queries"] == 0:
-            return "negatives only", prec + f", {at['fp']} false loops", "-"
+            return ["negatives only", f"{prec}, {at['fp']} false loops", "-"]
         r100 = (f"{best['recall']:.3f} ({best['threshold']:g})" if best and best["recall"]
                 else "0.000")
-        return f"{at['recall']:.3f}", prec, r100
+        return [f"{at['recall']:.3f}", prec, r100]
 
-    for name, r in run["results"].items():
-        rec, prec, r100 = cells(r, "inliers", tau)
-        r_rec, r_prec, _ = cells(r, "relative", alpha)
-        lines.append(f"| {name} | {r['split']} | {rec} | {prec} | {r100} | {r_rec}, {r_prec} |")
+    order = {item.name: k for k, item in enumerate(ITEMS)}
+    for name, r in sorted(run["results"].items(), key=lambda kv: order.get(kv[0], len(order))):
+        row = [name, r["split"], *cells_of(r, "coverage", cells), *cells_of(r, "inliers", tau)]
+        lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 
 
@@ -366,8 +399,8 @@ def main(argv: list[str] | None = None) -> dict:
         cache = json.loads(args.cache.read_text())
     for name in names:
         if name in cache and name.startswith("synthetic/seed") and "covisible" not in cache[name]:
-            seed = int(name.removeprefix("synthetic/seed"))  # a cache gathered before it
-            cache[name]["covisible"] = covisible_candidates(seed, cache[name])
+            seed, size = synthetic_item(name)  # a cache gathered before it
+            cache[name]["covisible"] = covisible_candidates(seed, cache[name], size)
         if name not in cache:
             t0 = time.perf_counter()
             cache[name] = gather(name, cfg, args.work)
@@ -375,8 +408,8 @@ def main(argv: list[str] | None = None) -> dict:
             if args.cache is not None:
                 atomic_write_text(args.cache, json.dumps(cache))
     results = {name: evaluate(name, cache[name], cfg.ransac.threshold_px) for name in names}
-    for rule in ("inliers", "nfa", "relative", "inliers_covisible", "nfa_covisible",
-                 "relative_covisible"):
+    for rule in ("inliers", "nfa", "relative", "coverage", "inliers_covisible",
+                 "nfa_covisible", "relative_covisible", "coverage_covisible"):
         print(f"\nrule {rule}: recall at 100 % precision per set")
         for name in names:
             if rule not in results[name]:
@@ -400,7 +433,7 @@ def main(argv: list[str] | None = None) -> dict:
     run["results"].update({name: {"split": split_of(name), **results[name]} for name in names})
     saved["runs"][label] = run
     saved["machine"] = platform.platform()
-    atomic_write_text(results_file, json.dumps(saved, indent=1) + "\n")
+    atomic_write_text(results_file, compact_json(saved))
     print(f"wrote {results_file} ({label})")
     result = run
     return result

@@ -11,11 +11,19 @@ D and A the query image's diagonal and area (alpha: the chance that a random poi
 band of width 2t across the image), 3 (n - 7) C(n, k) C(k, 7) the number of models and inlier
 sets RANSAC could have picked. A candidate is accepted when log10 NFA <= `max_log10_nfa`
 (0: at most one such coincidence expected among all tests, the a-contrario convention).
+
+The coverage rule asks where the inliers are instead of how many: the cells of a G x G grid
+over each image that hold at least one inlier, the smaller count of the two images. A
+revisit matches the scene across the view; a look-alike (a zebra crossing, a parked car, a
+repeated facade) matches one object, in a few cells however many inliers it has. The grid
+divides the image, not pixels, so the count means the same at any resolution.
 """
 
 from __future__ import annotations
 
 from math import lgamma, log, sqrt
+
+import numpy as np
 
 MIN_SAMPLE = 7  # points of the F sample
 
@@ -53,3 +61,43 @@ def significance(n_matches: int, n_inliers: int, width: int, height: int,
     """-log10 NFA: larger is more significant (a score for PR sweeps)."""
     return -log10_nfa(n_matches, n_inliers, width, height, threshold_px)
 
+
+def occupied_cells(points: np.ndarray, extent: tuple[float, float], grid: int) -> int:
+    """Cells of a grid x grid division of [0, W) x [0, H) holding at least one point."""
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    if not len(pts):
+        return 0
+    w, h = extent
+    if not (w > 0 and h > 0) or grid < 1:
+        raise ValueError(f"occupied_cells: need a positive extent and grid, got {extent}, {grid}")
+    cx = np.clip(np.floor(pts[:, 0] * grid / w), 0, grid - 1).astype(np.int64)
+    cy = np.clip(np.floor(pts[:, 1] * grid / h), 0, grid - 1).astype(np.int64)
+    return int(np.unique(cy * grid + cx).size)
+
+
+def inlier_cells(query_points: np.ndarray, match_points: np.ndarray,
+                 query_extent: tuple[float, float], match_extent: tuple[float, float],
+                 grid: int) -> int:
+    """The coverage rule's score: occupied cells of the inliers, the smaller of the two
+    images (query_points[i] <-> match_points[i])."""
+    return min(occupied_cells(query_points, query_extent, grid),
+               occupied_cells(match_points, match_extent, grid))
+
+
+def keypoint_extent(keypoints: np.ndarray) -> tuple[int, int]:
+    """(W, H) covered by (N, 2) keypoints; (1, 1) without any."""
+    kp = np.asarray(keypoints, np.float64).reshape(-1, 2)
+    if not len(kp):
+        return 1, 1
+    return int(np.ceil(kp[:, 0].max())) + 1, int(np.ceil(kp[:, 1].max())) + 1
+
+
+def pair_inlier_cells(pairs: np.ndarray, query_keypoints: np.ndarray,
+                      match_keypoints: np.ndarray, grid: int) -> int:
+    """`inlier_cells` of (K, 2) inlier index pairs (query feature, match feature), each
+    image's grid over its keypoints' extent (the image size is not stored with a frame)."""
+    kq = np.asarray(query_keypoints, np.float64).reshape(-1, 2)
+    km = np.asarray(match_keypoints, np.float64).reshape(-1, 2)
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    return inlier_cells(kq[pairs[:, 0]], km[pairs[:, 1]], keypoint_extent(kq),
+                        keypoint_extent(km), grid)

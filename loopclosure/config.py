@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from loopclosure.features import FeatureConfig
 
 NFA_MIN_INLIERS = 12
+MIN_INLIER_CELLS = 11
 
 RansacMethod = Literal["FM_RANSAC", "FM_LMEDS", "USAC_DEFAULT", "USAC_MAGSAC", "USAC_ACCURATE"]
 
@@ -163,30 +164,41 @@ class TemporalConfig(_Strict):
 class AcceptanceConfig(_Strict):
     """When a verified candidate counts as a loop (loopclosure/acceptance.py)."""
 
-    rule: Literal["inliers", "nfa", "relative"] = Field(
+    rule: Literal["inliers", "nfa", "relative", "coverage"] = Field(
         "inliers", description="inliers: at least min_inliers (the paper's tau); relative: "
         "tau scaled to the camera's own same-place inliers (relative_alpha below; never "
         "stricter than tau; preset `relative`); nfa: the a-contrario significance of the "
-        "inliers given the matches and the image size. On the select split (towns: "
-        "co-visible truth) relative at alpha 0.3 recalls one seed-3 query more than inliers "
-        "and nfa at their loosest parameters with precision 1.0, but its loop-corrected ATE "
-        "over the select towns is not lower (benchmarks/acceptance_ate.py), so inliers stays; "
-        "nfa at its a-contrario default 0 accepts junction look-alikes (docs/RESULTS.md, "
-        "benchmarks/detector_splits.py)")
+        "inliers given the matches and the image size; coverage: at least min_inliers "
+        "inliers spread over min_cells cells of a coverage_grid grid in both images (preset "
+        "`coverage`). On the select split (towns at 320x96, 640x192 and 1241x376 with the "
+        "co-visible truth, the corridor) coverage and relative at their loosest parameters "
+        "with precision 1.0 recall more than inliers (most at 320x96, where tau 30 loses "
+        "2.5-3.3 %), but neither lowers the loop-corrected ATE of the select towns "
+        "(benchmarks/acceptance_ate.py), so inliers stays; nfa at its a-contrario default 0 "
+        "accepts junction look-alikes (docs/RESULTS.md, benchmarks/detector_splits.py)")
     max_log10_nfa: float = Field(
         0.0, description="nfa rule: accept when log10 NFA <= this (0 = at most one chance "
         "match expected, the a-contrario convention; not tuned)")
     min_inliers: int = Field(
-        NFA_MIN_INLIERS, ge=8, description="nfa and relative rules: inlier floor (nfa: also "
-        "the RANSAC pre-check and early-stop reference in place of tau)")
+        NFA_MIN_INLIERS, ge=8, description="nfa, relative and coverage rules: inlier floor "
+        "(nfa, coverage: also the RANSAC pre-check and early-stop reference in place of tau)")
     relative_alpha: float = Field(
-        0.3, gt=0, description="relative rule (the loosest alpha of the sweep 0.05-1.5 with "
-        "precision 1.0 on every select set; 0.25 admits 2 look-alikes on seed 4): a query "
+        0.55, gt=0, description="relative rule (the loosest alpha of the sweep 0.05-1.5 with "
+        "precision 1.0 on every select set; 0.5 admits a look-alike at 320x96): a query "
         "needs max(min_inliers, min(tau, alpha x k_ref)) inliers, k_ref its inliers against "
         "the frame `relative_gap_s` before it (what a same-place match gives this camera in "
         "this scene: few on small or weakly textured images, many on rich ones; 0 when that "
         "pair fails), tau (min_inliers of the detector) as the cap, so never stricter than "
         "the fixed rule")
+    min_cells: int = Field(
+        MIN_INLIER_CELLS, ge=1, description="coverage rule: grid cells that must hold an "
+        "inlier, in both images (loopclosure/acceptance.py inlier_cells), beside the inlier "
+        "floor min_inliers; the loosest of 1-40 with precision 1.0 on every select set (10 "
+        "admits a look-alike at 1241x376)")
+    coverage_grid: int = Field(
+        8, ge=1, le=64, description="coverage rule: the grid is coverage_grid x "
+        "coverage_grid cells over each image, whatever its size (set before the study, not "
+        "tuned)")
     relative_gap_s: float = Field(
         0.5, gt=0, description="relative rule: the reference frame, max(1, round(gap x fps)) "
         "frames back in the non-search window (no reference there, or without its local "
@@ -203,9 +215,10 @@ class DetectorConfig(_Strict):
         30,
         ge=8,
         description="paper tau: RANSAC inliers needed for a verified match (not given in "
-        "the paper). First set on the EuRoC / KITTI test data; on the select split (towns "
-        "with the co-visible truth) every tau >= 28 has precision 1.0 with the same recall "
-        "up to 32, so 30 stays (loopclosure/splits.py SELECTIONS)",
+        "the paper). First set on the EuRoC / KITTI test data; on the select split (towns at "
+        "three image sizes with the co-visible truth, the corridor) 30 is the loosest tau "
+        "with precision 1.0 (28 admits a look-alike at 1241x376; loopclosure/splits.py "
+        "SELECTIONS)",
     )
     hnsw: HnswConfig = Field(default_factory=HnswConfig)
     matching: MatchingConfig = Field(default_factory=MatchingConfig)
@@ -226,9 +239,9 @@ class DetectorConfig(_Strict):
 
     def inlier_floor(self) -> int:
         """tau of the pre-checks: min_inliers (rules inliers and relative: the relative rule
-        passes its per-query tau instead) or acceptance.min_inliers (nfa)."""
-        return self.acceptance.min_inliers if self.acceptance.rule == "nfa" else \
-            self.min_inliers
+        passes its per-query tau instead) or acceptance.min_inliers (nfa, coverage)."""
+        return self.acceptance.min_inliers if self.acceptance.rule in ("nfa", "coverage") \
+            else self.min_inliers
 
     def window_frames(self, fps: float) -> int:
         """N_non = psi x phi: frames that stay in the FIFO before becoming searchable."""

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from loopclosure.acceptance import log10_nfa
+from loopclosure.acceptance import keypoint_extent, log10_nfa
 from loopclosure.config import DetectorConfig
 from loopclosure.types import Candidate, LoopResult
 from loopclosure.verification import Verification
@@ -20,10 +20,7 @@ from loopclosure.verification import Verification
 def image_extent(local) -> tuple[int, int]:
     """(W, H) covered by a feature set's keypoints: the image size when it is not known
     (smaller than the image, so the nfa rule is then stricter, never looser)."""
-    kp = np.asarray(local.keypoints, np.float64).reshape(-1, 2)
-    if not len(kp):
-        return 1, 1
-    return int(np.ceil(kp[:, 0].max())) + 1, int(np.ceil(kp[:, 1].max())) + 1
+    return keypoint_extent(local.keypoints)
 
 
 def relative_tau(config: DetectorConfig, reference_inliers: int | None) -> int:
@@ -46,11 +43,34 @@ def acceptance_test(config: DetectorConfig, best: Candidate, image_size,
         return best.n_inliers >= tau, f"too few inliers ({best.n_inliers} < tau={tau})"
     if best.n_inliers < acc.min_inliers:
         return False, f"too few inliers ({best.n_inliers} < {acc.min_inliers})"
+    if acc.rule == "coverage":
+        g, cells = acc.coverage_grid, best.n_inlier_cells
+        return cells >= acc.min_cells, (f"inliers in too few cells ({cells} of {g}x{g} < "
+                                        f"{acc.min_cells})")
     w, h = image_size
     nfa = log10_nfa(best.n_matches, best.n_inliers, w, h, config.ransac.threshold_px)
     return nfa <= acc.max_log10_nfa, (f"not significant ({best.n_inliers} inliers of "
                                       f"{best.n_matches} matches: log10 NFA {nfa:.1f} > "
                                       f"{acc.max_log10_nfa:g})")
+
+
+def rule_score(config: DetectorConfig, n_inliers, n_inlier_cells) -> np.ndarray:
+    """What the configured rule thresholds, per query, for PR sweeps: the inlier grid cells
+    (coverage rule; 0 under its inlier floor), else the inlier count (inliers rule; the
+    relative and nfa rules are swept over it too)."""
+    n = np.asarray(n_inliers, np.float64)
+    if config.acceptance.rule != "coverage":
+        return n
+    cells = np.asarray(n_inlier_cells, np.float64)
+    return np.where(n >= config.acceptance.min_inliers, cells, 0.0)
+
+
+def rule_threshold(config: DetectorConfig) -> float:
+    """The threshold on `rule_score` at which a sweep reproduces the detector (coverage:
+    min_cells; inliers: tau)."""
+    if config.acceptance.rule == "coverage":
+        return float(config.acceptance.min_cells)
+    return float(config.min_inliers)
 
 
 def decide(config: DetectorConfig, history: list[tuple[int, int]], index, hits, candidates,
@@ -84,6 +104,7 @@ def decide(config: DetectorConfig, history: list[tuple[int, int]], index, hits, 
         return result, entry
     result.match_index, result.similarity = best.index, best.similarity
     result.n_inliers = best.n_inliers
+    result.n_inlier_cells = best.n_inlier_cells
     _fill_geometry(result, ver, match_kp, local)
     if not verified:
         result.reason = why_not

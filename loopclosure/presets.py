@@ -4,6 +4,9 @@
   FM_RANSAC, which also measured better than MAGSAC++ for re-ranking), fixed tau.
 - "relative": the relative acceptance rule (tau scaled to the camera's own same-place
   inliers, never above tau; for cameras whose revisits give fewer inliers than tau).
+- "coverage": the coverage acceptance rule (at least 12 inliers, spread over 11 of the 8 x 8
+  grid cells in both images: the same count at any image size; for small images, where a
+  fixed tau loses revisits).
 - "magsac": the same with OpenCV USAC_MAGSAC (MAGSAC++).
 - "fast": the paper's low-cost scales (s_g = s_l = 0.25, 8 ms extraction in the paper), at
   most 500 local features, ef = 20 (the value the paper's text selects).
@@ -34,6 +37,10 @@ def _default() -> DetectorConfig:
 
 def _relative() -> DetectorConfig:
     return DetectorConfig.model_validate({"acceptance": {"rule": "relative"}})
+
+
+def _coverage() -> DetectorConfig:
+    return DetectorConfig.model_validate({"acceptance": {"rule": "coverage"}})
 
 
 def _magsac() -> DetectorConfig:
@@ -76,6 +83,7 @@ PRESETS: dict[str, Callable[[], DetectorConfig]] = {
     "default": _default,
     "paper": _default,
     "relative": _relative,
+    "coverage": _coverage,
     "magsac": _magsac,
     "fast": _fast,
     "realtime": _realtime,

@@ -22,6 +22,14 @@ Split = Literal["fit", "select", "test"]
 #: vpr_corridor places (reference indices) of the select half; the rest is test.
 VPR_SELECT_PLACES = range(55)
 
+#: the select items of the heads and layer choices (measured for every heads candidate); the
+#: acceptance rule is chosen over every select item, the towns at other image sizes too.
+HEADS_SELECT = ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6",
+                "vpr_corridor/select")
+
+
+_SIZES = "does an operating point transfer across image sizes"
+
 
 @dataclass(frozen=True)
 class DataItem:
@@ -47,6 +55,22 @@ ITEMS: tuple[DataItem, ...] = (
     DataItem("synthetic/seed6", "select", "synthetic town seed 6, 600 frames (VO choices)"),
     DataItem("vpr_corridor/select", "select",
              "vpr_corridor as a two-traverse sequence, places 0-54 (real, indoor, 160x120)"),
+    DataItem("synthetic/seed3@320x96", "select",
+             f"synthetic town seed 3 at 320x96 (half the default size), 600 frames: {_SIZES}"),
+    DataItem("synthetic/seed4@320x96", "select",
+             f"synthetic town seed 4 at 320x96 (half the default size), 600 frames: {_SIZES}"),
+    DataItem("synthetic/seed5@320x96", "select",
+             f"synthetic town seed 5 at 320x96 (half the default size), 600 frames: {_SIZES}"),
+    DataItem("synthetic/seed6@320x96", "select",
+             f"synthetic town seed 6 at 320x96 (half the default size), 600 frames: {_SIZES}"),
+    DataItem("synthetic/seed3@1241x376", "select",
+             f"synthetic town seed 3 at 1241x376 (KITTI's size), 600 frames: {_SIZES}"),
+    DataItem("synthetic/seed4@1241x376", "select",
+             f"synthetic town seed 4 at 1241x376 (KITTI's size), 600 frames: {_SIZES}"),
+    DataItem("synthetic/seed5@1241x376", "select",
+             f"synthetic town seed 5 at 1241x376 (KITTI's size), 600 frames: {_SIZES}"),
+    DataItem("synthetic/seed6@1241x376", "select",
+             f"synthetic town seed 6 at 1241x376 (KITTI's size), 600 frames: {_SIZES}"),
     DataItem("synthetic/seed0", "test", "synthetic town seed 0 (the demo's and the tests')"),
     DataItem("synthetic/seed2", "test", "synthetic town seed 2"),
     DataItem("vpr_corridor/test", "test",
@@ -56,6 +80,9 @@ ITEMS: tuple[DataItem, ...] = (
     DataItem("kitti_snippets/seq2", "test",
              "KITTI 01 frames 0-50 (real highway, no revisit): negatives only"),
 )
+
+#: every select item: the acceptance rule and its thresholds are chosen over all of them.
+ALL_SELECT = tuple(item.name for item in ITEMS if item.split == "select")
 
 #: every choice made under this split and the items it was made on (all must be `select`).
 #: Not yet re-made under it (docs/RESULTS.md, "Honest model selection"): the backbone's
@@ -71,36 +98,37 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "0.785 / 0.774 / 0.752; benchmarks/results/detector_splits.json runs shipped, "
     "heads_e20, heads_s178. Also vpr_corridor places 0-27 as fit data, measured against the "
     "20-epoch heads on a select half of places 28-54 in commit ee64b9c: 0.775 vs 0.818)":
-        ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6",
-         "vpr_corridor/select"),
+        HEADS_SELECT,
     "features.local_layer = stage5: mean recall at 100 % precision over these 5 items (towns: "
     "co-visible truth) 0.801, against 0.792 for stage4 and stage6 heads fitted the same way; "
     "at tau 30 stage6 recalls 0.934-0.942 on the towns, stage5 0.959-1.0 (detector_splits.json "
     "runs shipped, heads_stage4, heads_stage6; with the GPS-style labels stage6 had tied)":
-        ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6",
-         "vpr_corridor/select"),
+        HEADS_SELECT,
     "features.global_layer = head, pooling = gem (recall@1 of the corridor's select queries "
     "0.764; head + GAP 0.636, stage5 + GAP 0.618, stage6 + GeM 0.600; "
     "benchmarks/features.py --only accuracy)":
         ("vpr_corridor/select",),
     "detector.acceptance.rule = inliers: each rule at its loosest parameter with precision "
-    "1.0 on every select set (towns: co-visible truth) gives a mean recall over the 5 items "
-    "of 0.7901 for relative (alpha 0.3), 0.7885 for inliers (tau 28-32) and nfa (log10 NFA "
-    "<= -23), one seed-3 query; but the loop-corrected ATE of the towns is not lower with "
-    "relative (benchmarks/acceptance_ate.py), so the fixed tau stays; nfa at log10 NFA <= 0 "
-    "keeps 4 look-alikes on seed 4 (benchmarks/detector_splits.py, *_covisible)":
-        ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6",
-         "vpr_corridor/select"),
-    "detector.acceptance.relative_alpha = 0.3: the loosest of 0.05-1.5 with precision 1.0 on "
-    "every select set (0.25 keeps 2 look-alikes on seed 4); the reference gap (0.5 s) and the "
-    "floor (12, the nfa rule's) were set before the study, not tuned":
-        ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6",
-         "vpr_corridor/select"),
-    "detector.min_inliers = 30 (tau; also the relative rule's cap): precision 1.0 on every "
-    "select set (towns: co-visible truth) for tau >= 28, with the same select recall from "
-    "28 to 32, so the value it had stays":
-        ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6",
-         "vpr_corridor/select"),
+    "1.0 on every select set (towns at 640x192, 320x96 and 1241x376 with the co-visible "
+    "truth, the corridor) gives a mean recall over the 13 items of 0.9053 for coverage (11 "
+    "cells) and relative (alpha 0.55), 0.8977 for inliers (tau 30) and 0.8971 for nfa (log10 "
+    "NFA <= -23); but the loop-corrected ATE of the 640x192 towns is not lower with coverage "
+    "or relative (benchmarks/acceptance_ate.py), so the fixed tau stays; nfa at log10 NFA "
+    "<= 0 keeps look-alikes on seed 4 (benchmarks/detector_splits.py, *_covisible)":
+        ALL_SELECT,
+    "detector.acceptance.relative_alpha = 0.55: the loosest of 0.05-1.5 with precision 1.0 on "
+    "every select set (0.3, the value of the 5-item select, keeps a look-alike on seed 4 at "
+    "320x96 and one on seed 6 at 1241x376); the reference gap (0.5 s) and the floor (12, the "
+    "nfa rule's) were set before the study, not tuned":
+        ALL_SELECT,
+    "detector.acceptance.min_cells = 11: the loosest of 1-40 with precision 1.0 on every "
+    "select set (10 keeps a look-alike on seed 6 at 1241x376); the 8 x 8 grid and the floor "
+    "(12) were set before the study":
+        ALL_SELECT,
+    "detector.min_inliers = 30 (tau; also the relative rule's cap): the loosest tau with "
+    "precision 1.0 on every select set (28 keeps a look-alike on seed 6 at 1241x376; on the "
+    "5-item select every tau >= 28 had, with the same recall up to 32)":
+        ALL_SELECT,
     "loop_pose.use_rig_offset = True (benchmarks/loop_pose_offset.py: stereo-only towns "
     "with an injected (1, 1) px offset, corrected ATE 0.1735 m mean against 0.1876 m "
     "without, lower on all four; clean towns identical. Adopted first on the physics and "

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from loopclosure.config import DetectorConfig
+from loopclosure.decision import rule_score
 from loopclosure.detector import STAGES, LoopDetector
 from loopclosure.evaluation import (
     is_true_positive,
@@ -135,10 +136,12 @@ def evaluate_results(
     results, gt: np.ndarray | None, config: DetectorConfig, gt_tolerance_frames: int = 0,
     covisible=None,
 ) -> dict:
-    """Counts, detector precision / recall at its tau, and the PR sweep over tau.
+    """Counts, detector precision / recall at its operating point, and the PR sweep over the
+    acceptance rule's score (`sweep`: inliers, or inlier_cells under the coverage rule).
 
-    The sweep scores each query by `temporal_scores` (the detector's own temporal rule), so
-    the point at tau = config.min_inliers is exactly the detector's output. covisible: for a
+    The sweep scores each query by `temporal_scores` (the detector's own temporal rule) of
+    `rule_score`, so under the inliers and coverage rules the point at the configured
+    threshold (tau, min_cells) is exactly the detector's output. covisible: for a
     synthetic world, `(query, match) -> bool` (slam/datasets/synthetic/covisibility.py); the
     same figures are then also given with detections of co-visible frames counted correct
     (`covisible_truth`).
@@ -151,12 +154,15 @@ def evaluate_results(
     if gt is None:
         return out
     tol = gt_tolerance_frames
-    scores = temporal_scores(q, m, inl, config.temporal.beta, config.temporal.tolerance_frames)
+    cells = np.array([r.n_inlier_cells for r in results], np.float64)
+    scores = temporal_scores(q, m, rule_score(config, inl, cells), config.temporal.beta,
+                             config.temporal.tolerance_frames)
     keep = np.isfinite(scores)
     curve = precision_recall_curve(q[keep], m[keep], scores[keep], gt, tol, processed=q)
     tp = is_true_positive(gt, q[acc], m[acc], tol)
     n_pos = int(positive_queries(gt, processed=q).size)
     out.update(
+        sweep="inlier_cells" if config.acceptance.rule == "coverage" else "inliers",
         n_gt_queries=n_pos,
         true_positives=int(tp.sum()),
         false_positives=int((~tp).sum()),

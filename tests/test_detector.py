@@ -125,6 +125,26 @@ def test_temporal_scores_reproduce_detector_decisions(corridor_run):
     assert [bool(x >= det.config.min_inliers) for x in s] == [r.accepted for r in results]
 
 
+def test_coverage_rule_finds_the_revisit_and_its_sweep_reproduces_the_decisions():
+    """acceptance.rule coverage on the corridor: every revisit query after the temporal check
+    is accepted at its true place (within 2 frames), the first pass never, and the sweep
+    score (`rule_score`: inlier cells over the floor) at min_cells gives the same decisions."""
+    from loopclosure.decision import rule_score, rule_threshold
+
+    cfg = DetectorConfig.model_validate({"psi_s": 2.0, "acceptance": {"rule": "coverage"}})
+    _, results = _run(cfg)
+    assert not any(r.accepted for r in results[:100])
+    revisit = results[101:]  # the first revisit query waits for the temporal check
+    assert all(r.accepted and abs(r.match_index - (20 + k + 1)) <= 2
+               for k, r in enumerate(revisit))
+    assert all(r.n_inlier_cells >= cfg.acceptance.min_cells for r in revisit)
+    q = [r.query_index for r in results]
+    m = [r.match_index if r.match_index is not None else -1 for r in results]
+    score = rule_score(cfg, [r.n_inliers for r in results], [r.n_inlier_cells for r in results])
+    s = temporal_scores(q, m, score, cfg.temporal.beta, cfg.temporal.tolerance_frames)
+    assert [bool(x >= rule_threshold(cfg)) for x in s] == [r.accepted for r in results]
+
+
 def test_beta_one_accepts_first_revisit_query():
     cfg = DetectorConfig(psi_s=2.0, temporal=TemporalConfig(beta=1))
     _, results = _run(cfg, n_frames=102)
@@ -343,6 +363,32 @@ def test_realtime_preset_keeps_euroc_pair_and_rejects_non_loop():
           inliers(0, 2))
     assert inliers(2, 3) >= cfg.min_inliers
     assert inliers(0, 2) < cfg.min_inliers
+
+
+def test_coverage_preset_on_the_euroc_pairs(extractor):
+    """The coverage rule on real pairs (test items; nothing was chosen on them): img_2/img_3
+    spreads its inliers over enough cells, the non-loops have none; img_0/img_1 (37.5 deg)
+    covers fewer cells than min_cells, as the detector_splits table reports."""
+    from loopclosure.acceptance import pair_inlier_cells
+    from loopclosure.presets import get_preset
+
+    cfg = get_preset("coverage")
+    root = shared_path("euroc_loop_pairs")
+    feats = [extractor.extract_local(_read(root / f"left_img_{k}.png")) for k in range(4)]
+
+    def cells(query, match):
+        v = verify(feats[query], feats[match], cfg.matching, cfg.ransac, cfg.seed)
+        return v.n_inliers, pair_inlier_cells(v.matches[v.inliers], feats[query].keypoints,
+                                               feats[match].keypoints,
+                                               cfg.acceptance.coverage_grid)
+
+    floor, need = cfg.acceptance.min_inliers, cfg.acceptance.min_cells
+    n, c = cells(3, 2)
+    print("EuRoC 3 -> 2 inliers, cells:", n, c, "; 1 -> 0:", cells(1, 0))
+    assert n >= floor and c >= need
+    assert cells(1, 0)[0] >= floor and cells(1, 0)[1] < need
+    for query, match in ((2, 0), (3, 0), (2, 1), (3, 1)):
+        assert cells(query, match)[1] < need
 
 
 def test_vpr_corridor_recall_at_1_global_and_reranked():

@@ -56,9 +56,8 @@ def test_the_shipped_heads_and_layer_won_on_the_select_split():
     runs = json.loads(SPLIT_RESULTS.read_text())["runs"]
 
     def select_mean(run):
-        rs = [r.get("inliers_covisible", r["inliers"])["recall_at_100_precision"]
-              for r in run["results"].values() if r["split"] == "select"]
-        assert len(rs) == len(splits.items("select"))
+        rs = [run["results"][n].get("inliers_covisible", run["results"][n]["inliers"])
+              ["recall_at_100_precision"] for n in splits.HEADS_SELECT]
         return sum(rs) / len(rs)
 
     layer = runs["shipped"]["heads_layer"]
@@ -102,55 +101,58 @@ def _rule_block(r: dict, rule: str) -> dict:
 
 
 def _select_blocks(results: dict, rule: str) -> list[dict]:
-    select = {n: r for n, r in results.items() if r["split"] == "select"}
-    towns = [n for n in select if n.startswith("synthetic/")]
-    assert len(towns) == 4 and "vpr_corridor/select" in select
-    return [_rule_block(select[n], rule) for n in towns + ["vpr_corridor/select"]]
+    names = splits.items("select")
+    assert set(names) == set(splits.ALL_SELECT) and "vpr_corridor/select" in names
+    assert sum(n.startswith("synthetic/") and "@" in n for n in names) == 8  # 2 other sizes
+    return [_rule_block(results[n], rule) for n in names]
 
 
 def _loosest(blocks: list[dict]) -> float:
+    """The loosest threshold with no false positive on any block (nfa's thresholds are
+    -log10 NFA: larger is stricter, like the others)."""
     grid = [o["threshold"] for o in blocks[0]["curve"]]
     return min(t for t in grid if all(_at(b, t)["fp"] == 0 for b in blocks))
 
 
 def test_the_operating_point_was_chosen_on_the_select_split():
-    """Rule and parameters rest on select results, the towns with the co-visible truth
-    (a detection of frames that see the same walls is not a false loop). Each rule at its
-    loosest parameter with precision 1.0 on every select set: the relative rule (alpha 0.3)
-    recalls more than the fixed tau (28; the same select recall up to 32, so 30 stays) and
-    the nfa rule (log10 NFA <= -23), but the loop-corrected ATE of the select towns, what
-    the system delivers, is not lower with it, so the fixed tau stays the default; nfa at
-    its a-contrario default (0) keeps look-alikes on a select town."""
+    """Rule and parameters rest on select results: the towns at three image sizes with the
+    co-visible truth (a detection of frames that see the same walls is not a false loop) and
+    the corridor. Every rule's shipped parameter is its loosest with precision 1.0 on every
+    select set; coverage and relative then recall more than the fixed tau (mostly at
+    320x96), nfa less, but the loop-corrected ATE of the select towns, what the system
+    delivers, is not lower with either, so the fixed tau stays the default; nfa at its
+    a-contrario default (0) keeps look-alikes on a select town."""
     results = json.loads(SPLIT_RESULTS.read_text())["runs"]["shipped"]["results"]
     cfg = DetectorConfig()
     assert cfg.acceptance.rule == "inliers"
     for choice in ("detector.acceptance.rule", "detector.acceptance.relative_alpha",
-                   "detector.min_inliers"):
+                   "detector.acceptance.min_cells", "detector.min_inliers"):
         key = next(k for k in splits.SELECTIONS if k.startswith(choice))
-        assert set(splits.SELECTIONS[key]) <= set(results)
+        assert set(splits.SELECTIONS[key]) == set(splits.items("select")) <= set(results)
+    shipped = {"inliers": cfg.min_inliers, "relative": cfg.acceptance.relative_alpha,
+               "coverage": cfg.acceptance.min_cells}
     mean = {}
-    for rule in ("relative", "inliers", "nfa"):
+    for rule in ("relative", "inliers", "nfa", "coverage"):
         blocks = _select_blocks(results, rule)
         point = _loosest(blocks)
+        if rule in shipped:
+            assert point == shipped[rule], rule
         mean[rule] = sum(_at(b, point)["recall"] for b in blocks) / len(blocks)
-        if rule == "relative":
-            assert point == cfg.acceptance.relative_alpha
-        if rule == "inliers":
-            assert point <= cfg.min_inliers
-            assert all(_at(b, point)["tp"] == _at(b, cfg.min_inliers)["tp"] for b in blocks)
-    assert mean["relative"] > mean["inliers"] == mean["nfa"]
+    assert mean["coverage"] > mean["inliers"] > mean["nfa"]
+    assert mean["relative"] > mean["inliers"]
     ate = json.loads(ACCEPTANCE_ATE.read_text())
-    assert {n.rsplit("/", 1)[0] for n in ate["runs"]} == set(splits.items("select")) - {
-        "vpr_corridor/select"}
-    assert ate["mean_ate_corrected_m"]["relative"] >= ate["mean_ate_corrected_m"]["inliers"]
+    towns = {n for n in splits.items("select") if n.startswith("synthetic/") and "@" not in n}
+    assert {n.rsplit("/", 1)[0] for n in ate["runs"]} == towns
+    for rule in ("relative", "coverage"):  # not lower (relative: the same loops at 640x192)
+        assert ate["mean_ate_corrected_m"][rule] >= ate["mean_ate_corrected_m"]["inliers"] - 1e-9
     nfa_default = -cfg.acceptance.max_log10_nfa
     assert any(_at(b, nfa_default)["fp"] > 0 for b in _select_blocks(results, "nfa"))
 
 
-@pytest.mark.parametrize("rule", ["inliers", "relative"])
+@pytest.mark.parametrize("rule", ["inliers", "relative", "coverage"])
 def test_precision_is_one_at_the_default_on_every_test_set(rule):
     """Issue 12's target on the test split, at the shipped operating point (and at the
-    relative rule's): no false loop (towns: co-visible truth; corridor, EuRoC, KITTI
+    relative and coverage rules'): no false loop (towns: co-visible truth; corridor, EuRoC, KITTI
     negatives: their labels), and on the towns and the corridor a recall within 0.1 of the
     recall at 100 % precision."""
     results = json.loads(SPLIT_RESULTS.read_text())["runs"]["shipped"]["results"]
@@ -160,7 +162,8 @@ def test_precision_is_one_at_the_default_on_every_test_set(rule):
             "kitti_snippets/seq2"} <= set(test)
     for name, r in test.items():
         block = _rule_block(r, rule)
-        point = cfg.acceptance.relative_alpha if rule in r and rule == "relative" \
+        point = {"relative": cfg.acceptance.relative_alpha, "coverage":
+                 cfg.acceptance.min_cells}.get(rule, cfg.min_inliers) if rule in r \
             else cfg.min_inliers
         at = _at(block, point)
         assert at["fp"] == 0, name
