@@ -9,12 +9,14 @@ For each item the detector runs once with every top-5 candidate verified (inlier
 to 8, no early stop) and the candidates are kept, with each query's inliers against the frame
 0.5 s before it; the acceptance rules are then applied offline with the paper's temporal
 check (beta 2): the fixed inlier count tau (the paper; preset `paper`), the a-contrario rule
-log10 NFA <= x (loopclosure/acceptance.py) and the relative rule at alpha
+log10 NFA <= x (loopclosure/acceptance.py), the relative rule at alpha
 (loopclosure/decision.py `relative_tau`; a set without that reference, the EuRoC pairs, has
-no relative sweep: the rule holds it to tau). For each rule and threshold: precision, recall,
-and the recall at 100 % precision of the sweep.
-- synthetic/seedN: `fildslam synth --seed N --no-lidar` (600 frames), its GT loop labels,
-  psi 40 s; also scored with the co-visible truth (`inliers_covisible`, `nfa_covisible`): a
+no relative sweep: the rule holds it to tau) and the coverage rule at a cell count (the
+kept candidate's inlier cells, over the inlier floor). For each rule and threshold:
+precision, recall, and the recall at 100 % precision of the sweep.
+- synthetic/seedN, synthetic/seedN@WxH: `fildslam synth --seed N --no-lidar` (600 frames;
+  rendered at W x H, default 640x192), its GT loop labels, psi 40 s; also scored with the
+  co-visible truth (`inliers_covisible`, `nfa_covisible`, `coverage_covisible`, ...): a
   detection outside the GT's 6 m / 40 deg rule is correct when its frames see the same
   walls (slam/datasets/synthetic/covisibility.py), recall still counts the GT's queries;
 - vpr_corridor/{select,test}: the reference traverse of that half's places (1 s apart), then
