@@ -105,24 +105,25 @@ def _run_sequence(images, times, cfg: DetectorConfig, fps: float) -> list[dict]:
 
 
 def gather_synthetic(seed: int, cfg: DetectorConfig, work: Path,
-                     size: tuple[int, int] = SYNTHETIC_SIZE) -> dict:
+                     size: tuple[int, int] = SYNTHETIC_SIZE, yaw_deg: float = 0.0) -> dict:
     from slam.datasets.factory import load_sequence
     from slam.datasets.synthetic.write import synth_command
 
-    root = work / (f"seed{seed}" if size == SYNTHETIC_SIZE else f"seed{seed}_{size[0]}x{size[1]}")
+    root = work / (f"seed{seed}" + ("" if size == SYNTHETIC_SIZE else f"_{size[0]}x{size[1]}")
+                   + (f"_yaw{yaw_deg:g}" if yaw_deg else ""))
     if not (root / "poses" / "00.txt").is_file():
         synth_command(root, frames=600, seed=seed, width=size[0], height=size[1], lidar=False,
-                      progress=False)
+                      progress=False, revisit_yaw_deg=yaw_deg)
     seq = load_sequence("kitti", root, sequence="00")
     gt = np.load(root / "loops" / "00.npy", allow_pickle=False)
     rows = _run_sequence([seq[i].left for i in range(len(seq))], seq.timestamps, cfg, seq.fps)
     data = {"rows": rows, "gt_pairs": np.argwhere(gt > 0).tolist(), "n": len(seq)}
-    data["covisible"] = covisible_candidates(seed, data, size)
+    data["covisible"] = covisible_candidates(seed, data, size, yaw_deg)
     return data
 
 
-def covisible_candidates(seed: int, data: dict,
-                         size: tuple[int, int] = SYNTHETIC_SIZE) -> list[list]:
+def covisible_candidates(seed: int, data: dict, size: tuple[int, int] = SYNTHETIC_SIZE,
+                         yaw_deg: float = 0.0) -> list[list]:
     """[query, match, fraction] of every verified candidate outside the GT rule that sees
     at least COVISIBLE_FRACTION of the query's view (slam/datasets/synthetic/covisibility.py).
     The world is rebuilt from its seed at its image size; its GT must be the gathered one."""
@@ -130,7 +131,7 @@ def covisible_candidates(seed: int, data: dict,
     from slam.datasets.synthetic.covisibility import COVISIBLE_FRACTION, Covisibility
 
     seq = make_sequence(n_frames=data["n"], seed=seed, width=size[0], height=size[1],
-                        lidar=False)
+                        lidar=False, revisit_yaw_deg=yaw_deg)
     if np.argwhere(seq.loop_matrix > 0).tolist() != data["gt_pairs"]:
         raise ValueError(f"synthetic seed {seed}: the rebuilt world's GT loops differ from "
                          "the gathered ones (another world version?)")
@@ -279,19 +280,23 @@ def evaluate_pairs(data: dict, rule: str, thresholds: list[float], threshold_px:
             "max_fp": max(o["fp"] for o in out)}
 
 
-def synthetic_item(name: str) -> tuple[int, tuple[int, int]]:
-    """'synthetic/seed3' -> (3, (640, 192)); 'synthetic/seed3@320x96' -> (3, (320, 96))."""
-    seed, _, size = name.removeprefix("synthetic/seed").partition("@")
-    if not size:
-        return int(seed), SYNTHETIC_SIZE
-    w, h = size.split("x")
-    return int(seed), (int(w), int(h))
+def synthetic_item(name: str) -> tuple[int, tuple[int, int], float]:
+    """'synthetic/seed3' -> (3, (640, 192), 0); 'synthetic/seed3@320x96' -> (3, (320, 96),
+    0); 'synthetic/seed3@yaw30' -> (3, (640, 192), 30): the cameras turned 30 deg after the
+    first lap (SyntheticConfig.revisit_yaw_deg)."""
+    seed, _, variant = name.removeprefix("synthetic/seed").partition("@")
+    if variant.startswith("yaw"):
+        return int(seed), SYNTHETIC_SIZE, float(variant.removeprefix("yaw"))
+    if not variant:
+        return int(seed), SYNTHETIC_SIZE, 0.0
+    w, h = variant.split("x")
+    return int(seed), (int(w), int(h)), 0.0
 
 
 def gather(name: str, cfg: DetectorConfig, work: Path) -> dict:
     if name.startswith("synthetic/seed"):
-        seed, size = synthetic_item(name)
-        return gather_synthetic(seed, cfg, work, size)
+        seed, size, yaw = synthetic_item(name)
+        return gather_synthetic(seed, cfg, work, size, yaw)
     if name.startswith("vpr_corridor/"):
         return gather_vpr(name.split("/")[1], cfg)
     if name == "kitti_snippets/seq2":
@@ -401,8 +406,8 @@ def main(argv: list[str] | None = None) -> dict:
         cache = json.loads(args.cache.read_text())
     for name in names:
         if name in cache and name.startswith("synthetic/seed") and "covisible" not in cache[name]:
-            seed, size = synthetic_item(name)  # a cache gathered before it
-            cache[name]["covisible"] = covisible_candidates(seed, cache[name], size)
+            seed, size, yaw = synthetic_item(name)  # a cache gathered before it
+            cache[name]["covisible"] = covisible_candidates(seed, cache[name], size, yaw)
         if name not in cache:
             t0 = time.perf_counter()
             cache[name] = gather(name, cfg, args.work)

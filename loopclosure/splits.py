@@ -71,6 +71,18 @@ ITEMS: tuple[DataItem, ...] = (
              f"synthetic town seed 5 at 1241x376 (KITTI's size), 600 frames: {_SIZES}"),
     DataItem("synthetic/seed6@1241x376", "select",
              f"synthetic town seed 6 at 1241x376 (KITTI's size), 600 frames: {_SIZES}"),
+    DataItem("synthetic/seed3@yaw30", "select",
+             "synthetic town seed 3, cameras turned 30 deg after the first lap: revisits "
+             "seen at an angle (within the GT rule's 40 deg)"),
+    DataItem("synthetic/seed4@yaw30", "select",
+             "synthetic town seed 4, cameras turned 30 deg after the first lap: revisits "
+             "seen at an angle (within the GT rule's 40 deg)"),
+    DataItem("synthetic/seed5@yaw30", "select",
+             "synthetic town seed 5, cameras turned 30 deg after the first lap: revisits "
+             "seen at an angle (within the GT rule's 40 deg)"),
+    DataItem("synthetic/seed6@yaw30", "select",
+             "synthetic town seed 6, cameras turned 30 deg after the first lap: revisits "
+             "seen at an angle (within the GT rule's 40 deg)"),
     DataItem("synthetic/seed0", "test", "synthetic town seed 0 (the demo's and the tests')"),
     DataItem("synthetic/seed2", "test", "synthetic town seed 2"),
     DataItem("vpr_corridor/test", "test",
@@ -109,10 +121,10 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "benchmarks/features.py --only accuracy)":
         ("vpr_corridor/select",),
     "detector.acceptance.rule = inliers: each rule at its loosest parameter with precision "
-    "1.0 on every select set (towns at 640x192, 320x96 and 1241x376 with the co-visible "
-    "truth, the corridor) gives a mean recall over the 13 items of 0.9053 for coverage (11 "
-    "cells) and relative (alpha 0.55), 0.8977 for inliers (tau 30) and 0.8971 for nfa (log10 "
-    "NFA <= -23); but the loop-corrected ATE of the 640x192 towns is not lower with coverage "
+    "1.0 on every select set (towns at 640x192, 320x96 and 1241x376 and with the cameras "
+    "turned 30 deg on the revisits, co-visible truth; the corridor) gives a mean recall over "
+    "the 17 items of 0.8728 for coverage (11 cells), 0.8718 for relative (alpha 0.55), "
+    "0.8660 for inliers (tau 30) and 0.8655 for nfa (log10 NFA <= -23); but the loop-corrected ATE of the 640x192 towns is not lower with coverage "
     "or relative (benchmarks/acceptance_ate.py), so the fixed tau stays; nfa at log10 NFA "
     "<= 0 keeps look-alikes on seed 4 (benchmarks/detector_splits.py, *_covisible)":
         ALL_SELECT,

@@ -103,7 +103,7 @@ def _rule_block(r: dict, rule: str) -> dict:
 def _select_blocks(results: dict, rule: str) -> list[dict]:
     names = splits.items("select")
     assert set(names) == set(splits.ALL_SELECT) and "vpr_corridor/select" in names
-    assert sum(n.startswith("synthetic/") and "@" in n for n in names) == 8  # 2 other sizes
+    assert sum(n.startswith("synthetic/") and "@" in n for n in names) == 12  # sizes, yaw
     return [_rule_block(results[n], rule) for n in names]
 
 

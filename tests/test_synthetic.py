@@ -412,3 +412,35 @@ def test_write_offset_world_renders_once_and_redoes_a_different_or_unfinished_on
     (shifted / "rig_offset.json").unlink()  # as a kill before the record leaves it
     write_offset_world(tmp_path / "w", 3, 4, (1.0, 1.0), **small)
     assert all(np.array_equal(a, b) for a, b in zip(rights(shifted)[1], imgs, strict=True))
+
+
+def test_revisit_yaw_turns_the_cameras_after_the_first_lap_only():
+    """revisit_yaw_deg (detector studies of revisits seen at an angle): frames of the first
+    lap are unchanged, later ones turned by exactly that angle about the vertical, in the
+    poses, the rendered view and the co-visibility; the default changes nothing."""
+    from slam.datasets.synthetic.covisibility import Covisibility
+    from slam.datasets.synthetic.trajectory import PHASE_CIRCUIT
+
+    opts = {**SMALL, "width": 160, "height": 48, "lidar": False}
+    plain = make_sequence(seed=3, **opts)
+    turned = make_sequence(seed=3, revisit_yaw_deg=30.0, **opts)
+    lap = plain.drive.phase == PHASE_CIRCUIT
+    assert lap.any() and (~lap).any()
+    # world = first camera, which is on the first lap: first-lap poses agree exactly
+    assert np.array_equal(plain.gt_poses[lap], turned.gt_poses[lap])
+    for k in np.nonzero(~lap)[0][:5]:
+        R = plain.gt_poses[k, :3, :3].T @ turned.gt_poses[k, :3, :3]
+        assert np.allclose(plain.gt_poses[k, :3, 3], turned.gt_poses[k, :3, 3])
+        # camera y points down: a left turn of 30 deg is -30 deg about the camera's y axis
+        assert np.allclose(R, cv2.Rodrigues(np.array([0.0, -np.radians(30.0), 0.0]))[0],
+                           atol=1e-9)
+        assert turned.camera_yaw(k) == pytest.approx(float(plain.drive.yaw[k]) + np.radians(30))
+    k = int(np.nonzero(~lap)[0][0])
+    assert not np.array_equal(plain[k].left, turned[k].left)
+    assert np.array_equal(plain[0].left, turned[0].left)
+    fwd = Covisibility(turned)._frame(k)[2]  # the co-visibility looks the turned way
+    assert np.allclose(fwd, [np.cos(turned.camera_yaw(k)), np.sin(turned.camera_yaw(k))])
+    assert np.array_equal(make_sequence(seed=3, revisit_yaw_deg=0.0, **opts).gt_poses,
+                          plain.gt_poses)
+    with pytest.raises(ValueError, match="lidar off"):
+        make_sequence(seed=3, revisit_yaw_deg=30.0, **{**opts, "lidar": True})

@@ -19,7 +19,7 @@ from slam.datasets.factory import register_loader
 from slam.datasets.loop_truth import loops_from_poses
 from slam.datasets.synthetic import render
 from slam.datasets.synthetic.textures import load_photos
-from slam.datasets.synthetic.trajectory import DriveParams, plan_drive
+from slam.datasets.synthetic.trajectory import PHASE_CIRCUIT, DriveParams, plan_drive
 from slam.datasets.synthetic.world import build_world
 
 KITTI_FX_PER_PX = 718.856 / 1241.0  # KITTI 00 focal length per pixel of image width
@@ -56,12 +56,18 @@ class SyntheticConfig(BaseModel):
     vignetting: float = Field(0.15, ge=0.0, lt=1.0)
     noise_sigma: float = Field(1.0, ge=0.0, description="image noise, grey levels")
     photo_dir: Path | None = None
+    revisit_yaw_deg: float = Field(
+        0.0, ge=-60.0, le=60.0, description="camera yaw added to every frame after the first "
+        "lap (the cameras turned on the rig, left positive): revisits seen at that angle, "
+        "for detector studies; cameras only, so it needs lidar off")
 
     @model_validator(mode="after")
     def _check(self) -> SyntheticConfig:
         if self.loop_min_gap_s >= self.revisit_after_s:
             raise ValueError(f"loop_min_gap_s ({self.loop_min_gap_s}) must be below "
                              f"revisit_after_s ({self.revisit_after_s}) or no revisit counts")
+        if self.revisit_yaw_deg and self.lidar:
+            raise ValueError("revisit_yaw_deg turns the cameras only: set lidar off")
         return self
 
     @property
@@ -103,8 +109,12 @@ class SyntheticSequence(Sequence):
         self.calibration = Calibration(K=K, baseline_m=config.baseline_m,
                                        T_cam_lidar=T_cam_lidar if config.lidar else None,
                                        image_size=(config.width, config.height))
+        turned = np.where(self.drive.phase != PHASE_CIRCUIT, np.radians(config.revisit_yaw_deg),
+                          0.0)
+        self._camera_yaw = np.asarray(self.drive.yaw, np.float64) + turned
         self._T_map_cam = np.stack([camera_pose_map(p, y, config.camera_height_m)
-                                    for p, y in zip(self.drive.xy, self.drive.yaw, strict=True)])
+                                    for p, y in zip(self.drive.xy, self._camera_yaw,
+                                                    strict=True)])
         self._gt = np.linalg.inv(self._T_map_cam[0]) @ self._T_map_cam
         self.loop_matrix = loops_from_poses(
             self._gt, config.loop_max_distance_m, config.loop_max_angle_deg,
@@ -139,8 +149,13 @@ class SyntheticSequence(Sequence):
         """Map frame (x east, y north, z up; the renderer's) from the world (first camera)."""
         return self._T_map_cam[0].copy()
 
+    def camera_yaw(self, index: int) -> float:
+        """Heading of the cameras in the map: the drive's, plus `revisit_yaw_deg` after the
+        first lap."""
+        return float(self._camera_yaw[index])
+
     def _cameras(self, index: int) -> list[tuple[np.ndarray, float]]:
-        xy, yaw = self.drive.xy[index], float(self.drive.yaw[index])
+        xy, yaw = self.drive.xy[index], self.camera_yaw(index)
         right = np.array([np.sin(yaw), -np.cos(yaw)])
         return [(xy, yaw), (xy + self.config.baseline_m * right, yaw)]
 

@@ -47,7 +47,7 @@ class Covisibility:
     def _frame(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(depth Z, camera centre xy, forward, right) of the left camera of one frame."""
         xy = np.asarray(self.seq.drive.xy[index], np.float64)
-        yaw = float(self.seq.drive.yaw[index])
+        yaw = self.seq.camera_yaw(index)
         if index not in self._depth:
             _, z = render.render_camera(self.seq.world, xy, yaw,
                                         self.seq.config.camera_height_m, self.K, self.size)
