@@ -98,9 +98,10 @@ def _run_sequence(images, times, cfg: DetectorConfig, fps: float) -> list[dict]:
         r = det.process(img, i, timestamp=float(t))
         rows.append({"query": i, "size": [int(img.shape[1]), int(img.shape[0])],
                      "reference_inliers": r.reference_inliers,
+                     "kept": [-1 if r.match_index is None else int(r.match_index),
+                              int(r.n_inlier_cells)],
                      "candidates": [[int(c.index), float(c.similarity), int(c.n_matches),
-                                     int(c.n_inliers), int(c.n_inlier_cells)]
-                                    for c in r.candidates]})
+                                     int(c.n_inliers)] for c in r.candidates]})
     return rows
 
 
@@ -138,7 +139,7 @@ def covisible_candidates(seed: int, data: dict, size: tuple[int, int] = SYNTHETI
     cov, gt = Covisibility(seq), {tuple(p) for p in data["gt_pairs"]}
     out = []
     for row in data["rows"]:
-        for idx, _sim, _n, k, *_cells in row["candidates"]:
+        for idx, _sim, _n, k in row["candidates"]:
             if k > 0 and (row["query"], idx) not in gt:
                 frac = cov.fraction(row["query"], idx)
                 if frac >= COVISIBLE_FRACTION:
@@ -215,10 +216,14 @@ def _best(row: dict, rule: str, threshold_px: float) -> tuple[int, float]:
     verified = [c for c in row["candidates"] if c[3] > 0]
     if not verified:
         return -1, -np.inf
-    idx, _sim, n, k, *cells = max(verified, key=lambda c: c[3])
-    if rule == "coverage" and not cells:
-        raise ValueError("coverage rule: candidates gathered without their inlier cells")
-    return idx, score(rule, n, k, row["size"], threshold_px, *cells)
+    idx, _sim, n, k = max(verified, key=lambda c: c[3])
+    cells = 0
+    if rule == "coverage":  # the detector's kept candidate is this one, with its cells
+        kept, cells = row.get("kept", (None, 0))
+        if kept != idx:
+            raise ValueError(f"coverage rule: query {row['query']}: the gathered kept "
+                             f"candidate {kept} is not the most-inlier one {idx}")
+    return idx, score(rule, n, k, row["size"], threshold_px, cells)
 
 
 def evaluate_sequence(data: dict, rule: str, thresholds: list[float], threshold_px: float,

@@ -63,7 +63,9 @@ def significance(n_matches: int, n_inliers: int, width: int, height: int,
 
 
 def occupied_cells(points: np.ndarray, extent: tuple[float, float], grid: int) -> int:
-    """Cells of a grid x grid division of [0, W) x [0, H) holding at least one point."""
+    """Cells of a grid x grid division of [0, W) x [0, H) holding at least one point.
+    (odometry.loop_matching.occupied_cells is its twin for the loop pose's checks: the two
+    libraries never import each other, docs/ARCHITECTURE.md.)"""
     pts = np.asarray(points, np.float64).reshape(-1, 2)
     if not len(pts):
         return 0

@@ -171,11 +171,12 @@ class AcceptanceConfig(_Strict):
         "inliers given the matches and the image size; coverage: at least min_inliers "
         "inliers spread over min_cells cells of a coverage_grid grid in both images (preset "
         "`coverage`). On the select split (towns at 320x96, 640x192 and 1241x376 and with "
-        "turned cameras, co-visible truth; the corridor) coverage and relative at their loosest parameters "
-        "with precision 1.0 recall more than inliers (most at 320x96, where tau 30 loses "
-        "2.5-3.3 %), but neither lowers the loop-corrected ATE of the select towns "
-        "(benchmarks/acceptance_ate.py), so inliers stays; nfa at its a-contrario default 0 "
-        "accepts junction look-alikes (docs/RESULTS.md, benchmarks/detector_splits.py)")
+        "turned cameras, co-visible truth; the corridor) coverage and relative at their "
+        "loosest parameters with precision 1.0 recall more than inliers (most at 320x96, "
+        "where tau 30 recalls 2.5 % less than coverage on each town), but neither lowers the "
+        "loop-corrected ATE of the select towns (benchmarks/acceptance_ate.py), so inliers "
+        "stays; nfa at its a-contrario default 0 accepts junction look-alikes "
+        "(docs/RESULTS.md, benchmarks/detector_splits.py)")
     max_log10_nfa: float = Field(
         0.0, description="nfa rule: accept when log10 NFA <= this (0 = at most one chance "
         "match expected, the a-contrario convention; not tuned)")

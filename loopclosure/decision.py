@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from loopclosure.acceptance import keypoint_extent, log10_nfa
+from loopclosure.acceptance import keypoint_extent, log10_nfa, pair_inlier_cells
 from loopclosure.config import DetectorConfig
 from loopclosure.types import Candidate, LoopResult
 from loopclosure.verification import Verification
@@ -34,9 +34,10 @@ def relative_tau(config: DetectorConfig, reference_inliers: int | None) -> int:
 
 
 def acceptance_test(config: DetectorConfig, best: Candidate, image_size,
-                    tau: int | None = None) -> tuple[bool, str]:
+                    tau: int | None = None, cells: int = 0) -> tuple[bool, str]:
     """(accepted, why not) of the best verified candidate under the configured rule; tau:
-    this query's threshold for the inliers / relative rules (default min_inliers)."""
+    this query's threshold for the inliers / relative rules (default min_inliers); cells:
+    its inliers' grid cells (`pair_inlier_cells`), the coverage rule's score."""
     acc = config.acceptance
     if acc.rule in ("inliers", "relative"):
         tau = config.min_inliers if tau is None else tau
@@ -44,7 +45,7 @@ def acceptance_test(config: DetectorConfig, best: Candidate, image_size,
     if best.n_inliers < acc.min_inliers:
         return False, f"too few inliers ({best.n_inliers} < {acc.min_inliers})"
     if acc.rule == "coverage":
-        g, cells = acc.coverage_grid, best.n_inlier_cells
+        g = acc.coverage_grid
         return cells >= acc.min_cells, (f"inliers in too few cells ({cells} of {g}x{g} < "
                                         f"{acc.min_cells})")
     w, h = image_size
@@ -85,9 +86,12 @@ def decide(config: DetectorConfig, history: list[tuple[int, int]], index, hits, 
     result = LoopResult(query_index=int(index), accepted=False, candidates=candidates)
     why_not = ""
     verified = False
-    if best is not None:
+    cells = 0
+    if best is not None:  # once per query, for the kept candidate only
+        cells = pair_inlier_cells(ver.matches[ver.inliers], local.keypoints, match_kp,
+                                  config.acceptance.coverage_grid)
         verified, why_not = acceptance_test(config, best, image_size or image_extent(local),
-                                            tau)
+                                            tau, cells)
     entry = (int(index), best.index if verified else -1)
     chain = history[-(beta - 1):] if beta > 1 else []
     if best is None:
@@ -104,7 +108,7 @@ def decide(config: DetectorConfig, history: list[tuple[int, int]], index, hits, 
         return result, entry
     result.match_index, result.similarity = best.index, best.similarity
     result.n_inliers = best.n_inliers
-    result.n_inlier_cells = best.n_inlier_cells
+    result.n_inlier_cells = cells
     _fill_geometry(result, ver, match_kp, local)
     if not verified:
         result.reason = why_not

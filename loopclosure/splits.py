@@ -124,9 +124,10 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "1.0 on every select set (towns at 640x192, 320x96 and 1241x376 and with the cameras "
     "turned 30 deg on the revisits, co-visible truth; the corridor) gives a mean recall over "
     "the 17 items of 0.8728 for coverage (11 cells), 0.8718 for relative (alpha 0.55), "
-    "0.8660 for inliers (tau 30) and 0.8655 for nfa (log10 NFA <= -23); but the loop-corrected ATE of the 640x192 towns is not lower with coverage "
-    "or relative (benchmarks/acceptance_ate.py), so the fixed tau stays; nfa at log10 NFA "
-    "<= 0 keeps look-alikes on seed 4 (benchmarks/detector_splits.py, *_covisible)":
+    "0.8660 for inliers (tau 30) and 0.8655 for nfa (log10 NFA <= -23); but the "
+    "loop-corrected ATE of the 640x192 towns is not lower with coverage or relative "
+    "(benchmarks/acceptance_ate.py), so the fixed tau stays; nfa at log10 NFA <= 0 keeps "
+    "look-alikes on seed 4 (benchmarks/detector_splits.py, *_covisible)":
         ALL_SELECT,
     "detector.acceptance.relative_alpha = 0.55: the loosest of 0.05-1.5 with precision 1.0 on "
     "every select set (0.3, the value of the 5-item select, keeps a look-alike on seed 4 at "

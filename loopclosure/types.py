@@ -31,8 +31,6 @@ class Candidate:
     row sample showed that: n_inliers is then 0 and not computed, and a screened candidate's
     n_matches counts the sampled rows only) or "not matched: ..." (after an early stop, or
     below the lazy similarity floor).
-    n_inlier_cells: grid cells holding an inlier, the smaller of the two images (the
-    coverage rule's score, loopclosure/acceptance.py; 0 without RANSAC inliers).
     """
 
     index: int
@@ -40,7 +38,6 @@ class Candidate:
     n_matches: int = 0
     n_inliers: int = 0
     status: str = "verified"
-    n_inlier_cells: int = 0
 
 
 @dataclass
@@ -59,7 +56,8 @@ class LoopResult:
     z_max: the largest normalised global similarity of the candidates (lazy mode), or None;
     reference_inliers / tau: the relative acceptance rule's same-place reference and the
     threshold the query was held to (None under the other rules);
-    n_inlier_cells: the match's inliers' grid cells (the coverage rule's score).
+    n_inlier_cells: grid cells holding one of the match's inliers, the smaller count of the
+    two images (the coverage rule's score, loopclosure/acceptance.py; 0 without a match).
     """
 
     query_index: int

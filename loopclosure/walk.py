@@ -14,7 +14,6 @@ import time
 
 import numpy as np
 
-from loopclosure.acceptance import pair_inlier_cells
 from loopclosure.config import DetectorConfig
 from loopclosure.types import Candidate, LocalFeatures
 from loopclosure.verification import MIN_POINTS_F, Verification, sample_ratio_matches, verify
@@ -64,10 +63,7 @@ def verification_walk(
         timings["match"] += ver.match_ms
         timings["ransac"] += ver.ransac_ms
         status = f"ransac skipped: {ver.ransac_skipped}" if ver.ransac_skipped else "verified"
-        cells = pair_inlier_cells(ver.matches[ver.inliers], local.keypoints,
-                                  features.keypoints, cfg.acceptance.coverage_grid) \
-            if ver.F is not None else 0
-        cand = Candidate(cand_index, similarity, ver.n_matches, ver.n_inliers, status, cells)
+        cand = Candidate(cand_index, similarity, ver.n_matches, ver.n_inliers, status)
         candidates[rank] = cand
         if ver.F is not None and (best is None or cand.n_inliers > best.n_inliers
                                   or (cand.n_inliers == best.n_inliers and rank < best_rank)):

@@ -51,15 +51,22 @@ def pose_fundamental(T_match_query: np.ndarray, K: np.ndarray) -> np.ndarray:
     return Ki.T @ (skew(T[:3, 3]) @ T[:3, :3]) @ Ki
 
 
-def occupied_cells(points: np.ndarray, image_size: tuple[int, int],
-                   grid: tuple[int, int]) -> int:
-    """Cells of a grid (columns, rows) over a W x H image holding at least one of the (N, 2)
-    pixel points; points outside the image count in the nearest border cell."""
+def _cell_index(points: np.ndarray, image_size: tuple[int, int],
+                grid: tuple[int, int]) -> np.ndarray:
+    """Row-major cell of each (N, 2) pixel point in a grid (columns, rows) over a W x H image;
+    points outside the image fall in the nearest border cell."""
     (w, h), (nx, ny) = image_size, grid
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     ix = np.clip((pts[:, 0] * nx / w).astype(int), 0, nx - 1)
     iy = np.clip((pts[:, 1] * ny / h).astype(int), 0, ny - 1)
-    return int(np.unique(iy * nx + ix).size)
+    return iy * nx + ix
+
+
+def occupied_cells(points: np.ndarray, image_size: tuple[int, int],
+                   grid: tuple[int, int]) -> int:
+    """Cells of a grid (columns, rows) over a W x H image holding at least one of the (N, 2)
+    pixel points; points outside the image count in the nearest border cell."""
+    return int(np.unique(_cell_index(points, image_size, grid)).size)
 
 
 def even_subset(points: np.ndarray, image_size: tuple[int, int], cap: int,
@@ -70,11 +77,7 @@ def even_subset(points: np.ndarray, image_size: tuple[int, int], cap: int,
     n = len(points)
     if n <= cap:
         return np.arange(n)
-    (w, h), (nx, ny) = image_size, grid
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    ix = np.clip((pts[:, 0] * nx / w).astype(int), 0, nx - 1)
-    iy = np.clip((pts[:, 1] * ny / h).astype(int), 0, ny - 1)
-    cell = iy * nx + ix
+    cell = _cell_index(points, image_size, grid)
     order = np.argsort(cell, kind="stable")
     cells = cell[order]
     rank = np.arange(n) - np.searchsorted(cells, cells)  # position within its cell

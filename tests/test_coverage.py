@@ -49,19 +49,17 @@ def test_coverage_rule_decision_floor_and_message():
     acc = cfg.acceptance
     need = acc.min_cells
     assert cfg.inlier_floor() == acc.min_inliers
-    many_clumped = Candidate(0, 0.9, n_matches=60, n_inliers=50, n_inlier_cells=need - 1)
-    ok, why = acceptance_test(cfg, many_clumped, (640, 192))
+    many_clumped = Candidate(0, 0.9, n_matches=60, n_inliers=50)
+    ok, why = acceptance_test(cfg, many_clumped, (640, 192), cells=need - 1)
     assert not ok and f"{need - 1} of 8x8 < {need}" in why
-    few_spread = Candidate(0, 0.9, n_matches=20, n_inliers=acc.min_inliers,
-                           n_inlier_cells=need)
-    assert acceptance_test(cfg, few_spread, (640, 192))[0]
-    under_floor = Candidate(0, 0.9, n_matches=20, n_inliers=acc.min_inliers - 1,
-                            n_inlier_cells=need)
-    ok, why = acceptance_test(cfg, under_floor, (640, 192))
+    few_spread = Candidate(0, 0.9, n_matches=20, n_inliers=acc.min_inliers)
+    assert acceptance_test(cfg, few_spread, (640, 192), cells=need)[0]
+    under_floor = Candidate(0, 0.9, n_matches=20, n_inliers=acc.min_inliers - 1)
+    ok, why = acceptance_test(cfg, under_floor, (640, 192), cells=need)
     assert not ok and "too few inliers" in why
     # the sweep score reproduces the decision at the rule's threshold
     n = [many_clumped.n_inliers, few_spread.n_inliers, under_floor.n_inliers]
-    c = [many_clumped.n_inlier_cells, few_spread.n_inlier_cells, under_floor.n_inlier_cells]
+    c = [need - 1, need, need]
     assert (rule_score(cfg, n, c) >= rule_threshold(cfg)).tolist() == [False, True, False]
     paper = DetectorConfig.model_validate({"acceptance": {"rule": "inliers"}})
     assert rule_score(paper, n, c).tolist() == n and rule_threshold(paper) == 30

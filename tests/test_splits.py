@@ -144,7 +144,7 @@ def test_the_operating_point_was_chosen_on_the_select_split():
     towns = {n for n in splits.items("select") if n.startswith("synthetic/") and "@" not in n}
     assert {n.rsplit("/", 1)[0] for n in ate["runs"]} == towns
     for rule in ("relative", "coverage"):  # not lower (relative: the same loops at 640x192)
-        assert ate["mean_ate_corrected_m"][rule] >= ate["mean_ate_corrected_m"]["inliers"] - 1e-9
+        assert ate["mean_ate_corrected_m"][rule] >= ate["mean_ate_corrected_m"]["inliers"]
     nfa_default = -cfg.acceptance.max_log10_nfa
     assert any(_at(b, nfa_default)["fp"] > 0 for b in _select_blocks(results, "nfa"))
 
