@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/detector_splits.py [--split select|test|all] [--heads FILE]
                                                    [--label NAME] [--cache FILE]
                                                    [--precision f32|bf16|int8]
+                                                   [--set matching.distinct_px=17.1 ...]
     .venv/bin/python benchmarks/detector_splits.py --table [--label NAME] [--precision P]
 
 For each item the detector runs once with every top-5 candidate verified (inlier counts down
@@ -32,6 +33,9 @@ curves); a heads file runs at its own local layer. `--table` prints a run's mark
 Runs with `--precision bf16 | int8` (the shipped heads with the CNN in reduced precision, a
 runtime comparison) go to benchmarks/results/detector_splits_precision.json instead, same
 schema, so that neither file grows past a few MB; `--table --precision P` reads it.
+`--set KEY=VALUE` (detector config keys, YAML values; needs `--label`) runs the shipped heads
+with a changed matcher or verification: the run records its `config_overrides` and a note,
+so it is a configuration candidate, never a heads candidate.
 """
 
 from __future__ import annotations
@@ -50,6 +54,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from realtime import set_field  # benchmarks/realtime.py
 
 from loopclosure.acceptance import log10_nfa, pair_inlier_cells
 from loopclosure.config import NFA_MIN_INLIERS, DetectorConfig
@@ -385,6 +391,9 @@ def main(argv: list[str] | None = None) -> dict:
                         help="CNN precision (features.precision; bf16 / int8: label "
                              "<label>_<precision> in detector_splits_precision.json, a "
                              "runtime comparison, never a heads candidate)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="detector config override (e.g. matching.distinct_px=17.1); "
+                             "needs --label")
     parser.add_argument("--table", action="store_true",
                         help="print the markdown table of the run LABEL (default shipped) "
                              "from the results file and stop")
@@ -398,6 +407,16 @@ def main(argv: list[str] | None = None) -> dict:
         run = json.loads(results_file.read_text())["runs"][label]
         print(markdown_table(run, cfg))
         return run
+    if args.set:
+        if args.label is None or args.heads is not None:
+            parser.error("--set needs --label (and the shipped heads)")
+        data = cfg.model_dump(mode="json")
+        for item in args.set:
+            key, sep, value = item.partition("=")
+            if not sep:
+                parser.error(f"--set {item!r}: expected KEY=VALUE")
+            set_field(data, key, value)
+        cfg = DetectorConfig.model_validate(data)
     if args.heads is not None:  # the heads' own layer (a layer candidate carries its own)
         layer = torch.load(args.heads, weights_only=True)["meta"].get("layer")
         cfg = cfg.model_copy(update={"features": cfg.features.model_copy(
@@ -442,6 +461,9 @@ def main(argv: list[str] | None = None) -> dict:
                 "precision": args.precision})
     if args.precision != "f32":  # tests/test_splits.py: a note keeps it out of the candidates
         run["note"] = f"the same heads with the CNN in {args.precision} (benchmarks/precision.py)"
+    if args.set:
+        run["config_overrides"] = list(args.set)
+        run["note"] = "the shipped heads with detector overrides: " + ", ".join(args.set)
     run["results"].update({name: {"split": split_of(name), **results[name]} for name in names})
     saved["runs"][label] = run
     saved["machine"] = platform.platform()

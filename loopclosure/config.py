@@ -49,6 +49,11 @@ class MatchingConfig(_Strict):
 
     ratio: float = Field(0.7, gt=0.0, le=1.0, description="paper epsilon: d1 < ratio * d2")
     mutual: bool = Field(False, description="also require the match to be mutual best")
+    distinct_px: float | None = Field(
+        None, gt=0.0, description="take the ratio test's second neighbour among the stored "
+        "features farther than this (px, stored image) from the first, so that the first "
+        "one's own grid neighbours do not make it ambiguous (loopclosure/second_neighbour.py; "
+        "float32 product). None: the plain test (the paper)")
     kernel: Literal["float32", "int8"] = Field(
         "float32", description="similarity product: float32 (ONNX Runtime's Gemm, "
         "loopclosure/match_product.py) or int8 (ONNX Runtime's "

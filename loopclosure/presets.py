@@ -7,6 +7,11 @@
 - "coverage": the coverage acceptance rule (at least 12 inliers, spread over 11 of the 8 x 8
   grid cells in both images: the same count at any image size; for small images, where a
   fixed tau loses revisits).
+- "distinct": the ratio test's second neighbour outside 17.1 px (1.5 feature-grid steps at
+  scale 1.4) of the first (`matching.distinct_px`), with tau 46, its loosest tau with
+  precision 1.0 on every select set: more revisits seen at an angle (the towns with turned
+  cameras), a higher loop-corrected ATE on the select towns (loopclosure/splits.py
+  SELECTIONS).
 - "magsac": the same with OpenCV USAC_MAGSAC (MAGSAC++).
 - "fast": the paper's low-cost scales (s_g = s_l = 0.25, 8 ms extraction in the paper), at
   most 500 local features, ef = 20 (the value the paper's text selects).
@@ -41,6 +46,15 @@ def _relative() -> DetectorConfig:
 
 def _coverage() -> DetectorConfig:
     return DetectorConfig.model_validate({"acceptance": {"rule": "coverage"}})
+
+
+DISTINCT_PX = 17.1  # 1.5 grid steps of the default local features (16 px / 1.4)
+DISTINCT_TAU = 46
+
+
+def _distinct() -> DetectorConfig:
+    return DetectorConfig.model_validate(
+        {"matching": {"distinct_px": DISTINCT_PX}, "min_inliers": DISTINCT_TAU})
 
 
 def _magsac() -> DetectorConfig:
@@ -84,6 +98,7 @@ PRESETS: dict[str, Callable[[], DetectorConfig]] = {
     "paper": _default,
     "relative": _relative,
     "coverage": _coverage,
+    "distinct": _distinct,
     "magsac": _magsac,
     "fast": _fast,
     "realtime": _realtime,

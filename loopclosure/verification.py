@@ -37,6 +37,7 @@ import numpy as np
 from loopclosure.config import MatchingConfig, RansacConfig
 from loopclosure.match_int8 import resolve_kernel, top2_pairs_int8, top2_pairs_int8_many
 from loopclosure.match_product import similarities
+from loopclosure.second_neighbour import distinct_second
 from loopclosure.types import LocalFeatures
 
 log = logging.getLogger(__name__)
@@ -91,18 +92,44 @@ def _ratio_pass(s1: np.ndarray, s2: np.ndarray, ratio: float) -> np.ndarray:
     return d1 < ratio * d2
 
 
-def _top2_pairs(sim: np.ndarray, ratio: float, mutual: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Rows passing the ratio test on a similarity matrix and their nearest columns."""
+def _top2_pairs(sim: np.ndarray, ratio: float, mutual: bool,
+                distinct: Distinct | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Rows passing the ratio test on a similarity matrix and their nearest columns
+    (`distinct`: the second neighbour outside a radius of the first, second_neighbour.py)."""
     rows = np.arange(sim.shape[0])
     best = np.argmax(sim, axis=1)
     s1 = sim[rows, best].copy()
     sim[rows, best] = -np.inf
-    s2 = sim.max(axis=1)
-    keep = _ratio_pass(s1, s2, ratio)
+    if distinct is None:
+        s2 = sim.max(axis=1)
+        keep = _ratio_pass(s1, s2, ratio)
+    else:
+        second = np.argmax(sim, axis=1)
+        s2 = sim[rows, second]
+        keep = _ratio_pass(s1, s2, ratio)
+        s2 = distinct_second(sim, best, second, s2, ~keep, distinct.keypoints, distinct.radius)
+        keep |= _ratio_pass(s1, s2, ratio)
     if mutual:
         sim[rows, best] = s1
         keep &= np.argmax(sim, axis=0)[best] == rows
     return rows[keep], best[keep]
+
+
+@dataclass(frozen=True)
+class Distinct:
+    """The stored image's keypoints (N, 2) px and the radius (px) around the first neighbour
+    inside which no second neighbour is taken (second_neighbour.py)."""
+
+    keypoints: np.ndarray
+    radius: float
+
+
+def distinct_of(match: LocalFeatures, matching: MatchingConfig) -> Distinct | None:
+    """The `Distinct` of a stored frame under `matching.distinct_px` (None: off)."""
+    if matching.distinct_px is None:
+        return None
+    return Distinct(np.asarray(match.keypoints, np.float64).reshape(-1, 2),
+                    float(matching.distinct_px))
 
 
 def _float_top2(sim: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
@@ -110,33 +137,37 @@ def _float_top2(sim: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _nn_pairs(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, mutual: bool,
-              kernel: str, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+              kernel: str, rows: np.ndarray | None = None,
+              distinct: Distinct | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(query rows, columns) of `_top2_pairs(desc_q[rows] @ desc_m.T)` (rows None: all; row
     indices into desc_q) through the named kernel: the same pairs with each. The mutual check
-    needs every column's argmax, so it always takes the float32 product."""
-    if not mutual and resolve_kernel(kernel) == "int8":
+    needs every column's argmax and the distinct second neighbour the plain second's column,
+    so both always take the float32 product."""
+    if not mutual and distinct is None and resolve_kernel(kernel) == "int8":
         return top2_pairs_int8(desc_q, desc_m, ratio, _float_top2, rows)
     if rows is None:
-        return _top2_pairs(similarities(desc_q, desc_m), ratio, mutual)
-    q, best = _top2_pairs(similarities(desc_q[rows], desc_m), ratio, mutual)
+        return _top2_pairs(similarities(desc_q, desc_m), ratio, mutual, distinct)
+    q, best = _top2_pairs(similarities(desc_q[rows], desc_m), ratio, mutual, distinct)
     return rows[q], best
 
 
 def ratio_match(
     desc_q: np.ndarray, desc_m: np.ndarray, ratio: float = 0.7, mutual: bool = False,
-    kernel: str = "float32",
+    kernel: str = "float32", distinct: Distinct | None = None,
 ) -> np.ndarray:
     """(M, 2) index pairs whose nearest neighbour passes d1 < ratio * d2 (L2 distances).
 
     Descriptors are L2-normalised, so d^2 = 2 - 2 s with s the dot product. kernel: the
     similarity product ("float32", "int8"; the module doc): the same pairs with each.
+    distinct: d2 of the nearest stored feature outside its radius of the first
+    (second_neighbour.py; the stored features' keypoints).
     """
     desc_q = np.asarray(desc_q, np.float32)
     desc_m = np.asarray(desc_m, np.float32)
     _check_pair(desc_q, desc_m)
     if desc_q.shape[0] == 0 or desc_m.shape[0] < 2:
         return np.zeros((0, 2), np.int64)
-    q, best = _nn_pairs(desc_q, desc_m, ratio, mutual, kernel)
+    q, best = _nn_pairs(desc_q, desc_m, ratio, mutual, kernel, distinct=distinct)
     return np.stack([q, best], axis=1).astype(np.int64)
 
 
@@ -181,7 +212,8 @@ class RowSample:
 
 
 def sample_ratio_match(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, fraction: float,
-                       seed: int = 0, kernel: str = "float32") -> RowSample | None:
+                       seed: int = 0, kernel: str = "float32",
+                       distinct: Distinct | None = None) -> RowSample | None:
     """The ratio-test matches of the `screen_rows` sample; None where screening cannot apply
     (no query rows, fewer than 2 stored features, or a sample of every row)."""
     desc_q = np.asarray(desc_q, np.float32)
@@ -192,15 +224,19 @@ def sample_ratio_match(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, fra
     rows, rest = screen_rows(desc_q.shape[0], float(fraction), int(seed))
     if len(rest) == 0:
         return None
-    q_s, best_s = _nn_pairs(desc_q, desc_m, ratio, False, kernel, rows)
+    q_s, best_s = _nn_pairs(desc_q, desc_m, ratio, False, kernel, rows, distinct)
     return RowSample(rows, rest, q_s, best_s)
 
 
 def sample_ratio_matches(desc_q: np.ndarray, stored: list[np.ndarray], ratio: float,
-                         fraction: float, seed: int = 0,
-                         kernel: str = "float32") -> list[RowSample | None]:
+                         fraction: float, seed: int = 0, kernel: str = "float32",
+                         distinct: list[Distinct] | None = None) -> list[RowSample | None]:
     """`sample_ratio_match` against each stored array (a query's candidates), the int8
-    kernel's products in one call: the same samples as one call per candidate."""
+    kernel's products in one call: the same samples as one call per candidate. distinct:
+    one per stored array (float32 product)."""
+    if distinct is not None:
+        return [sample_ratio_match(desc_q, m, ratio, fraction, seed, kernel, d)
+                for m, d in zip(stored, distinct, strict=True)]
     if resolve_kernel(kernel) != "int8" or len(stored) < 2 or len(desc_q) == 0:
         return [sample_ratio_match(desc_q, m, ratio, fraction, seed, kernel) for m in stored]
     desc_q = np.asarray(desc_q, np.float32)
@@ -216,8 +252,8 @@ def sample_ratio_matches(desc_q: np.ndarray, stored: list[np.ndarray], ratio: fl
 
 
 def complete_ratio_match(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, mutual: bool,
-                         need: int, alpha: float, sample: RowSample,
-                         kernel: str = "float32") -> tuple[np.ndarray, str]:
+                         need: int, alpha: float, sample: RowSample, kernel: str = "float32",
+                         distinct: Distinct | None = None) -> tuple[np.ndarray, str]:
     """Finish a sampled match: (the sample's pairs, why) when it holds fewer than the floor
     `need` sets, else the pairs of `ratio_match` exactly (same rows, same order) and ""."""
     n = desc_q.shape[0]
@@ -227,10 +263,10 @@ def complete_ratio_match(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, m
         return pairs, (f"screened: {sample.n_matches} of {len(sample.rows)} sampled rows match "
                        f"(< {floor} for {need} matches)")
     if mutual:  # the column check needs every row: the full product
-        return ratio_match(desc_q, desc_m, ratio, mutual=True, kernel=kernel), ""
+        return ratio_match(desc_q, desc_m, ratio, True, kernel, distinct), ""
     desc_q = np.asarray(desc_q, np.float32)
     desc_m = np.asarray(desc_m, np.float32)
-    q_r, best_r = _nn_pairs(desc_q, desc_m, ratio, False, kernel, sample.rest)
+    q_r, best_r = _nn_pairs(desc_q, desc_m, ratio, False, kernel, sample.rest, distinct)
     q_all = np.concatenate([sample.query_rows, q_r])
     b_all = np.concatenate([sample.match_cols, best_r])
     order = np.argsort(q_all, kind="stable")
@@ -240,16 +276,18 @@ def complete_ratio_match(desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, m
 def screened_ratio_match(
     desc_q: np.ndarray, desc_m: np.ndarray, ratio: float, mutual: bool, need: int,
     fraction: float, alpha: float, seed: int = 0, kernel: str = "float32",
+    distinct: Distinct | None = None,
 ) -> tuple[np.ndarray, str]:
     """`ratio_match`, unless a row sample shows the pair cannot reach `need` matches.
 
     Returns (pairs, why screened out or ""). Screened out: the sample's pairs only. Otherwise
     the pairs equal `ratio_match`'s exactly (same rows, same order).
     """
-    sample = sample_ratio_match(desc_q, desc_m, ratio, fraction, seed, kernel)
+    sample = sample_ratio_match(desc_q, desc_m, ratio, fraction, seed, kernel, distinct)
     if sample is None:
-        return ratio_match(desc_q, desc_m, ratio, mutual, kernel), ""
-    return complete_ratio_match(desc_q, desc_m, ratio, mutual, need, alpha, sample, kernel)
+        return ratio_match(desc_q, desc_m, ratio, mutual, kernel, distinct), ""
+    return complete_ratio_match(desc_q, desc_m, ratio, mutual, need, alpha, sample, kernel,
+                                distinct)
 
 
 # ------------------------------------------------------------------------- RANSAC
@@ -328,18 +366,19 @@ def verify(
     `sample`: that row sample, already matched (`sample_ratio_match`, same fraction).
     """
     t0 = time.perf_counter()
+    distinct = distinct_of(match, matching)
     if sample is not None and screen is not None:  # below 8 matches nothing is screened:
         need = min_matches if min_matches > MIN_POINTS_F else 0  # need 0 sets floor 0
         pairs, why = complete_ratio_match(query.descriptors, match.descriptors, matching.ratio,
                                           matching.mutual, need, screen[1], sample,
-                                          matching.kernel)
+                                          matching.kernel, distinct)
     elif screen is None or min_matches <= MIN_POINTS_F:
         pairs, why = ratio_match(query.descriptors, match.descriptors, matching.ratio,
-                                 matching.mutual, matching.kernel), ""
+                                 matching.mutual, matching.kernel, distinct), ""
     else:
         pairs, why = screened_ratio_match(query.descriptors, match.descriptors, matching.ratio,
                                           matching.mutual, min_matches, screen[0], screen[1],
-                                          seed, matching.kernel)
+                                          seed, matching.kernel, distinct)
     t1 = time.perf_counter()
     return _geometry(pairs, query.keypoints, match.keypoints, ransac, seed, t0, t1, min_matches,
                      screened=why)

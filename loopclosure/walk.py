@@ -16,7 +16,13 @@ import numpy as np
 
 from loopclosure.config import DetectorConfig
 from loopclosure.types import Candidate, LocalFeatures
-from loopclosure.verification import MIN_POINTS_F, Verification, sample_ratio_matches, verify
+from loopclosure.verification import (
+    MIN_POINTS_F,
+    Verification,
+    distinct_of,
+    sample_ratio_matches,
+    verify,
+)
 
 
 def verification_walk(
@@ -38,9 +44,11 @@ def verification_walk(
     frac = cfg.verification.screen_fraction
     screen = None if frac is None else (frac, cfg.verification.screen_alpha)
     t0 = time.perf_counter()
+    distinct = None if cfg.matching.distinct_px is None else [
+        distinct_of(features, cfg.matching) for _, _, features in stored]
     samples = [None] * len(stored) if screen is None else sample_ratio_matches(
         local.descriptors, [features.descriptors for _, _, features in stored],
-        cfg.matching.ratio, frac, cfg.seed, cfg.matching.kernel)
+        cfg.matching.ratio, frac, cfg.seed, cfg.matching.kernel, distinct)
     timings["match"] += (time.perf_counter() - t0) * 1e3
     prepared = [(rank, cand_index, similarity, features, sample) for rank, (
         (cand_index, similarity, features), sample) in enumerate(zip(stored, samples,

@@ -391,6 +391,29 @@ def test_coverage_preset_on_the_euroc_pairs(extractor):
         assert cells(query, match)[1] < need
 
 
+def test_distinct_preset_on_the_euroc_pairs(extractor):
+    """The distinct second neighbour on real pairs (test items, looked at after the choice on
+    select): the wide-baseline pair img_0/img_1 (37.5 deg) keeps far more inliers than with
+    the plain ratio test, img_2/img_3 clears the preset's tau, the non-loops stay below the
+    inlier floor. (img_0/img_1 still misses the preset's tau 46: issue 12.)"""
+    from loopclosure.presets import get_preset
+
+    cfg, plain = get_preset("distinct"), DetectorConfig()
+    root = shared_path("euroc_loop_pairs")
+    feats = [extractor.extract_local(_read(root / f"left_img_{k}.png")) for k in range(4)]
+
+    def inliers(config, query, match):
+        return verify(feats[query], feats[match], config.matching, config.ransac,
+                      config.seed).n_inliers
+
+    wide = inliers(cfg, 1, 0), inliers(plain, 1, 0)
+    print("EuRoC 1 -> 0 inliers, distinct / plain:", wide, "; 3 -> 2:", inliers(cfg, 3, 2))
+    assert wide[0] >= 1.5 * wide[1]
+    assert inliers(cfg, 3, 2) >= cfg.min_inliers
+    for query, match in ((2, 0), (3, 0), (2, 1), (3, 1)):
+        assert inliers(cfg, query, match) < cfg.acceptance.min_inliers
+
+
 def test_vpr_corridor_recall_at_1_global_and_reranked():
     """Recall@1 of the global descriptor alone and after re-ranking its top 5 by inliers, on
     the corridor's test places 55-110 (loopclosure/splits.py; the select half chose the global

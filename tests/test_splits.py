@@ -149,6 +149,39 @@ def test_the_operating_point_was_chosen_on_the_select_split():
     assert any(_at(b, nfa_default)["fp"] > 0 for b in _select_blocks(results, "nfa"))
 
 
+def test_the_distinct_second_neighbour_was_judged_on_select():
+    """The distinct second neighbour (preset `distinct`) at its loosest tau and cell count
+    with precision 1.0 on every select set recalls more than the plain test at tau 30, but
+    its loop-corrected ATE on the select towns is higher, so the plain test stays the
+    default; the preset's tau is that loosest tau. On test, looked at after the choice, it
+    keeps precision 1.0."""
+    from loopclosure.presets import DISTINCT_PX, DISTINCT_TAU, get_preset
+
+    runs = json.loads(SPLIT_RESULTS.read_text())["runs"]
+    run = runs["distinct_17"]
+    assert run["config_overrides"] == [f"matching.distinct_px={DISTINCT_PX}"]
+    assert run["heads_sha256"] == runs["shipped"]["heads_sha256"]
+    preset = get_preset("distinct")
+    assert (preset.matching.distinct_px, preset.min_inliers) == (DISTINCT_PX, DISTINCT_TAU)
+    assert DetectorConfig().matching.distinct_px is None
+    ate = json.loads(ACCEPTANCE_ATE.read_text())
+    variants = {"inliers": ate["variants"]["distinct_inliers"]["min_inliers"],
+                "coverage": ate["variants"]["distinct_coverage"]["acceptance"]["min_cells"]}
+    assert variants["inliers"] == DISTINCT_TAU
+    plain_blocks = _select_blocks(runs["shipped"]["results"], "inliers")
+    plain = sum(_at(b, DetectorConfig().min_inliers)["recall"] for b in plain_blocks)
+    for rule, shipped in variants.items():
+        blocks = _select_blocks(run["results"], rule)
+        point = _loosest(blocks)
+        assert point == shipped, rule
+        assert sum(_at(b, point)["recall"] for b in blocks) > plain, rule
+        assert (ate["mean_ate_corrected_m"][f"distinct_{rule}"]
+                > ate["mean_ate_corrected_m"]["inliers"]), rule
+    for name, r in run["results"].items():
+        if r["split"] == "test":
+            assert _at(_rule_block(r, "inliers"), DISTINCT_TAU)["fp"] == 0, name
+
+
 @pytest.mark.parametrize("rule", ["inliers", "relative", "coverage"])
 def test_precision_is_one_at_the_default_on_every_test_set(rule):
     """Issue 12's target on the test split, at the shipped operating point (and at the
