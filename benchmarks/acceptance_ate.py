@@ -6,7 +6,7 @@ seeds 3-6, 600 frames, stereo + LiDAR, as `make demo` renders) `fildslam run` ru
 default SlamConfig and each detector variant of `VARIANTS`: `detector.acceptance.rule` set to
 `inliers` (tau 30), `relative` (relative_alpha) and `coverage` (min_cells), and the distinct
 second neighbour (`matching.distinct_px`) with tau and min_cells at their loosest admissible
-values on select under it (detector_splits.json run distinct_17); recorded: odometry and
+values on select under it (detector_splits_variants.json run distinct_17); recorded: odometry and
 corrected ATE, loops accepted.
 
 Usage: .venv/bin/python benchmarks/acceptance_ate.py [--work /tmp/fildslam_acceptance]

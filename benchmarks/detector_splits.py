@@ -35,7 +35,8 @@ runtime comparison) go to benchmarks/results/detector_splits_precision.json inst
 schema, so that neither file grows past a few MB; `--table --precision P` reads it.
 `--set KEY=VALUE` (detector config keys, YAML values; needs `--label`) runs the shipped heads
 with a changed matcher or verification: the run records its `config_overrides` and a note,
-so it is a configuration candidate, never a heads candidate.
+so it is a configuration candidate, never a heads candidate; such runs go to
+benchmarks/results/detector_splits_variants.json (same schema; `--table --set ...` reads it).
 """
 
 from __future__ import annotations
@@ -69,6 +70,7 @@ from slam.run_folder import atomic_write_text
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 RESULTS = Path(__file__).resolve().parent / "results" / "detector_splits.json"
 PRECISION_RESULTS = RESULTS.with_name("detector_splits_precision.json")
+VARIANT_RESULTS = RESULTS.with_name("detector_splits_variants.json")
 DEFAULT_HEADS = (Path(__file__).resolve().parents[1] / "loopclosure" / "weights"
                  / "efficientnet_lite0_heads.pt")
 SYNTHETIC_SIZE = (640, 192)
@@ -399,7 +401,8 @@ def main(argv: list[str] | None = None) -> dict:
                              "from the results file and stop")
     args = parser.parse_args(argv)
     cfg = DetectorConfig()
-    results_file = RESULTS if args.precision == "f32" else PRECISION_RESULTS
+    results_file = (VARIANT_RESULTS if args.set else RESULTS) if args.precision == "f32" \
+        else PRECISION_RESULTS
     if args.table:
         label = args.label or "shipped"
         if args.precision != "f32" and not label.endswith(f"_{args.precision}"):

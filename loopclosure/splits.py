@@ -148,7 +148,7 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "a look-alike), mean recall 0.8736 against 0.8660 (0.845 against 0.784 / 0.793 on turned "
     "seeds 4 / 5), coverage 15 cells 0.8774; but the loop-corrected ATE of the 640x192 towns "
     "is higher, 0.0764 m (tau 46) and 0.0757 m (coverage 15) against 0.0747 m "
-    "(detector_splits.json run distinct_17, acceptance_ate.json)":
+    "(detector_splits_variants.json run distinct_17, acceptance_ate.json)":
         ALL_SELECT,
     "loop_pose.use_rig_offset = True (benchmarks/loop_pose_offset.py: stereo-only towns "
     "with an injected (1, 1) px offset, corrected ATE 0.1735 m mean against 0.1876 m "

@@ -158,7 +158,8 @@ def test_the_distinct_second_neighbour_was_judged_on_select():
     from loopclosure.presets import DISTINCT_PX, DISTINCT_TAU, get_preset
 
     runs = json.loads(SPLIT_RESULTS.read_text())["runs"]
-    run = runs["distinct_17"]
+    variants_file = SPLIT_RESULTS.with_name("detector_splits_variants.json")
+    run = json.loads(variants_file.read_text())["runs"]["distinct_17"]
     assert run["config_overrides"] == [f"matching.distinct_px={DISTINCT_PX}"]
     assert run["heads_sha256"] == runs["shipped"]["heads_sha256"]
     preset = get_preset("distinct")
