@@ -53,7 +53,9 @@ class MatchingConfig(_Strict):
         None, gt=0.0, description="take the ratio test's second neighbour among the stored "
         "features farther than this (px, stored image) from the first, so that the first "
         "one's own grid neighbours do not make it ambiguous (loopclosure/second_neighbour.py; "
-        "float32 product). None: the plain test (the paper)")
+        "float32 product; preset `distinct`: 17.1 px, 1.5 grid steps of 16 / local_scale px at "
+        "the default scale 1.4, so scale it with the local scale). None: the plain test (the "
+        "paper)")
     kernel: Literal["float32", "int8"] = Field(
         "float32", description="similarity product: float32 (ONNX Runtime's Gemm, "
         "loopclosure/match_product.py) or int8 (ONNX Runtime's "
