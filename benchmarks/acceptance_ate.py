@@ -5,9 +5,9 @@ what the product delivers is the corrected trajectory. For each select town (syn
 seeds 3-6, 600 frames, stereo + LiDAR, as `make demo` renders) `fildslam run` runs with the
 default SlamConfig and each detector variant of `VARIANTS`: `detector.acceptance.rule` set to
 `inliers` (tau 30), `relative` (relative_alpha) and `coverage` (min_cells), and the distinct
-second neighbour (`matching.distinct_px`) with tau and min_cells at their loosest admissible
-values on select under it (detector_splits_variants.json run distinct_17); recorded: odometry and
-corrected ATE, loops accepted.
+second neighbour (`matching.distinct_px`) at two radii, with tau and min_cells at their
+loosest admissible values on select under each (detector_splits_variants.json runs
+distinct_r17.1, distinct_r13.7); recorded: odometry and corrected ATE, loops accepted.
 
 Usage: .venv/bin/python benchmarks/acceptance_ate.py [--work /tmp/fildslam_acceptance]
                                                      [--only VARIANT ...]
@@ -26,7 +26,6 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from loopclosure.presets import DISTINCT_PX, DISTINCT_TAU
 from loopclosure.splits import split_of
 from slam.config import SlamConfig
 from slam.demo import ensure_world
@@ -39,9 +38,14 @@ VARIANTS: dict[str, dict] = {
     "inliers": {"acceptance": {"rule": "inliers"}},
     "relative": {"acceptance": {"rule": "relative"}},
     "coverage": {"acceptance": {"rule": "coverage"}},
-    "distinct_inliers": {"matching": {"distinct_px": DISTINCT_PX}, "min_inliers": DISTINCT_TAU},
-    "distinct_coverage": {"matching": {"distinct_px": DISTINCT_PX},
-                          "acceptance": {"rule": "coverage", "min_cells": 15}},
+    # the distinct second neighbour at each radius of the select study with its loosest
+    # admissible tau and cell count there (detector_splits_variants.json)
+    "distinct17.1_inliers": {"matching": {"distinct_px": 17.1}, "min_inliers": 46},
+    "distinct17.1_coverage": {"matching": {"distinct_px": 17.1},
+                              "acceptance": {"rule": "coverage", "min_cells": 15}},
+    "distinct13.7_inliers": {"matching": {"distinct_px": 13.7}, "min_inliers": 44},
+    "distinct13.7_coverage": {"matching": {"distinct_px": 13.7},
+                              "acceptance": {"rule": "coverage", "min_cells": 15}},
 }
 
 

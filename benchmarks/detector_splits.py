@@ -36,7 +36,7 @@ schema, so that neither file grows past a few MB; `--table --precision P` reads 
 `--set KEY=VALUE` (detector config keys, YAML values; needs `--label`) runs the shipped heads
 with a changed matcher or verification: the run records its `config_overrides` and a note,
 so it is a configuration candidate, never a heads candidate; such runs go to
-benchmarks/results/detector_splits_variants.json (same schema; `--table --set ...` reads it).
+benchmarks/results/detector_splits_variants.json (same schema; `--table --label` finds them).
 """
 
 from __future__ import annotations
@@ -407,7 +407,10 @@ def main(argv: list[str] | None = None) -> dict:
         label = args.label or "shipped"
         if args.precision != "f32" and not label.endswith(f"_{args.precision}"):
             label = f"{label}_{args.precision}"
-        run = json.loads(results_file.read_text())["runs"][label]
+        runs = json.loads(results_file.read_text())["runs"]
+        if label not in runs and results_file == RESULTS and VARIANT_RESULTS.is_file():
+            runs = json.loads(VARIANT_RESULTS.read_text())["runs"]  # a --set run
+        run = runs[label]
         print(markdown_table(run, cfg))
         return run
     if args.set:

@@ -174,13 +174,21 @@ POLICIES = {
     "no_screen": {"verification": {"screen_fraction": None}},
     "early_stop_3": {"verification": {"early_stop_tau_factor": 3.0}},
     "default_int8": {"matching": {"kernel": "int8"}},
+    # issue 12's candidates: what the coverage rule's floor (12, not tau, for screening and
+    # the RANSAC pre-check) and the distinct second neighbour would cost as the default
+    "coverage": {"acceptance": {"rule": "coverage"}},
+    "distinct": {"matching": {"distinct_px": 13.7}, "min_inliers": 44},
+    "distinct_coverage": {"matching": {"distinct_px": 13.7},
+                          "acceptance": {"rule": "coverage", "min_cells": 15}},
     "default": {},
 }
 """Verification policies timed on the same queries: the paper's (every candidate matched,
 RANSAC from 8 matches), the default without row screening (similarity order), the default
 with an early stop at 3 x tau (on by default until the screened walk), the default with the
-int8 similarity kernel instead of float32 (the same pairs), and the default (RANSAC only
-where it can matter; row screening: every candidate's sample, then by sampled matches)."""
+int8 similarity kernel instead of float32 (the same pairs), issue 12's candidate rules (the
+coverage rule, the distinct second neighbour with tau and with coverage), and the default
+(RANSAC only where it can matter; row screening: every candidate's sample, then by sampled
+matches)."""
 
 
 def scaling_run(globals_real, locals_real, n_frames: int, verify_every: int, seed=0) -> dict:

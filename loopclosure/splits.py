@@ -142,13 +142,16 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "precision 1.0 on every select set (28 keeps a look-alike on seed 6 at 1241x376; on the "
     "5-item select every tau >= 28 had, with the same recall up to 32)":
         ALL_SELECT,
-    "detector.matching.distinct_px = None (the plain ratio test stays; preset `distinct`: "
-    "17.1 px = 1.5 grid steps, set before the study, with tau 46): with the second neighbour "
-    "outside 17.1 px the loosest tau with precision 1.0 on every select set is 46 (44 keeps "
-    "a look-alike), mean recall 0.8736 against 0.8660 (0.845 against 0.784 / 0.793 on turned "
-    "seeds 4 / 5), coverage 15 cells 0.8774; but the loop-corrected ATE of the 640x192 towns "
-    "is higher, 0.0764 m (tau 46) and 0.0757 m (coverage 15) against 0.0747 m "
-    "(detector_splits_variants.json run distinct_17, acceptance_ate.json)":
+    "detector.matching.distinct_px = None (the plain ratio test stays) and preset "
+    "`distinct` = 13.7 px with tau 44: radii 1.2 / 1.5 / 2.0 grid steps (13.7 / 17.1 / 22.9 "
+    "px, set before the study), each at its loosest tau with precision 1.0 on every select "
+    "set (44 / 46 / 46), mean recall 0.8741 / 0.8736 / 0.8736 against 0.8660 for the plain "
+    "test at tau 30 (most of it on the turned towns); the best radius (ties: the smaller) "
+    "makes the preset. Not the default: the loop-corrected ATE of the 640x192 towns is "
+    "higher with it at tau (0.0764 m at both radii measured, against 0.0747 m), and it "
+    "misses the match + RANSAC budget of 2.8 ms per query (3.15 ms against 2.53 ms; "
+    "detector_splits_variants.json runs distinct_r*, acceptance_ate.json, "
+    "loop_detection_policies.json)":
         ALL_SELECT,
     "loop_pose.use_rig_offset = True (benchmarks/loop_pose_offset.py: stereo-only towns "
     "with an injected (1, 1) px offset, corrected ATE 0.1735 m mean against 0.1876 m "

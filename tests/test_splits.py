@@ -150,35 +150,44 @@ def test_the_operating_point_was_chosen_on_the_select_split():
 
 
 def test_the_distinct_second_neighbour_was_judged_on_select():
-    """The distinct second neighbour (preset `distinct`) at its loosest tau and cell count
-    with precision 1.0 on every select set recalls more than the plain test at tau 30, but
-    its loop-corrected ATE on the select towns is higher, so the plain test stays the
-    default; the preset's tau is that loosest tau. On test, looked at after the choice, it
-    keeps precision 1.0."""
+    """The distinct second neighbour (preset `distinct`): of the radii measured on select,
+    each at its loosest tau with precision 1.0 on every select set, the preset's has the
+    best mean recall (ties: the smaller radius) and its tau is that loosest tau; all recall
+    more than the plain test at tau 30, but the loop-corrected ATE of the select towns is
+    higher and the match + RANSAC time misses its 2.8 ms budget, so the plain test stays the
+    default. On test, looked at after the choice, the preset keeps precision 1.0."""
     from loopclosure.presets import DISTINCT_PX, DISTINCT_TAU, get_preset
 
     runs = json.loads(SPLIT_RESULTS.read_text())["runs"]
     variants_file = SPLIT_RESULTS.with_name("detector_splits_variants.json")
-    run = json.loads(variants_file.read_text())["runs"]["distinct_17"]
-    assert run["config_overrides"] == [f"matching.distinct_px={DISTINCT_PX}"]
-    assert run["heads_sha256"] == runs["shipped"]["heads_sha256"]
+    distinct = {float(r["config_overrides"][0].split("=")[1]): r
+                for r in json.loads(variants_file.read_text())["runs"].values()}
+    assert len(distinct) >= 3 and DISTINCT_PX in distinct
+    assert all(r["heads_sha256"] == runs["shipped"]["heads_sha256"] for r in distinct.values())
     preset = get_preset("distinct")
     assert (preset.matching.distinct_px, preset.min_inliers) == (DISTINCT_PX, DISTINCT_TAU)
     assert DetectorConfig().matching.distinct_px is None
-    ate = json.loads(ACCEPTANCE_ATE.read_text())
-    variants = {"inliers": ate["variants"]["distinct_inliers"]["min_inliers"],
-                "coverage": ate["variants"]["distinct_coverage"]["acceptance"]["min_cells"]}
-    assert variants["inliers"] == DISTINCT_TAU
     plain_blocks = _select_blocks(runs["shipped"]["results"], "inliers")
     plain = sum(_at(b, DetectorConfig().min_inliers)["recall"] for b in plain_blocks)
-    for rule, shipped in variants.items():
-        blocks = _select_blocks(run["results"], rule)
-        point = _loosest(blocks)
-        assert point == shipped, rule
-        assert sum(_at(b, point)["recall"] for b in blocks) > plain, rule
-        assert (ate["mean_ate_corrected_m"][f"distinct_{rule}"]
-                > ate["mean_ate_corrected_m"]["inliers"]), rule
-    for name, r in run["results"].items():
+    score = {}
+    for radius, run in distinct.items():
+        blocks = _select_blocks(run["results"], "inliers")
+        tau = _loosest(blocks)
+        score[radius] = (round(sum(_at(b, tau)["recall"] for b in blocks), 9), -radius, tau)
+        assert score[radius][0] > plain, radius
+    assert max(score, key=score.get) == DISTINCT_PX
+    assert score[DISTINCT_PX][2] == DISTINCT_TAU
+    ate = json.loads(ACCEPTANCE_ATE.read_text())
+    variant = ate["variants"][f"distinct{DISTINCT_PX:g}_inliers"]
+    assert variant == {"matching": {"distinct_px": DISTINCT_PX}, "min_inliers": DISTINCT_TAU}
+    assert (ate["mean_ate_corrected_m"][f"distinct{DISTINCT_PX:g}_inliers"]
+            > ate["mean_ate_corrected_m"]["inliers"])
+    timing = json.loads((REPO / "benchmarks" / "results" / "loop_detection_policies.json")
+                        .read_text())["scaling"]["policies"]
+    assert timing["distinct"]["config"] == variant
+    assert timing["distinct"]["match_plus_ransac_ms_mean"] > 2.8
+    assert timing["default"]["match_plus_ransac_ms_mean"] <= 2.8
+    for name, r in distinct[DISTINCT_PX]["results"].items():
         if r["split"] == "test":
             assert _at(_rule_block(r, "inliers"), DISTINCT_TAU)["fp"] == 0, name
 
