@@ -149,7 +149,7 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "test at tau 30 (most of it on the turned towns); the best radius (ties: the smaller) "
     "makes the preset. Not the default: the loop-corrected ATE of the 640x192 towns is "
     "higher with it at tau (0.0764 m at both radii measured, against 0.0747 m), and it "
-    "misses the match + RANSAC budget of 2.8 ms per query (3.15 ms against 2.53 ms; "
+    "misses the match + RANSAC budget of 2.8 ms per query (3.13 ms against 2.50 ms; "
     "detector_splits_variants.json runs distinct_r*, acceptance_ate.json, "
     "loop_detection_policies.json)":
         ALL_SELECT,

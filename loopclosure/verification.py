@@ -100,13 +100,10 @@ def _top2_pairs(sim: np.ndarray, ratio: float, mutual: bool,
     best = np.argmax(sim, axis=1)
     s1 = sim[rows, best].copy()
     sim[rows, best] = -np.inf
-    if distinct is None:
-        s2 = sim.max(axis=1)
-        keep = _ratio_pass(s1, s2, ratio)
-    else:
-        second = np.argmax(sim, axis=1)
-        s2 = sim[rows, second]
-        keep = _ratio_pass(s1, s2, ratio)
+    second = np.argmax(sim, axis=1)  # the value at the argmax: cheaper than a max pass here
+    s2 = sim[rows, second]
+    keep = _ratio_pass(s1, s2, ratio)
+    if distinct is not None:
         s2 = distinct_second(sim, best, second, s2, ~keep, distinct.keypoints, distinct.radius)
         keep |= _ratio_pass(s1, s2, ratio)
     if mutual:
