@@ -9,10 +9,14 @@ second neighbour (`matching.distinct_px`) at two radii, with tau and min_cells a
 loosest admissible values on select under each (detector_splits_variants.json runs
 distinct_r17.1, distinct_r13.7); recorded: odometry and corrected ATE, loops accepted.
 
+`--size WxH` renders the towns at that size instead (stereo + LiDAR; the select items
+`synthetic/seedN@WxH`), so that the rules are also compared on the trajectory where their
+detections differ most (320x96).
+
 Usage: .venv/bin/python benchmarks/acceptance_ate.py [--work /tmp/fildslam_acceptance]
-                                                     [--only VARIANT ...]
-Prints a table and writes benchmarks/results/acceptance_ate.json (`--only`: those variants
-re-run, the others kept from the file).
+                                                     [--only VARIANT ...] [--size WxH]
+Prints a table and writes benchmarks/results/acceptance_ate.json (`--only`, `--size`: those
+rows re-run, the others kept from the file; `mean_ate_corrected_m` per size).
 """
 
 from __future__ import annotations
@@ -49,30 +53,62 @@ VARIANTS: dict[str, dict] = {
 }
 
 
+def sized_world(root: Path, seed: int, size: str) -> Path:
+    """The town of `seed` rendered at `size` (WxH) with LiDAR, unless already in `root`."""
+    import contextlib
+    import io
+
+    from slam.datasets.synthetic.write import synth_command
+
+    width, height = (int(v) for v in size.lower().split("x"))
+    stamp = root / "synth_params.json"
+    params = {"frames": 600, "seed": seed, "size": [width, height]}
+    if not (stamp.is_file() and json.loads(stamp.read_text()) == params):
+        with contextlib.redirect_stdout(io.StringIO()):
+            synth_command(root, frames=600, seed=seed, width=width, height=height,
+                          progress=False)
+        atomic_write_text(stamp, json.dumps(params))
+    return root
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--work", type=Path, default=Path("/tmp/fildslam_acceptance"))
     parser.add_argument("--only", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
+    parser.add_argument("--size", default=None, metavar="WxH",
+                        help="render the towns at this size (default 640x192, as the demo)")
     args = parser.parse_args(argv)
     saved = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"runs": {}}
     rows = {k: v for k, v in saved["runs"].items() if k.rsplit("/", 1)[1] in VARIANTS}
+    suffix = "" if args.size in (None, "640x192") else f"@{args.size}"
     for seed in SELECT_SEEDS:
-        assert split_of(f"synthetic/seed{seed}") == "select"
-        world = ensure_world(args.work / f"world{seed}", 600, seed, True)
+        town = f"synthetic/seed{seed}{suffix}"
+        assert split_of(town) == "select", town
+        world = (ensure_world(args.work / f"world{seed}", 600, seed, True) if not suffix
+                 else sized_world(args.work / f"world{seed}_{args.size}", seed, args.size))
         for name in args.only:
             cfg = SlamConfig.model_validate({"detector": VARIANTS[name]})
-            s = run_sequence("kitti", world, args.work / f"run{seed}_{name}", config=cfg,
-                             sequence="00", progress=False, overwrite=True)
-            rows[f"synthetic/seed{seed}/{name}"] = {
+            s = run_sequence("kitti", world, args.work / f"run{seed}{suffix}_{name}",
+                             config=cfg, sequence="00", progress=False, overwrite=True)
+            rows[f"{town}/{name}"] = {
                 "ate_odometry_m": s["ate_odometry_m"], "ate_corrected_m": s["ate_corrected_m"],
                 "n_loops_accepted": s["n_loops_accepted"]}
-            print(f"seed {seed} {name:17s} odometry {s['ate_odometry_m']:.4f} m  corrected "
+            print(f"{town} {name:21s} odometry {s['ate_odometry_m']:.4f} m  corrected "
                   f"{s['ate_corrected_m']:.4f} m  loops {s['n_loops_accepted']}", flush=True)
-    done = [v for v in VARIANTS if all(f"synthetic/seed{s}/{v}" in rows for s in SELECT_SEEDS)]
-    means = {v: sum(rows[f"synthetic/seed{s}/{v}"]["ate_corrected_m"]
-                    for s in SELECT_SEEDS) / len(SELECT_SEEDS) for v in done}
-    print("mean corrected ATE:", {k: round(v, 4) for k, v in means.items()})
-    result = {"runs": rows, "mean_ate_corrected_m": means, "variants": VARIANTS,
+    means, by_size = {}, {}
+    for size in ("", "@320x96", "@1241x376"):
+        towns = [f"synthetic/seed{s}{size}" for s in SELECT_SEEDS]
+        done = [v for v in VARIANTS if all(f"{t}/{v}" in rows for t in towns)]
+        m = {v: sum(rows[f"{t}/{v}"]["ate_corrected_m"] for t in towns) / len(towns)
+             for v in done}
+        if m:
+            by_size[size.lstrip("@") or "640x192"] = m
+        if not size:
+            means = m
+    print("mean corrected ATE:", {k: {v: round(x, 4) for v, x in m.items()}
+                                  for k, m in by_size.items()})
+    result = {"runs": rows, "mean_ate_corrected_m": means,
+              "mean_ate_corrected_m_by_size": by_size, "variants": VARIANTS,
               "machine": platform.platform()}
     atomic_write_text(RESULTS, json.dumps(result, indent=1) + "\n")
     print(f"wrote {RESULTS}")

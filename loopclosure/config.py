@@ -56,7 +56,8 @@ class MatchingConfig(_Strict):
         "float32 product; preset `distinct`: 13.7 px, 1.2 grid steps of 16 / local_scale px at "
         "the default scale 1.4, so scale it with the local scale). None: the plain test (the "
         "paper; the distinct test recalls more on select but costs the real-time budget and "
-        "does not lower the select towns' ATE, loopclosure/splits.py SELECTIONS)")
+        "does not lower the select towns' ATE at every size, loopclosure/splits.py "
+        "SELECTIONS)")
     kernel: Literal["float32", "int8"] = Field(
         "float32", description="similarity product: float32 (ONNX Runtime's Gemm, "
         "loopclosure/match_product.py) or int8 (ONNX Runtime's "
@@ -182,7 +183,8 @@ class AcceptanceConfig(_Strict):
         "turned cameras, co-visible truth; the corridor) coverage and relative at their "
         "loosest parameters with precision 1.0 recall more than inliers (most at 320x96, "
         "where tau 30 recalls 2.5 % less than coverage on each town), but neither lowers the "
-        "loop-corrected ATE of the select towns (benchmarks/acceptance_ate.py), so inliers "
+        "loop-corrected ATE of the select towns at any of the three sizes "
+        "(benchmarks/acceptance_ate.py), so inliers "
         "stays; nfa at its a-contrario default 0 accepts junction look-alikes "
         "(docs/RESULTS.md, benchmarks/detector_splits.py)")
     max_log10_nfa: float = Field(

@@ -10,7 +10,7 @@
 - "distinct": the ratio test's second neighbour outside 13.7 px (1.2 feature-grid steps at
   scale 1.4: the 4 axis neighbours) of the first (`matching.distinct_px`), with tau 44, its
   loosest tau with precision 1.0 on every select set: more revisits seen at an angle (the
-  towns with turned cameras); a higher loop-corrected ATE on the select towns and about
+  towns with turned cameras); a mixed loop-corrected ATE on the select towns and about
   0.1 ms more per candidate (loopclosure/splits.py SELECTIONS).
 - "magsac": the same with OpenCV USAC_MAGSAC (MAGSAC++).
 - "fast": the paper's low-cost scales (s_g = s_l = 0.25, 8 ms extraction in the paper), at

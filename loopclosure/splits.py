@@ -125,8 +125,10 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "turned 30 deg on the revisits, co-visible truth; the corridor) gives a mean recall over "
     "the 17 items of 0.8728 for coverage (11 cells), 0.8718 for relative (alpha 0.55), "
     "0.8660 for inliers (tau 30) and 0.8655 for nfa (log10 NFA <= -23); but the "
-    "loop-corrected ATE of the 640x192 towns is not lower with coverage or relative "
-    "(benchmarks/acceptance_ate.py), so the fixed tau stays; nfa at log10 NFA <= 0 keeps "
+    "loop-corrected ATE of the towns is not lower with coverage or relative at 640x192, "
+    "320x96 or 1241x376 (benchmarks/acceptance_ate.py; tau 0.0747 / 0.3864 / 0.0249 m, "
+    "coverage 0.0757 / 0.3897 / 0.0250, relative 0.0747 / 0.3906 / 0.0249), so the fixed "
+    "tau stays; nfa at log10 NFA <= 0 keeps "
     "look-alikes on seed 4 (benchmarks/detector_splits.py, *_covisible)":
         ALL_SELECT,
     "detector.acceptance.relative_alpha = 0.55: the loosest of 0.05-1.5 with precision 1.0 on "
@@ -147,9 +149,10 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "px, set before the study), each at its loosest tau with precision 1.0 on every select "
     "set (44 / 46 / 46), mean recall 0.8741 / 0.8736 / 0.8736 against 0.8660 for the plain "
     "test at tau 30 (most of it on the turned towns); the best radius (ties: the smaller) "
-    "makes the preset. Not the default: the loop-corrected ATE of the 640x192 towns is "
-    "higher with it at tau (0.0764 m at both radii measured, against 0.0747 m), and it "
-    "misses the match + RANSAC budget of 2.8 ms per query (3.13 ms against 2.50 ms; "
+    "makes the preset. Not the default: the loop-corrected ATE of the towns with it at tau "
+    "is mixed (13.7 px: 0.0764 / 0.3864 / 0.0237 m at 640x192 / 320x96 / 1241x376 against "
+    "0.0747 / 0.3864 / 0.0249 m), and it misses the match + RANSAC budget of 2.8 ms per "
+    "query (3.13 ms against 2.50 ms; "
     "detector_splits_variants.json runs distinct_r*, acceptance_ate.json, "
     "loop_detection_policies.json)":
         ALL_SELECT,

@@ -120,7 +120,8 @@ def test_the_operating_point_was_chosen_on_the_select_split():
     the corridor. Every rule's shipped parameter is its loosest with precision 1.0 on every
     select set; coverage and relative then recall more than the fixed tau (mostly at
     320x96), nfa less, but the loop-corrected ATE of the select towns, what the system
-    delivers, is not lower with either, so the fixed tau stays the default; nfa at its
+    delivers, is not lower with either at any of the three sizes, so the fixed tau stays
+    the default; nfa at its
     a-contrario default (0) keeps look-alikes on a select town."""
     results = json.loads(SPLIT_RESULTS.read_text())["runs"]["shipped"]["results"]
     cfg = DetectorConfig()
@@ -141,10 +142,15 @@ def test_the_operating_point_was_chosen_on_the_select_split():
     assert mean["coverage"] > mean["inliers"] > mean["nfa"]
     assert mean["relative"] > mean["inliers"]
     ate = json.loads(ACCEPTANCE_ATE.read_text())
-    towns = {n for n in splits.items("select") if n.startswith("synthetic/") and "@" not in n}
-    assert {n.rsplit("/", 1)[0] for n in ate["runs"]} == towns
-    for rule in ("relative", "coverage"):  # not lower (relative: the same loops at 640x192)
-        assert ate["mean_ate_corrected_m"][rule] >= ate["mean_ate_corrected_m"]["inliers"]
+    towns = {n for n in splits.items("select") if n.startswith("synthetic/") and "yaw" not in n}
+    assert {n.rsplit("/", 1)[0] for n in ate["runs"]} == towns  # at all three sizes
+    by_size = ate["mean_ate_corrected_m_by_size"]
+    assert set(by_size) == {"640x192", "320x96", "1241x376"}
+    assert by_size["640x192"] == ate["mean_ate_corrected_m"]
+    for size, means in by_size.items():  # not lower at any size; relative keeps the same
+        for rule in ("relative", "coverage"):  # loops where its tau is capped at 30, so the
+            same = means[rule] >= means["inliers"] * (1 - 1e-9)  # same ATE to rounding
+            assert same, (size, rule)
     nfa_default = -cfg.acceptance.max_log10_nfa
     assert any(_at(b, nfa_default)["fp"] > 0 for b in _select_blocks(results, "nfa"))
 
@@ -154,8 +160,9 @@ def test_the_distinct_second_neighbour_was_judged_on_select():
     each at its loosest tau with precision 1.0 on every select set, the preset's has the
     best mean recall (ties: the smaller radius) and its tau is that loosest tau; all recall
     more than the plain test at tau 30, but the loop-corrected ATE of the select towns is
-    higher and the match + RANSAC time misses its 2.8 ms budget, so the plain test stays the
-    default. On test, looked at after the choice, the preset keeps precision 1.0."""
+    higher at 640x192 and lower at 1241x376, and the match + RANSAC time misses its 2.8 ms
+    budget, so the plain test stays the default. On test, looked at after the choice, the
+    preset keeps precision 1.0."""
     from loopclosure.presets import DISTINCT_PX, DISTINCT_TAU, get_preset
 
     runs = json.loads(SPLIT_RESULTS.read_text())["runs"]
@@ -180,8 +187,9 @@ def test_the_distinct_second_neighbour_was_judged_on_select():
     ate = json.loads(ACCEPTANCE_ATE.read_text())
     variant = ate["variants"][f"distinct{DISTINCT_PX:g}_inliers"]
     assert variant == {"matching": {"distinct_px": DISTINCT_PX}, "min_inliers": DISTINCT_TAU}
-    assert (ate["mean_ate_corrected_m"][f"distinct{DISTINCT_PX:g}_inliers"]
-            > ate["mean_ate_corrected_m"]["inliers"])
+    by_size = {size: m[f"distinct{DISTINCT_PX:g}_inliers"] / m["inliers"]
+               for size, m in ate["mean_ate_corrected_m_by_size"].items()}
+    assert by_size["640x192"] > 1.0 > by_size["1241x376"]  # mixed: higher, then lower
     timing = json.loads((REPO / "benchmarks" / "results" / "loop_detection_policies.json")
                         .read_text())["scaling"]["policies"]
     assert timing["distinct"]["config"] == variant
