@@ -56,12 +56,14 @@ def _brute_distinct_pairs(a, b, kp, ratio, radius):
     return np.array(out, np.int64).reshape(-1, 2)
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_distinct_ratio_match_gives_the_full_sort_pairs(seed):
+@pytest.mark.parametrize("radius", [13.7, 17.1, 22.9])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_distinct_ratio_match_gives_the_full_sort_pairs(seed, radius):
+    """At the radii of the select study (4, 8 and 12 grid neighbours inside)."""
     a, b, kp = _grid_features(seed)
-    distinct = Distinct(kp, RADIUS)
+    distinct = Distinct(kp, radius)
     ours = ratio_match(a, b, 0.7, distinct=distinct)
-    assert np.array_equal(ours, _brute_distinct_pairs(a, b, kp, 0.7, RADIUS))
+    assert np.array_equal(ours, _brute_distinct_pairs(a, b, kp, 0.7, radius))
     plain = ratio_match(a, b, 0.7)
     assert {tuple(p) for p in plain} < {tuple(p) for p in ours}  # a superset, strictly here
     assert len(ours) > 1.2 * len(plain)

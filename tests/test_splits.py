@@ -121,8 +121,7 @@ def test_the_operating_point_was_chosen_on_the_select_split():
     select set; coverage and relative then recall more than the fixed tau (mostly at
     320x96), nfa less, but the loop-corrected ATE of the select towns, what the system
     delivers, is not lower with either at any of the three sizes, so the fixed tau stays
-    the default; nfa at its
-    a-contrario default (0) keeps look-alikes on a select town."""
+    the default; nfa at its a-contrario default (0) keeps look-alikes on a select town."""
     results = json.loads(SPLIT_RESULTS.read_text())["runs"]["shipped"]["results"]
     cfg = DetectorConfig()
     assert cfg.acceptance.rule == "inliers"
