@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from loopclosure.config import MatchingConfig, RansacConfig
+from loopclosure.config import DetectorConfig, MatchingConfig, RansacConfig
 from loopclosure.types import LocalFeatures
 from loopclosure.verification import (
     Distinct,
@@ -18,6 +18,7 @@ from loopclosure.verification import (
     screened_ratio_match,
     verify,
 )
+from loopclosure.walk import verification_walk
 
 STEP = 16 / 1.4  # px between grid features at the default local scale
 RADIUS = 1.5 * STEP
@@ -115,3 +116,34 @@ def test_distinct_radius_must_be_positive_and_match_the_keypoints():
     a, b, kp = _grid_features(6)
     with pytest.raises(ValueError, match="keypoints for"):
         ratio_match(a, b, 0.7, distinct=Distinct(kp[:-1], RADIUS))
+
+
+def test_the_walk_screens_exactly_under_the_distinct_test():
+    """A query against three candidates whose features have neighbour-similar descriptors
+    (where the distinct test matters): with row screening the walk keeps the candidate and
+    inliers of matching every row, and the distinct test finds more matches than the plain
+    one on the true candidate."""
+    a, b, kp = _grid_features(7)
+    rng = np.random.default_rng(1)
+    cells = np.array([int(np.argmax(row @ b.T)) for row in a])  # each query's source cell
+    query = LocalFeatures(kp[cells] + [3.0, 1.0] + rng.normal(0, 0.3, (len(a), 2)), a,
+                          np.ones(len(a), np.float32))
+    others = [_grid_features(seed)[1] for seed in (8, 9)]
+    stored = [(10 + k, 0.9 - 0.1 * k, LocalFeatures(kp, desc, np.ones(len(desc), np.float32)))
+              for k, desc in enumerate([others[0], b, others[1]])]
+
+    def walk(distinct_px, screen):
+        cfg = DetectorConfig.model_validate({
+            "matching": {"distinct_px": distinct_px},
+            "verification": {"early_stop_tau_factor": None, "screen_fraction": screen}})
+        timings = {"match": 0.0, "ransac": 0.0}
+        candidates, best, _, _ = verification_walk(cfg, query, stored, timings)
+        return candidates, best
+
+    every_row, best_all = walk(RADIUS, None)
+    screened, best_screened = walk(RADIUS, 0.3)
+    assert best_all is not None and best_all.index == 11
+    assert (best_screened.index, best_screened.n_inliers) == (best_all.index, best_all.n_inliers)
+    assert any("screened" in c.status for c in screened)
+    plain, _ = walk(None, None)
+    assert every_row[1].n_matches > plain[1].n_matches
