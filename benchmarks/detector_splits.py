@@ -195,9 +195,22 @@ def gather_euroc(cfg: DetectorConfig) -> dict:
     return {"pairs": pairs}
 
 
+def _round_points(node, digits: int = 6):
+    """A copy with the floats of every curve point rounded (precision and recall: 6
+    decimals are far below one query's share of any set)."""
+    if isinstance(node, dict):
+        if "threshold" in node:
+            return {k: round(v, digits) if isinstance(v, float) else v for k, v in node.items()}
+        return {k: _round_points(v, digits) for k, v in node.items()}
+    if isinstance(node, list):
+        return [_round_points(v, digits) for v in node]
+    return node
+
+
 def compact_json(data: dict) -> str:
-    """Indented JSON with each curve point on one line (the file stays under 2 MB)."""
-    text = json.dumps(data, indent=1)
+    """Indented JSON with each curve point on one line, its floats rounded (the file stays
+    under 2 MB)."""
+    text = json.dumps(_round_points(data), indent=1)
     return re.sub(r"\{\n\s+(\"threshold\"[^{}]*?)\n\s+\}",
                   lambda m: "{" + re.sub(r",\n\s+", ", ", m.group(1)) + "}", text) + "\n"
 
