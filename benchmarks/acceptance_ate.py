@@ -53,24 +53,6 @@ VARIANTS: dict[str, dict] = {
 }
 
 
-def sized_world(root: Path, seed: int, size: str) -> Path:
-    """The town of `seed` rendered at `size` (WxH) with LiDAR, unless already in `root`."""
-    import contextlib
-    import io
-
-    from slam.datasets.synthetic.write import synth_command
-
-    width, height = (int(v) for v in size.lower().split("x"))
-    stamp = root / "synth_params.json"
-    params = {"frames": 600, "seed": seed, "size": [width, height]}
-    if not (stamp.is_file() and json.loads(stamp.read_text()) == params):
-        with contextlib.redirect_stdout(io.StringIO()):
-            synth_command(root, frames=600, seed=seed, width=width, height=height,
-                          progress=False)
-        atomic_write_text(stamp, json.dumps(params))
-    return root
-
-
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--work", type=Path, default=Path("/tmp/fildslam_acceptance"))
@@ -85,7 +67,8 @@ def main(argv: list[str] | None = None) -> dict:
         town = f"synthetic/seed{seed}{suffix}"
         assert split_of(town) == "select", town
         world = (ensure_world(args.work / f"world{seed}", 600, seed, True) if not suffix
-                 else sized_world(args.work / f"world{seed}_{args.size}", seed, args.size))
+                 else ensure_world(args.work / f"world{seed}_{args.size}", 600, seed, True,
+                                   tuple(int(v) for v in args.size.lower().split("x"))))
         for name in args.only:
             cfg = SlamConfig.model_validate({"detector": VARIANTS[name]})
             s = run_sequence("kitti", world, args.work / f"run{seed}{suffix}_{name}",

@@ -17,22 +17,25 @@ from slam.config import SlamConfig
 from slam.run import format_summary, run_sequence
 
 
-def ensure_world(root: Path, frames: int, seed: int, quiet: bool = False) -> Path:
-    """Render the synthetic world into `root` unless the same one is already there."""
+def ensure_world(root: Path, frames: int, seed: int, quiet: bool = False,
+                 size: tuple[int, int] | None = None) -> Path:
+    """Render the synthetic world into `root` unless the same one is already there; size:
+    (W, H) of its images (default the town's 640x192)."""
     from slam.datasets.synthetic import synth_command
     from slam.run_folder import atomic_write_text
 
     stamp = root / "synth_params.json"
-    params = {"frames": frames, "seed": seed}
+    params = {"frames": frames, "seed": seed} | ({} if size is None else {"size": list(size)})
     if stamp.is_file() and json.loads(stamp.read_text()) == params:
         if not quiet:
             print(f"using the synthetic world already rendered in {root}")
         return root
+    dims = {} if size is None else {"width": size[0], "height": size[1]}
     if quiet:
         with contextlib.redirect_stdout(io.StringIO()):
-            synth_command(root, frames=frames, seed=seed, progress=False)
+            synth_command(root, frames=frames, seed=seed, progress=False, **dims)
     else:
-        synth_command(root, frames=frames, seed=seed)
+        synth_command(root, frames=frames, seed=seed, **dims)
     atomic_write_text(stamp, json.dumps(params))
     return root
 

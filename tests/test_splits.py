@@ -146,10 +146,17 @@ def test_the_operating_point_was_chosen_on_the_select_split():
     by_size = ate["mean_ate_corrected_m_by_size"]
     assert set(by_size) == {"640x192", "320x96", "1241x376"}
     assert by_size["640x192"] == ate["mean_ate_corrected_m"]
-    for size, means in by_size.items():  # not lower at any size; relative keeps the same
-        for rule in ("relative", "coverage"):  # loops where its tau is capped at 30, so the
-            same = means[rule] >= means["inliers"] * (1 - 1e-9)  # same ATE to rounding
-            assert same, (size, rule)
+    for size, means in by_size.items():  # not lower at any size
+        suffix = "" if size == "640x192" else f"@{size}"
+        for rule in ("relative", "coverage"):
+            rows = [(ate["runs"][f"synthetic/seed{s}{suffix}/{rule}"],
+                     ate["runs"][f"synthetic/seed{s}{suffix}/inliers"]) for s in (3, 4, 5, 6)]
+            # relative keeps the inliers rule's loops where its tau is capped at 30: the same
+            # trajectory, its mean equal up to the graph's float rounding
+            same_loops = all(r["n_loops_accepted"] == i["n_loops_accepted"]
+                             and abs(r["ate_corrected_m"] - i["ate_corrected_m"]) < 1e-12
+                             for r, i in rows)
+            assert same_loops or means[rule] >= means["inliers"], (size, rule)
     nfa_default = -cfg.acceptance.max_log10_nfa
     assert any(_at(b, nfa_default)["fp"] > 0 for b in _select_blocks(results, "nfa"))
 
