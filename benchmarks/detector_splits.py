@@ -409,6 +409,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="detector config override (e.g. matching.distinct_px=17.1); "
                              "needs --label")
+    parser.add_argument("--items", nargs="+", default=None, metavar="NAME",
+                        help="only these declared items (of --split); the run's other "
+                             "items stay as they are in the results file")
     parser.add_argument("--table", action="store_true",
                         help="print the markdown table of the run LABEL (default shipped) "
                              "from the results file and stop")
@@ -444,6 +447,12 @@ def main(argv: list[str] | None = None) -> dict:
         cfg = cfg.model_copy(update={"features": cfg.features.model_copy(
             update={"precision": args.precision})})
     names = [i.name for i in ITEMS if i.split != "fit" and args.split in ("all", i.split)]
+    if args.items is not None:
+        unknown = sorted(set(args.items) - set(names))
+        if unknown:
+            parser.error(f"--items {unknown}: not declared {args.split} items "
+                         "(loopclosure/splits.py)")
+        names = [n for n in names if n in args.items]
     cache = {}
     if args.cache is not None and args.cache.is_file():
         cache = json.loads(args.cache.read_text())

@@ -30,6 +30,13 @@ HEADS_SELECT = ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthe
 
 _SIZES = "does an operating point transfer across image sizes"
 
+#: towns added to select on 2026-12-24 (fifth session) before anything was run on them: do
+#: the choices made on the 17 earlier select sets transfer to places none of them saw, and
+#: does the test look's hypothesis (distinct 13.7 px + coverage 15) hold there
+#: (docs/RESULTS.md, "Fresh select towns").
+FRESH_SEEDS = (9, 10, 11)
+_FRESH = "fresh select town, declared before any run on it"
+
 
 @dataclass(frozen=True)
 class DataItem:
@@ -83,6 +90,11 @@ ITEMS: tuple[DataItem, ...] = (
     DataItem("synthetic/seed6@yaw30", "select",
              "synthetic town seed 6, cameras turned 30 deg after the first lap: revisits "
              "seen at an angle (within the GT rule's 40 deg)"),
+    *(DataItem(f"synthetic/seed{s}", "select",
+               f"synthetic town seed {s}, 600 frames: {_FRESH}") for s in FRESH_SEEDS),
+    *(DataItem(f"synthetic/seed{s}@yaw30", "select",
+               f"synthetic town seed {s}, cameras turned 30 deg after the first lap: {_FRESH}")
+      for s in FRESH_SEEDS),
     DataItem("synthetic/seed0", "test", "synthetic town seed 0 (the demo's and the tests')"),
     DataItem("synthetic/seed2", "test", "synthetic town seed 2"),
     DataItem("vpr_corridor/test", "test",
