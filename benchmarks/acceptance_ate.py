@@ -2,21 +2,23 @@
 
 The detector-level choice (benchmarks/detector_splits.py) counts recall at 100 % precision;
 what the product delivers is the corrected trajectory. For each select town (synthetic
-seeds 3-6, 600 frames, stereo + LiDAR, as `make demo` renders) `fildslam run` runs with the
+seeds 3-6 and the fresh seeds 9-11, 600 frames, stereo + LiDAR, as `make demo` renders) `fildslam run` runs with the
 default SlamConfig and each detector variant of `VARIANTS`: `detector.acceptance.rule` set to
 `inliers` (tau 30), `relative` (relative_alpha) and `coverage` (min_cells), and the distinct
 second neighbour (`matching.distinct_px`) at two radii, with tau and min_cells at their
-loosest admissible values on select under each (detector_splits_variants.json runs
+loosest admissible values on select under each (detector_splits_variants/ runs
 distinct_r17.1, distinct_r13.7); recorded: odometry and corrected ATE, loops accepted.
 
 `--size WxH` renders the towns at that size instead (stereo + LiDAR; the select items
-`synthetic/seedN@WxH`), so that the rules are also compared on the trajectory where their
+`synthetic/seedN@WxH`, seeds 3-6), so that the rules are also compared on the trajectory where their
 detections differ most (320x96).
 
 Usage: .venv/bin/python benchmarks/acceptance_ate.py [--work /tmp/fildslam_acceptance]
                                                      [--only VARIANT ...] [--size WxH]
-Prints a table and writes benchmarks/results/acceptance_ate.json (`--only`, `--size`: those
-rows re-run, the others kept from the file; `mean_ate_corrected_m` per size).
+                                                     [--seeds N ...]
+Prints a table and writes benchmarks/results/acceptance_ate.json (`--only`, `--size`,
+`--seeds`: those rows re-run, the others kept from the file; `mean_ate_corrected_m` per size,
+over every select town of that size, `towns_by_size`).
 """
 
 from __future__ import annotations
@@ -30,20 +32,31 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from loopclosure.splits import split_of
+from loopclosure.splits import ALL_SELECT, split_of
 from slam.config import SlamConfig
 from slam.demo import ensure_world
 from slam.run import run_sequence
 from slam.run_folder import atomic_write_text
 
 RESULTS = REPO / "benchmarks" / "results" / "acceptance_ate.json"
-SELECT_SEEDS = (3, 4, 5, 6)
+SIZES = ("640x192", "320x96", "1241x376")
+
+
+def select_seeds(size: str) -> list[int]:
+    """Seeds of the select towns rendered at `size` (loopclosure/splits.py; not the turned
+    towns)."""
+    suffix = "" if size == "640x192" else f"@{size}"
+    return [int(n.removeprefix("synthetic/seed").removesuffix(suffix)) for n in ALL_SELECT
+            if n.startswith("synthetic/seed") and n.endswith(suffix)
+            and ("@" not in n if not suffix else True)]
+
+
 VARIANTS: dict[str, dict] = {
     "inliers": {"acceptance": {"rule": "inliers"}},
     "relative": {"acceptance": {"rule": "relative"}},
     "coverage": {"acceptance": {"rule": "coverage"}},
     # the distinct second neighbour at each radius of the select study with its loosest
-    # admissible tau and cell count there (detector_splits_variants.json)
+    # admissible tau and cell count there (detector_splits_variants/)
     "distinct17.1_inliers": {"matching": {"distinct_px": 17.1}, "min_inliers": 46},
     "distinct17.1_coverage": {"matching": {"distinct_px": 17.1},
                               "acceptance": {"rule": "coverage", "min_cells": 15}},
@@ -59,11 +72,16 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--only", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
     parser.add_argument("--size", default=None, metavar="WxH",
                         help="render the towns at this size (default 640x192, as the demo)")
+    parser.add_argument("--seeds", nargs="+", type=int, default=None,
+                        help="only these select towns (default: all at the size)")
     args = parser.parse_args(argv)
+    size_name = args.size or "640x192"
+    if size_name not in SIZES:
+        parser.error(f"--size {size_name}: one of {', '.join(SIZES)}")
     saved = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"runs": {}}
     rows = {k: v for k, v in saved["runs"].items() if k.rsplit("/", 1)[1] in VARIANTS}
-    suffix = "" if args.size in (None, "640x192") else f"@{args.size}"
-    for seed in SELECT_SEEDS:
+    suffix = "" if size_name == "640x192" else f"@{size_name}"
+    for seed in args.seeds or select_seeds(size_name):
         town = f"synthetic/seed{seed}{suffix}"
         assert split_of(town) == "select", town
         world = (ensure_world(args.work / f"world{seed}", 600, seed, True) if not suffix
@@ -78,20 +96,21 @@ def main(argv: list[str] | None = None) -> dict:
                 "n_loops_accepted": s["n_loops_accepted"]}
             print(f"{town} {name:21s} odometry {s['ate_odometry_m']:.4f} m  corrected "
                   f"{s['ate_corrected_m']:.4f} m  loops {s['n_loops_accepted']}", flush=True)
-    means, by_size = {}, {}
-    for size in ("", "@320x96", "@1241x376"):
-        towns = [f"synthetic/seed{s}{size}" for s in SELECT_SEEDS]
+    by_size, towns_by_size = {}, {}
+    for size in SIZES:
+        suffix = "" if size == "640x192" else f"@{size}"
+        towns = [f"synthetic/seed{s}{suffix}" for s in select_seeds(size)]
         done = [v for v in VARIANTS if all(f"{t}/{v}" in rows for t in towns)]
         m = {v: sum(rows[f"{t}/{v}"]["ate_corrected_m"] for t in towns) / len(towns)
              for v in done}
         if m:
-            by_size[size.lstrip("@") or "640x192"] = m
-        if not size:
-            means = m
+            by_size[size], towns_by_size[size] = m, towns
+    means = by_size.get("640x192", {})
     print("mean corrected ATE:", {k: {v: round(x, 4) for v, x in m.items()}
                                   for k, m in by_size.items()})
     result = {"runs": rows, "mean_ate_corrected_m": means,
-              "mean_ate_corrected_m_by_size": by_size, "variants": VARIANTS,
+              "mean_ate_corrected_m_by_size": by_size, "towns_by_size": towns_by_size,
+              "variants": VARIANTS,
               "machine": platform.platform()}
     atomic_write_text(RESULTS, json.dumps(result, indent=1) + "\n")
     print(f"wrote {RESULTS}")

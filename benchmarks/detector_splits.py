@@ -35,8 +35,9 @@ runtime comparison) go to benchmarks/results/detector_splits_precision.json inst
 schema, so that neither file grows past a few MB; `--table --precision P` reads it.
 `--set KEY=VALUE` (detector config keys, YAML values; needs `--label`) runs the shipped heads
 with a changed matcher or verification: the run records its `config_overrides` and a note,
-so it is a configuration candidate, never a heads candidate; such runs go to
-benchmarks/results/detector_splits_variants.json (same schema; `--table --label` finds them).
+so it is a configuration candidate, never a heads candidate; such a run goes to a file of
+its own, benchmarks/results/detector_splits_variants/LABEL.json (same schema, so that no file
+grows past 2 MB; `--table --label` finds them, `variant_runs()` reads them all).
 """
 
 from __future__ import annotations
@@ -70,7 +71,7 @@ from slam.run_folder import atomic_write_text
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 RESULTS = Path(__file__).resolve().parent / "results" / "detector_splits.json"
 PRECISION_RESULTS = RESULTS.with_name("detector_splits_precision.json")
-VARIANT_RESULTS = RESULTS.with_name("detector_splits_variants.json")
+VARIANT_DIR = RESULTS.with_name("detector_splits_variants")
 DEFAULT_HEADS = (Path(__file__).resolve().parents[1] / "loopclosure" / "weights"
                  / "efficientnet_lite0_heads.pt")
 SYNTHETIC_SIZE = (640, 192)
@@ -392,6 +393,14 @@ def markdown_table(run: dict, cfg: DetectorConfig) -> str:
     return "\n".join(lines)
 
 
+def variant_runs() -> dict[str, dict]:
+    """Every `--set` run, by label (one file each in VARIANT_DIR)."""
+    runs = {}
+    for path in sorted(VARIANT_DIR.glob("*.json")):
+        runs.update(json.loads(path.read_text())["runs"])
+    return runs
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--split", choices=["select", "test", "all"], default="all")
@@ -417,15 +426,23 @@ def main(argv: list[str] | None = None) -> dict:
                              "from the results file and stop")
     args = parser.parse_args(argv)
     cfg = DetectorConfig()
-    results_file = (VARIANT_RESULTS if args.set else RESULTS) if args.precision == "f32" \
-        else PRECISION_RESULTS
+    if args.precision != "f32":
+        results_file = PRECISION_RESULTS
+    elif args.set:
+        if args.label is None or not re.fullmatch(r"[\w.@-]+", args.label):
+            parser.error("--set needs --label, a file name (letters, digits, _ . @ -)")
+        results_file = VARIANT_DIR / f"{args.label}.json"
+    else:
+        results_file = RESULTS
     if args.table:
         label = args.label or "shipped"
         if args.precision != "f32" and not label.endswith(f"_{args.precision}"):
             label = f"{label}_{args.precision}"
-        runs = json.loads(results_file.read_text())["runs"]
-        if label not in runs and results_file == RESULTS and VARIANT_RESULTS.is_file():
-            runs = json.loads(VARIANT_RESULTS.read_text())["runs"]  # a --set run
+        runs = json.loads(results_file.read_text())["runs"] if results_file.is_file() else {}
+        if label not in runs and args.precision == "f32":
+            runs = variant_runs()  # a --set run
+        if label not in runs:
+            raise SystemExit(f"no run {label!r} in {results_file} or {VARIANT_DIR}")
         run = runs[label]
         print(markdown_table(run, cfg))
         return run

@@ -38,6 +38,7 @@ from machine import describe as describe_machine  # benchmarks/machine.py
 from loopclosure.config import DetectorConfig
 from loopclosure.database import PlaceDatabase
 from loopclosure.detector import STAGES, LoopDetector
+from loopclosure.presets import DISTINCT_PX, DISTINCT_TAU
 from loopclosure.types import LocalFeatures
 from slam.run_folder import atomic_write_text
 
@@ -177,8 +178,8 @@ POLICIES = {
     # issue 12's candidates: what the coverage rule's floor (12, not tau, for screening and
     # the RANSAC pre-check) and the distinct second neighbour would cost as the default
     "coverage": {"acceptance": {"rule": "coverage"}},
-    "distinct": {"matching": {"distinct_px": 13.7}, "min_inliers": 44},
-    "distinct_coverage": {"matching": {"distinct_px": 13.7},
+    "distinct": {"matching": {"distinct_px": DISTINCT_PX}, "min_inliers": DISTINCT_TAU},
+    "distinct_coverage": {"matching": {"distinct_px": DISTINCT_PX},  # its loosest cells
                           "acceptance": {"rule": "coverage", "min_cells": 15}},
     "default": {},
 }

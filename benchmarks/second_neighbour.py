@@ -6,7 +6,7 @@ On real KITTI frames with the default local features (1000 per frame): an overla
 (seq1 frames 0 and 2) and a non-loop pair (seq1 0 against seq2 0), the ratio test's pairs and
 time on one core, plain and with the second neighbour outside DISTINCT_PX of the first, and
 the RANSAC inliers of each. The detection effect (recall at 100 % precision on select) is in
-benchmarks/results/detector_splits_variants.json runs distinct_r*, the loop-corrected ATE in
+benchmarks/results/detector_splits_variants/distinct_r*.json, the loop-corrected ATE in
 acceptance_ate.json, the per-query cost in loop_detection_policies.json.
 
 Writes benchmarks/results/second_neighbour.json.

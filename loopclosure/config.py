@@ -53,7 +53,7 @@ class MatchingConfig(_Strict):
         None, gt=0.0, description="take the ratio test's second neighbour among the stored "
         "features farther than this (px, stored image) from the first, so that the first "
         "one's own grid neighbours do not make it ambiguous (loopclosure/second_neighbour.py; "
-        "float32 product; preset `distinct`: 13.7 px, 1.2 grid steps of 16 / local_scale px at "
+        "float32 product; preset `distinct`: 17.1 px, 1.5 grid steps of 16 / local_scale px at "
         "the default scale 1.4, so scale it with the local scale). None: the plain test (the "
         "paper; the distinct test recalls more on select but costs the real-time budget and "
         "does not lower the select towns' ATE at every size, loopclosure/splits.py "

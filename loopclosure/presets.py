@@ -7,11 +7,12 @@
 - "coverage": the coverage acceptance rule (at least 12 inliers, spread over 11 of the 8 x 8
   grid cells in both images: the same count at any image size; for small images, where a
   fixed tau loses revisits).
-- "distinct": the ratio test's second neighbour outside 13.7 px (1.2 feature-grid steps at
-  scale 1.4: the 4 axis neighbours) of the first (`matching.distinct_px`), with tau 44, its
+- "distinct": the ratio test's second neighbour outside 17.1 px (1.5 feature-grid steps at
+  scale 1.4: the 8 neighbours) of the first (`matching.distinct_px`), with tau 46, its
   loosest tau with precision 1.0 on every select set: more revisits seen at an angle (the
-  towns with turned cameras); a mixed loop-corrected ATE on the select towns and about
-  0.1 ms more per candidate (loopclosure/splits.py SELECTIONS).
+  towns with turned cameras); the radius of the best mean select recall at that tau, a
+  loop-corrected ATE of the select towns that is not lower, and more time per candidate
+  (loopclosure/splits.py SELECTIONS).
 - "magsac": the same with OpenCV USAC_MAGSAC (MAGSAC++).
 - "fast": the paper's low-cost scales (s_g = s_l = 0.25, 8 ms extraction in the paper), at
   most 500 local features, ef = 20 (the value the paper's text selects).
@@ -48,8 +49,8 @@ def _coverage() -> DetectorConfig:
     return DetectorConfig.model_validate({"acceptance": {"rule": "coverage"}})
 
 
-DISTINCT_PX = 13.7  # 1.2 grid steps of the default local features (16 px / 1.4)
-DISTINCT_TAU = 44
+DISTINCT_PX = 17.1  # 1.5 grid steps of the default local features (16 px / 1.4)
+DISTINCT_TAU = 46
 
 
 def _distinct() -> DetectorConfig:

@@ -134,14 +134,15 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
         ("vpr_corridor/select",),
     "detector.acceptance.rule = inliers: each rule at its loosest parameter with precision "
     "1.0 on every select set (towns at 640x192, 320x96 and 1241x376 and with the cameras "
-    "turned 30 deg on the revisits, co-visible truth; the corridor) gives a mean recall over "
-    "the 17 items of 0.8728 for coverage (11 cells), 0.8718 for relative (alpha 0.55), "
-    "0.8660 for inliers (tau 30) and 0.8655 for nfa (log10 NFA <= -23); but the "
-    "loop-corrected ATE of the towns is not lower with coverage or relative at 640x192, "
-    "320x96 or 1241x376 (benchmarks/acceptance_ate.py; tau 0.0747 / 0.3864 / 0.0249 m, "
-    "coverage 0.0757 / 0.3897 / 0.0250, relative 0.0747 / 0.3906 / 0.0249), so the fixed "
-    "tau stays; nfa at log10 NFA <= 0 keeps "
-    "look-alikes on seed 4 (benchmarks/detector_splits.py, *_covisible)":
+    "turned 30 deg on the revisits, co-visible truth; the corridor; the fresh towns of "
+    "seeds 9-11 moved no parameter) gives a mean recall over the 23 items of 0.8780 for "
+    "coverage (11 cells), 0.8776 for relative (alpha 0.55), 0.8726 for inliers (tau 30) "
+    "and 0.8722 for nfa (log10 NFA <= -23); but the loop-corrected ATE of the towns is not "
+    "lower with coverage or relative at 640x192 (7 towns), 320x96 or 1241x376 "
+    "(benchmarks/acceptance_ate.py; tau 0.0685 / 0.3864 / 0.0249 m, coverage 0.0693 / "
+    "0.3897 / 0.0250, relative 0.0689 / 0.3906 / 0.0249), so the fixed tau stays; nfa at "
+    "log10 NFA <= 0 keeps look-alikes on seed 4 (benchmarks/detector_splits.py, "
+    "*_covisible)":
         ALL_SELECT,
     "detector.acceptance.relative_alpha = 0.55: the loosest of 0.05-1.5 with precision 1.0 on "
     "every select set (0.3, the value of the 5-item select, keeps a look-alike on seed 4 at "
@@ -157,15 +158,17 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "5-item select every tau >= 28 had, with the same recall up to 32)":
         ALL_SELECT,
     "detector.matching.distinct_px = None (the plain ratio test stays) and preset "
-    "`distinct` = 13.7 px with tau 44: radii 1.2 / 1.5 / 2.0 grid steps (13.7 / 17.1 / 22.9 "
+    "`distinct` = 17.1 px with tau 46: radii 1.2 / 1.5 / 2.0 grid steps (13.7 / 17.1 / 22.9 "
     "px, set before the study), each at its loosest tau with precision 1.0 on every select "
-    "set (44 / 46 / 46), mean recall 0.8741 / 0.8736 / 0.8736 against 0.8660 for the plain "
-    "test at tau 30 (most of it on the turned towns); the best radius (ties: the smaller) "
-    "makes the preset. Not the default: the loop-corrected ATE of the towns with it at tau "
-    "is mixed (13.7 px: 0.0764 / 0.3864 / 0.0237 m at 640x192 / 320x96 / 1241x376 against "
-    "0.0747 / 0.3864 / 0.0249 m), and it misses the match + RANSAC budget of 2.8 ms per "
-    "query (3.13 ms against 2.50 ms; "
-    "detector_splits_variants.json runs distinct_r*, acceptance_ate.json, "
+    "set (44 / 46 / 46), mean recall over the 23 items 0.8808 / 0.8815 / 0.8808 against "
+    "0.8726 for the plain test at tau 30 (most of it on the turned towns); the best radius "
+    "(ties: the smaller) makes the preset. Over the 17 items before the fresh towns of seeds "
+    "9-11 it was 13.7 px (0.8741 / 0.8736 / 0.8736), the preset until then. Not the "
+    "default: the loop-corrected ATE of the towns with it at tau is mixed (17.1 px: 0.0698 "
+    "/ 0.3864 / 0.0240 m at 640x192 / 320x96 / 1241x376 against 0.0685 / 0.3864 / 0.0249 "
+    "m), and match + RANSAC costs about 1 ms more per query (3.87 against 2.90 ms in one "
+    "run, the 2.8 ms budget missed; "
+    "detector_splits_variants/distinct_r*.json, acceptance_ate.json, "
     "loop_detection_policies.json)":
         ALL_SELECT,
     "loop_pose.use_rig_offset = True (benchmarks/loop_pose_offset.py: stereo-only towns "

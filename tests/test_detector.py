@@ -297,9 +297,9 @@ def test_euroc_loop_pair_verified_and_non_loop_rejected(extractor):
     "issue 12 open: with heads fitted on the fit split only (2026-12-21) EuRoC img_0/img_1 "
     "(0.41 m, 37.5 deg apart) has 20 inliers against tau = 30 (18 the other way). The heads "
     "shipped before, also trained on test items (KITTI 01, the corridor references), gave 32; "
-    "20-epoch fit-only heads 23; the distinct preset 33, against its own tau 44. A fixed "
-    "tau does not transfer: docs/RESULTS.md, 'Honest model selection'. strict: this fails "
-    "once the pair passes again"))
+    "20-epoch fit-only heads 23; the distinct preset 37 (17.1 px), against its own tau "
+    "46. A fixed tau does not transfer: docs/RESULTS.md, 'Honest model selection'. strict: "
+    "this fails once the pair passes again"))
 def test_euroc_wide_baseline_loop_pair_clears_tau(extractor):
     cfg = DetectorConfig()
     inliers = _euroc_inliers(extractor, cfg)
@@ -396,7 +396,7 @@ def test_distinct_preset_on_the_euroc_pairs(extractor):
     """The distinct second neighbour on real pairs (test items, looked at after the choice on
     select): the wide-baseline pair img_0/img_1 (37.5 deg) keeps far more inliers than with
     the plain ratio test, img_2/img_3 clears the preset's tau, the non-loops stay below the
-    inlier floor. (img_0/img_1 still misses the preset's tau 44: issue 12.)"""
+    inlier floor. (img_0/img_1 still misses the preset's tau 46: issue 12.)"""
     from loopclosure.presets import get_preset
 
     cfg, plain = get_preset("distinct"), DetectorConfig()
