@@ -139,8 +139,8 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "coverage (11 cells), 0.8776 for relative (alpha 0.55), 0.8726 for inliers (tau 30) "
     "and 0.8722 for nfa (log10 NFA <= -23); but the loop-corrected ATE of the towns is not "
     "lower with coverage or relative at 640x192 (7 towns), 320x96 or 1241x376 "
-    "(benchmarks/acceptance_ate.py; tau 0.0685 / 0.3864 / 0.0249 m, coverage 0.0693 / "
-    "0.3897 / 0.0250, relative 0.0689 / 0.3906 / 0.0249), so the fixed tau stays; nfa at "
+    "(benchmarks/acceptance_ate.py; tau 0.0677 / 0.3864 / 0.0249 m, coverage 0.0684 / "
+    "0.3897 / 0.0250, relative 0.0680 / 0.3906 / 0.0249), so the fixed tau stays; nfa at "
     "log10 NFA <= 0 keeps look-alikes on seed 4 (benchmarks/detector_splits.py, "
     "*_covisible)":
         ALL_SELECT,
@@ -164,8 +164,8 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "0.8726 for the plain test at tau 30 (most of it on the turned towns); the best radius "
     "(ties: the smaller) makes the preset. Over the 17 items before the fresh towns of seeds "
     "9-11 it was 13.7 px (0.8741 / 0.8736 / 0.8736), the preset until then. Not the "
-    "default: the loop-corrected ATE of the towns with it at tau is mixed (17.1 px: 0.0698 "
-    "/ 0.3864 / 0.0240 m at 640x192 / 320x96 / 1241x376 against 0.0685 / 0.3864 / 0.0249 "
+    "default: the loop-corrected ATE of the towns with it at tau is mixed (17.1 px: 0.0693 "
+    "/ 0.3864 / 0.0240 m at 640x192 / 320x96 / 1241x376 against 0.0677 / 0.3864 / 0.0249 "
     "m), and match + RANSAC costs about 1 ms more per query (3.87 against 2.90 ms in one "
     "run, the 2.8 ms budget missed; "
     "detector_splits_variants/distinct_r*.json, acceptance_ate.json, "

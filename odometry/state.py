@@ -67,6 +67,7 @@ _STEREO_ARRAYS: dict[str, type | None] = {
 _STEREO_OPTIONAL: dict[str, type | None] = {  # may be absent (None)
     "_pyr": None, "_right": None, "_kf_T_w": np.float64}
 _STEREO_SCALARS = {"_started": bool, "_next_id": int, "_gap": int, "_since_kf": int}
+_SPARE = ("spare.left", "spare.right", "spare.index", "spare.T_w")
 
 
 def stereo_state(vo) -> State:
@@ -74,6 +75,9 @@ def stereo_state(vo) -> State:
     d = save_fields(vo, tuple(_STEREO_ARRAYS) + tuple(_STEREO_OPTIONAL),
                     tuple(_STEREO_SCALARS))
     put(d, "out_is_ref", vo._T_w_out is vo._T_w_ref)
+    if vo._spare is not None:  # the last frame that failed PnP on valid images
+        for name, value in zip(_SPARE, vo._spare, strict=True):
+            put(d, name, value)
     for k, v in window_state(vo.window).items():
         d["window." + k] = v
     return d
@@ -87,6 +91,11 @@ def load_stereo_state(vo, d: State) -> None:
         setattr(vo, name, get(d, name, dtype))
     if bool(get(d, "out_is_ref", scalar=True)):
         vo._T_w_out = vo._T_w_ref
+    vo._spare = None  # absent in checkpoints written before the re-initialisation on it
+    if _SPARE[0] in d:
+        require(d, _SPARE, "stereo VO")
+        vo._spare = (get(d, _SPARE[0], np.uint8), get(d, _SPARE[1], np.uint8),
+                     int(get(d, _SPARE[2], scalar=True)), get(d, _SPARE[3], np.float64))
     load_window_state(vo.window, {k[7:]: v for k, v in d.items() if k.startswith("window.")})
 
 

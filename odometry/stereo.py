@@ -31,9 +31,13 @@ corrects). Every step then adds a diagonal floor growing with the step length
 Bad input: a blank, textureless, non-finite or wrong-shape frame, too few inliers or an
 implausible motion give `ok=False`, a `reason`, the constant-velocity guess and a diagonal
 fallback covariance; the next good frame is matched against the last good one, so the chain
-recovers. A pair identical to the last good one (a stopped camera, a repeated frame) returns
-the last good pose, i.e. zero motion, `ok=True`, reason "duplicate frame ..."; the motion
-prior is kept for the next moving frame, which is tracked from the last good frame.
+recovers. When that fails too on a valid image (the reference's features have left the view:
+a fast turn past a close object), the VO re-initialises on the previous failed frame, at its
+reported pose, and tracks the current one from it, so one step is guessed instead of every
+step up to `max_gap_frames`. A pair identical to the last good one (a stopped camera, a
+repeated frame) returns the last good pose, i.e. zero motion, `ok=True`, reason "duplicate
+frame ..."; the motion prior is kept for the next moving frame, which is tracked from the last
+good frame.
 """
 
 from __future__ import annotations
@@ -104,6 +108,8 @@ class StereoOdometry:
         self._T_w_out = np.eye(4)  # last reported frame, in the window's world
         self._D = np.eye(4)  # window world -> reported world ("relative" output)
         self._gap = 0
+        self._spare: tuple[np.ndarray, np.ndarray, int, np.ndarray] | None = None  # last
+        # frame that failed PnP on valid images (left, right, index, reported pose)
         self.window = KeyframeWindow(self.K, self.baseline_m, self.config.local_ba)
         self._kf_T_w: np.ndarray | None = None
         self._kf_ids = np.zeros(0, np.int64)
@@ -145,13 +151,7 @@ class StereoOdometry:
             self._started = True
             if not first:  # the re-initialised frame sits at the bridged guess
                 self._T_w_out = self._T_w_out @ self._velocity
-            self._T_w_ref = self._T_w_out
-            self._gap = 0
-            self._cov_since_kf = np.zeros((6, 6))
-            self.window.clear()  # no track survives; the rig offset estimate does
-            self._set_state(left_u8, right_u8, np.zeros((0, 2), np.float32),
-                            np.zeros(0, np.int64), np.zeros(0), timings)
-            self._keyframe(index, self._T_w_ref, timings)
+            self._initialise(left_u8, right_u8, index, self._T_w_out, timings)
             if first:
                 return OdometryStep(index, np.eye(4), np.diag(np.full(6, 1e-12)), ok=True,
                                     reason="first frame", n_features=len(self._pts),
@@ -160,28 +160,30 @@ class StereoOdometry:
                                  self._velocity.copy(), t0)
         if np.array_equal(left_u8, self._pyr) and np.array_equal(right_u8, self._right):
             return self._duplicate(index, t0)
-        T_ref_out = (np.eye(4) if self._T_w_out is self._T_w_ref
-                     else se3_inverse(self._T_w_ref) @ self._T_w_out)
-        T_pred = T_ref_out @ self._velocity  # current camera in the reference frame
-        guess = project_points(transform_points(se3_inverse(T_pred), self._X), self.K)
-        guess = np.where(np.isfinite(guess), guess, self._pts)
+        restart = None
         try:
-            est = self._track_and_estimate(left_u8, right_u8, T_pred, guess, index, timings)
+            T_ref_out, est = self._track_reference(left_u8, right_u8, index, timings)
         except PnPError as exc:
-            # The motion prior may be wrong (first steps, sudden turn, restart after a
-            # stop): retry from the global image shift between the frames.
-            shift = global_shift(self._pyr, left_u8)
+            spare, why = self._spare, f"PnP failed: {exc}"
+            if spare is None:
+                return self._fail_keeping(left_u8, right_u8, index, why, t0)
+            # the reference's features are gone: start again on the last failed frame
+            restart = spare[2]
+            self._initialise(spare[0], spare[1], restart, self._T_w_out if np.array_equal(
+                spare[3], self._T_w_out) else spare[3], timings)
             try:
-                est = self._track_and_estimate(left_u8, right_u8, T_ref_out,
-                                               self._pts + shift, index, timings)
+                T_ref_out, est = self._track_reference(left_u8, right_u8, index, timings)
             except PnPError as exc2:
-                return self._fail(index, f"PnP failed: {exc}; retry from image shift "
-                                  f"{shift.round(1).tolist()} px: {exc2}", t0)
+                return self._fail_keeping(left_u8, right_u8, index, f"{why}; re-initialised on "
+                                          f"frame {restart}: {exc2}", t0)
+        self._spare = None
         T_ref_curr, cov, rmse, inl, pts, ids, disp, disp_c = est
         step_m = float(np.linalg.norm((se3_inverse(T_ref_out) @ T_ref_curr)[:3, 3]))
         if step_m > cfg.max_step_m:
             return self._fail(index, f"implausible motion {step_m:.2f} m in one frame", t0)
         reason = f"recovered: matched against the frame {self._gap + 1} back" if self._gap else ""
+        if restart is not None:
+            reason = f"tracking lost: re-initialised on frame {restart}, tracked from there"
         T_w_prev_ref = self._T_w_ref
         T_w_curr = self._T_w_ref @ T_ref_curr
         keep = inl & np.isfinite(disp)
@@ -220,6 +222,50 @@ class StereoOdometry:
                             timings_ms=_total(timings, t0))
 
     # -- internals -------------------------------------------------------------------------
+
+    def _initialise(self, left_u8: np.ndarray, right_u8: np.ndarray, index: int,
+                    T_w: np.ndarray, timings: dict[str, float]) -> None:
+        """Make this frame the reference at pose T_w, with fresh features and a new window (no
+        track survives; the rig offset estimate does)."""
+        self._shape = left_u8.shape
+        self._T_w_ref = T_w
+        self._gap, self._spare = 0, None
+        self._cov_since_kf = np.zeros((6, 6))
+        self.window.clear()
+        self._set_state(left_u8, right_u8, np.zeros((0, 2), np.float32),
+                        np.zeros(0, np.int64), np.zeros(0), timings)
+        self._keyframe(index, self._T_w_ref, timings)
+
+    def _track_reference(self, left_u8: np.ndarray, right_u8: np.ndarray, index: int,
+                         timings: dict[str, float]):
+        """(reported pose in the reference frame, `_track_and_estimate`'s result), tracked from
+        the constant-velocity prediction, else from the global image shift; raises
+        PnPError."""
+        T_ref_out = (np.eye(4) if self._T_w_out is self._T_w_ref
+                     else se3_inverse(self._T_w_ref) @ self._T_w_out)
+        T_pred = T_ref_out @ self._velocity  # current camera in the reference frame
+        guess = project_points(transform_points(se3_inverse(T_pred), self._X), self.K)
+        guess = np.where(np.isfinite(guess), guess, self._pts)
+        try:
+            return T_ref_out, self._track_and_estimate(left_u8, right_u8, T_pred, guess, index,
+                                                       timings)
+        except PnPError as exc:
+            # The motion prior may be wrong (first steps, sudden turn, restart after a
+            # stop): retry from the global image shift between the frames.
+            shift = global_shift(self._pyr, left_u8)
+            try:
+                return T_ref_out, self._track_and_estimate(left_u8, right_u8, T_ref_out,
+                                                           self._pts + shift, index, timings)
+            except PnPError as exc2:
+                raise PnPError(f"{exc}; retry from image shift {shift.round(1).tolist()} px: "
+                               f"{exc2}") from exc2
+
+    def _fail_keeping(self, left_u8: np.ndarray, right_u8: np.ndarray, index: int, reason: str,
+                      t0: float) -> OdometryStep:
+        """`_fail`, keeping this valid frame to re-initialise on if the next one fails too."""
+        step = self._fail(index, reason, t0)
+        self._spare = (left_u8.copy(), right_u8.copy(), index, self._T_w_out.copy())
+        return step
 
     def _relative_output(self) -> bool:
         """'relative' output for this keyframe ('auto': until the rig offset is estimated)."""

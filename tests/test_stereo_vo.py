@@ -364,3 +364,55 @@ def test_large_first_motion_and_frame_skips_are_tracked(corridor):
     assert all(s.ok for s in steps), [s.reason for s in steps if not s.ok]
     t_err, r_err = end_drift(est, gt[idx])
     assert t_err < 0.02 and r_err < 0.5, (t_err, r_err)
+
+
+def _turn_at_frame_10(deg: float = 60.0):
+    """(K, baseline, poses, lefts, rights): 10 frames down the corridor, then the camera
+    turned `deg` at once, 6 frames on at 0.3 m along its new heading: nothing the reference
+    tracks is in view after the turn."""
+    w, h = 640, 192
+    K = np.array([[370.0, 0.0, w / 2], [0.0, 370.0, h / 2], [0.0, 0.0, 1.0]])
+    baseline, tex = 0.54, _texture(0)
+    poses = [np.eye(4) for _ in range(16)]
+    R = cv2.Rodrigues(np.array([0.0, np.radians(deg), 0.0]))[0]
+    for i, T in enumerate(poses):
+        if i < 10:
+            T[:3, 3] = [0.0, 0.0, float(i)]
+        else:
+            T[:3, :3] = R
+            T[:3, 3] = np.array([0.0, 0.0, 9.5]) + R @ np.array([0.0, 0.0, 0.3 * (i - 10)])
+    lefts = [render(T, K, w, h, tex) for T in poses]
+    rights = [render(T @ se3_exp(np.r_[0, 0, 0, baseline, 0, 0]), K, w, h, tex) for T in poses]
+    return K, baseline, np.array(poses), lefts, rights
+
+
+def test_lost_reference_reinitialises_on_the_failed_frame():
+    """A turn that takes every tracked feature out of view: the turned frame fails (no
+    bridge can measure it), the next one is tracked from it (the VO re-initialises on the
+    failed frame at its reported pose), so one step is guessed, not every step until
+    `max_gap_frames`, and the steps after it are on the truth."""
+    K, b, gt, lefts, rights = _turn_at_frame_10()
+    _, steps = run_stereo(StereoOdometry(K, b), lefts, rights)
+    assert [i for i, s in enumerate(steps) if not s.ok] == [10], [s.reason for s in steps]
+    assert steps[11].reason == "tracking lost: re-initialised on frame 10, tracked from there"
+    for i in range(11, 16):
+        err = se3_inverse(se3_inverse(gt[i - 1]) @ gt[i]) @ steps[i].T_prev_curr
+        assert np.linalg.norm(err[:3, 3]) < 0.01, (i, err)
+        assert np.degrees(np.linalg.norm(so3_log(err[:3, :3]))) < 0.1, (i, err)
+
+
+def test_the_failed_frame_kept_to_reinitialise_on_survives_a_checkpoint():
+    """A checkpoint taken right after the failed frame resumes exactly as the uninterrupted
+    VO: the kept frame is part of the state."""
+    K, b, _, lefts, rights = _turn_at_frame_10()
+    a = StereoOdometry(K, b)
+    for i in range(11):
+        a.step(lefts[i], rights[i], i)
+    state = a.state_dict()
+    assert "spare.left" in state
+    c = StereoOdometry(K, b)
+    c.load_state_dict(state)
+    for i in range(11, 16):
+        sa, sc = a.step(lefts[i], rights[i], i), c.step(lefts[i], rights[i], i)
+        assert sa.ok and sc.reason == sa.reason
+        np.testing.assert_array_equal(sa.T_prev_curr, sc.T_prev_curr)
