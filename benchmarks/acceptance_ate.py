@@ -63,6 +63,9 @@ VARIANTS: dict[str, dict] = {
     "distinct13.7_inliers": {"matching": {"distinct_px": 13.7}, "min_inliers": 44},
     "distinct13.7_coverage": {"matching": {"distinct_px": 13.7},
                               "acceptance": {"rule": "coverage", "min_cells": 15}},
+    # the temporal check's tolerance chosen on select (benchmarks/temporal_tolerance.py),
+    # at its loosest tau there (30)
+    "tolerance20": {"temporal": {"tolerance_frames": 20}},
 }
 
 

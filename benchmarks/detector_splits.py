@@ -249,12 +249,17 @@ def _best(row: dict, rule: str, threshold_px: float) -> tuple[int, float]:
 
 
 def evaluate_sequence(data: dict, rule: str, thresholds: list[float], threshold_px: float,
-                      beta: int = 2, tolerance: int = 5, covisible: bool = False) -> dict:
-    """Precision / recall per threshold with the temporal check, and recall at 100 % P.
+                      beta: int | None = None, tolerance: int | None = None,
+                      covisible: bool = False) -> dict:
+    """Precision / recall per threshold with the temporal check (beta, tolerance: default the
+    detector's, `TemporalConfig`), and recall at 100 % P.
 
     covisible: a detection outside the GT rule whose frames are co-visible (synthetic worlds,
     `data["covisible"]`) is correct (`tp_covisible`), not a false positive; recall still
     counts the GT rule's queries only."""
+    temporal = DetectorConfig().temporal
+    beta = temporal.beta if beta is None else beta
+    tolerance = temporal.tolerance_frames if tolerance is None else tolerance
     gt = {(q, m) for q, m in data["gt_pairs"]}
     gt_queries = {q for q, _ in gt}
     seen = {(q, m) for q, m, _f in data.get("covisible", [])} if covisible else set()

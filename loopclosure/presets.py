@@ -13,6 +13,12 @@
   towns with turned cameras); the radius of the best mean select recall at that tau, a
   loop-corrected ATE of the select towns that is not lower, and more time per candidate
   (loopclosure/splits.py SELECTIONS).
+- "angled-revisits": the temporal check lets consecutive queries' matches lie up to 20
+  frames apart (`temporal.tolerance_frames`, default 5): revisits seen at an angle match
+  a spread of earlier frames. 20 is the select split's choice on detection (the turned
+  towns gain 0.04-0.10 recall, tau 30 stays admissible), but the extra loops it let in on
+  two select towns raised their loop-corrected ATE, so it is not the default
+  (loopclosure/splits.py SELECTIONS).
 - "magsac": the same with OpenCV USAC_MAGSAC (MAGSAC++).
 - "fast": the paper's low-cost scales (s_g = s_l = 0.25, 8 ms extraction in the paper), at
   most 500 local features, ef = 20 (the value the paper's text selects).
@@ -58,6 +64,13 @@ def _distinct() -> DetectorConfig:
         {"matching": {"distinct_px": DISTINCT_PX}, "min_inliers": DISTINCT_TAU})
 
 
+ANGLED_TOLERANCE = 20  # benchmarks/results/temporal_tolerance.json "best"
+
+
+def _angled_revisits() -> DetectorConfig:
+    return DetectorConfig.model_validate({"temporal": {"tolerance_frames": ANGLED_TOLERANCE}})
+
+
 def _magsac() -> DetectorConfig:
     return DetectorConfig.model_validate({"ransac": {"method": "USAC_MAGSAC"}})
 
@@ -100,6 +113,7 @@ PRESETS: dict[str, Callable[[], DetectorConfig]] = {
     "relative": _relative,
     "coverage": _coverage,
     "distinct": _distinct,
+    "angled-revisits": _angled_revisits,
     "magsac": _magsac,
     "fast": _fast,
     "realtime": _realtime,

@@ -171,6 +171,15 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "detector_splits_variants/distinct_r*.json, acceptance_ate.json, "
     "loop_detection_policies.json)":
         ALL_SELECT,
+    "detector.temporal.tolerance_frames = 5 (beta 2, the paper's) and preset "
+    "`angled-revisits` = 20: tolerances 2 / 5 / 10 / 20 / 40 frames (set before the study), "
+    "each at its loosest tau with precision 1.0 on every select set (30 for all), mean "
+    "recall 0.8311 / 0.8726 / 0.8879 / 0.8935 / 0.8935; the best (ties: the smaller) is 20, "
+    "most of it on the turned towns. Not the default: with it one select town (seed 3) "
+    "accepts one more loop and its loop-corrected ATE rises from 0.0661 to 0.0664 m, so the "
+    "mean at 640x192 is higher; at 1241x376 seed 6 likewise, 0.0254 -> 0.0270 m "
+    "(benchmarks/temporal_tolerance.py, acceptance_ate.json variant tolerance20)":
+        ALL_SELECT,
     "loop_pose.use_rig_offset = True (benchmarks/loop_pose_offset.py: stereo-only towns "
     "with an injected (1, 1) px offset, corrected ATE 0.1735 m mean against 0.1876 m "
     "without, lower on all four; clean towns identical. Adopted first on the physics and "

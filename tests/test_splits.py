@@ -319,3 +319,52 @@ def test_relative_rule_scales_tau_to_the_reference_and_never_above_it():
     ok, why = acceptance_test(cfg, weak, (512, 384), relative_tau(cfg, 500))
     assert not ok and "tau=30" in why
     assert cfg.inlier_floor() == tau
+
+
+def test_the_temporal_tolerance_was_chosen_on_select():
+    """The temporal check's tolerance (never chosen before; 5 frames since the detector was
+    first built): of 2-40 frames, each at its loosest tau with precision 1.0 on every select
+    set, 20 recalls most (most of it on the turned towns) and keeps tau 30 admissible, which
+    makes the `angled-revisits` preset; but one more loop on a select town raises the
+    loop-corrected ATE at 640x192, so the default stays 5."""
+    from loopclosure.presets import ANGLED_TOLERANCE, get_preset
+
+    study = json.loads((REPO / "benchmarks" / "results" / "temporal_tolerance.json")
+                       .read_text())
+    assert study["select_items"] == list(splits.ALL_SELECT)
+    cfg = DetectorConfig()
+    assert cfg.temporal.tolerance_frames in study["tolerances"]
+    points = {int(t): p for t, p in study["points"].items()}
+    best = max(points, key=lambda t: (round(points[t]["mean_recall"], 9), -t))
+    assert best == study["best"] == ANGLED_TOLERANCE
+    assert points[best]["loosest_tau"] == cfg.min_inliers
+    assert points[best]["mean_recall"] > points[cfg.temporal.tolerance_frames]["mean_recall"]
+    preset = get_preset("angled-revisits")
+    assert preset.temporal.tolerance_frames == ANGLED_TOLERANCE
+    assert preset.model_copy(update={"temporal": cfg.temporal}) == cfg
+    ate = json.loads(ACCEPTANCE_ATE.read_text())
+    assert ate["variants"][f"tolerance{ANGLED_TOLERANCE}"] == {
+        "temporal": {"tolerance_frames": ANGLED_TOLERANCE}}
+    means = ate["mean_ate_corrected_m_by_size"]["640x192"]
+    assert means[f"tolerance{ANGLED_TOLERANCE}"] > means["inliers"]
+
+
+def test_the_temporal_tolerance_in_the_detector_decision():
+    """Two consecutive verified queries whose matches lie 12 frames apart: temporally
+    inconsistent at the default tolerance, a loop with the `angled-revisits` preset."""
+    from loopclosure.decision import decide
+    from loopclosure.presets import get_preset
+    from loopclosure.types import Candidate, LocalFeatures
+    from loopclosure.verification import Verification
+
+    kp = np.array([[8.0 * i, 4.0 * (i % 7)] for i in range(40)], np.float32)
+    local = LocalFeatures(kp, np.zeros((40, 40), np.float32), np.zeros(40, np.float32))
+    ver = Verification(np.stack([np.arange(40), np.arange(40)], 1).astype(np.int64),
+                       np.ones(40, bool), np.eye(3))
+    best = Candidate(112, 0.9, n_matches=40, n_inliers=40, status="verified")
+    for config, accepted in ((DetectorConfig(), False), (get_preset("angled-revisits"), True)):
+        result, _ = decide(config, [(499, 100)], 500, [(112, 0.9)], [best], best, ver, kp,
+                           local, image_size=(640, 192))
+        assert result.accepted is accepted, result.reason
+        if not accepted:
+            assert "temporally inconsistent" in result.reason
