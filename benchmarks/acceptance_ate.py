@@ -2,16 +2,18 @@
 
 The detector-level choice (benchmarks/detector_splits.py) counts recall at 100 % precision;
 what the product delivers is the corrected trajectory. For each select town (synthetic
-seeds 3-6 and the fresh seeds 9-11, 600 frames, stereo + LiDAR, as `make demo` renders) `fildslam run` runs with the
-default SlamConfig and each detector variant of `VARIANTS`: `detector.acceptance.rule` set to
-`inliers` (tau 30), `relative` (relative_alpha) and `coverage` (min_cells), and the distinct
-second neighbour (`matching.distinct_px`) at two radii, with tau and min_cells at their
-loosest admissible values on select under each (detector_splits_variants/ runs
-distinct_r17.1, distinct_r13.7); recorded: odometry and corrected ATE, loops accepted.
+seeds 3-6 and the fresh seeds 9-11, 600 frames, stereo + LiDAR, as `make demo` renders)
+`fildslam run` runs with the default SlamConfig and each detector variant of `VARIANTS`:
+`detector.acceptance.rule` set to `inliers` (tau 30), `relative` (relative_alpha) and
+`coverage` (min_cells); the distinct second neighbour (`matching.distinct_px`) at two radii,
+with tau and min_cells at their loosest admissible values on select under each
+(detector_splits_variants/ runs distinct_r17.1, distinct_r13.7); and the temporal check's
+tolerance chosen on select (benchmarks/temporal_tolerance.py). Recorded: odometry and
+corrected ATE, loops accepted.
 
 `--size WxH` renders the towns at that size instead (stereo + LiDAR; the select items
-`synthetic/seedN@WxH`, seeds 3-6), so that the rules are also compared on the trajectory where their
-detections differ most (320x96).
+`synthetic/seedN@WxH`, seeds 3-6), so that the rules are also compared on the trajectory
+where their detections differ most (320x96).
 
 Usage: .venv/bin/python benchmarks/acceptance_ate.py [--work /tmp/fildslam_acceptance]
                                                      [--only VARIANT ...] [--size WxH]
@@ -46,9 +48,10 @@ def select_seeds(size: str) -> list[int]:
     """Seeds of the select towns rendered at `size` (loopclosure/splits.py; not the turned
     towns)."""
     suffix = "" if size == "640x192" else f"@{size}"
-    return [int(n.removeprefix("synthetic/seed").removesuffix(suffix)) for n in ALL_SELECT
-            if n.startswith("synthetic/seed") and n.endswith(suffix)
-            and ("@" not in n if not suffix else True)]
+    towns = [n.removeprefix("synthetic/seed") for n in ALL_SELECT
+             if n.startswith("synthetic/seed")]
+    return [int(t.removesuffix(suffix)) for t in towns
+            if (t.endswith(suffix) if suffix else "@" not in t)]
 
 
 VARIANTS: dict[str, dict] = {

@@ -11,8 +11,8 @@
   scale 1.4: the 8 neighbours) of the first (`matching.distinct_px`), with tau 46, its
   loosest tau with precision 1.0 on every select set: more revisits seen at an angle (the
   towns with turned cameras); the radius of the best mean select recall at that tau, a
-  loop-corrected ATE of the select towns that is not lower, and more time per candidate
-  (loopclosure/splits.py SELECTIONS).
+  mixed loop-corrected ATE on the select towns (higher at 640x192, lower at 1241x376) and
+  more time per query (loopclosure/splits.py SELECTIONS).
 - "angled-revisits": the temporal check lets consecutive queries' matches lie up to 20
   frames apart (`temporal.tolerance_frames`, default 5): revisits seen at an angle match
   a spread of earlier frames. 20 is the select split's choice on detection (the turned
