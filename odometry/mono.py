@@ -15,6 +15,12 @@ the current camera frame): the information of the inlier Sampson residuals (px),
 constrains rotation and the translation *direction*; it has no information along the
 translation itself, so `1 / (scale_sigma_rel[source] * |t|)^2` is added along that direction
 (small for GT speed, large for "unit": the graph then treats the scale as free).
+
+Failures (too few tracks or inliers, no parallax, a bad image) give `ok=False` and the
+constant-velocity guess; the next frame is matched against the last good one. When a frame
+fails tracking or geometry and the next one does too, the VO re-initialises on the failed
+frame and tracks the next from it (as the stereo VO does), so a turn that takes every track
+out of view costs one guessed step.
 """
 
 from __future__ import annotations
@@ -143,6 +149,8 @@ class MonoOdometry:
         self._T_ref_last = np.eye(4)
         self._gap_scale = 0.0  # metres travelled (as given) since the reference frame
         self._gap = 0
+        self._spare: tuple[np.ndarray, int] | None = None  # the previous frame and its index,
+        # when it failed tracking on a valid image
         self._started = False
         self._scaled = False  # 'free' scale: the unit step was taken
         self._warned_unit = False
@@ -184,6 +192,7 @@ class MonoOdometry:
         cfg = self.config
         tc = cfg.tracking
         s_step, scale_note = self._step_scale(scale)
+        spare, self._spare = self._spare, None  # only the frame just before may serve
         img, why = check_image(image, f"frame {index}", self._shape, tc.min_texture_std)
         if img is None:
             return self._fail(index, why, t0, s_step)
@@ -197,28 +206,51 @@ class MonoOdometry:
                                     timings_ms={"total": _ms(t0)})
             return self._fail(index, "tracking lost: re-initialised on this frame", t0, s_step,
                               keep_state=True)
+        result = self._measure(img, index, s_step, scale_note, t0)
+        if not isinstance(result, OdometryStep) and result[1] and spare is not None:
+            # the previous frame failed too: start again on it and track this one from there
+            self._set_state(spare[0], np.zeros((0, 2), np.float32))
+            retry = self._measure(img, index, s_step, scale_note, t0)
+            if isinstance(retry, OdometryStep):
+                retry.reason += (f"; tracking lost: re-initialised on frame {spare[1]}, "
+                                 "tracked from there")
+                return retry
+            result = (f"{result[0]}; re-initialised on the previous frame: {retry[0]}",
+                      retry[1])
+        if isinstance(result, OdometryStep):
+            return result
+        step = self._fail(index, result[0], t0, s_step)
+        if result[1]:
+            self._spare = (img.copy(), index)
+        return step
+
+    def _measure(self, img: np.ndarray, index: int, s_step: float, scale_note: str,
+                 t0: float) -> OdometryStep | tuple[str, bool]:
+        """The step from the reference frame to `img`, or (why it failed, whether `img` may
+        serve as the reference to re-initialise on: a tracking or geometry failure)."""
+        cfg = self.config
+        tc = cfg.tracking
         t1 = time.perf_counter()
         pts, ok = track_klt(self._prev, img, self._pts, None, tc, tc.klt_levels, tc.fb_check_px)
         timings = {"track": _ms(t1)}
         p0, p1 = self._pts[ok].astype(np.float64), pts[ok].astype(np.float64)
         d0 = self._depth[ok]
         if len(p0) < cfg.min_inliers:
-            return self._fail(index, f"too few tracks: {len(p0)} < {cfg.min_inliers}", t0, s_step)
+            return f"too few tracks: {len(p0)} < {cfg.min_inliers}", True
         flow = float(np.median(np.linalg.norm(p1 - p0, axis=1)))
         if flow < cfg.min_parallax_px:
-            return self._fail(index, f"no parallax (median flow {flow:.2f} px)", t0, s_step)
+            return f"no parallax (median flow {flow:.2f} px)", False
         t1 = time.perf_counter()
         cv2.setRNGSeed(tc.seed + index)
         E, mask = cv2.findEssentialMat(p0, p1, self.K, method=cv2.RANSAC,
                                        prob=cfg.ransac_confidence,
                                        threshold=cfg.ransac_threshold_px)
         if E is None or E.shape != (3, 3) or mask is None:
-            return self._fail(index, "essential matrix estimation failed", t0, s_step)
+            return "essential matrix estimation failed", True
         n_good, R, t, mask = cv2.recoverPose(E, p0, p1, self.K, mask=mask.copy())
         inl = mask.reshape(-1).astype(bool)
         if n_good < cfg.min_inliers:
-            return self._fail(index, f"too few inliers: {n_good} < {cfg.min_inliers}", t0,
-                              s_step)
+            return f"too few inliers: {n_good} < {cfg.min_inliers}", True
         timings["essential"] = _ms(t1)
         metres = s_step + self._gap_scale
         if cfg.scale_source == "free":
@@ -232,7 +264,7 @@ class MonoOdometry:
         sig_s = rel * max(metres, 1e-3)
         cov = mono_covariance(T_ref_curr, p0[inl], p1[inl], self.K, sig_s, cfg.sigma_floor_px)
         if not (np.isfinite(T_prev_curr).all() and np.isfinite(cov).all()):
-            return self._fail(index, "non-finite pose or covariance", t0, s_step)
+            return "non-finite pose or covariance", False
         rmse = float(np.sqrt(np.mean(sampson_residuals(T_ref_curr, p0[inl], p1[inl],
                                                        self.K) ** 2)))
         reason = scale_note

@@ -161,6 +161,9 @@ def mono_state(vo) -> State:
     """Tracking state and motion prior of a MonoOdometry."""
     d = save_fields(vo, tuple(_MONO_ARRAYS), tuple(_MONO_SCALARS))
     put(d, "_prev", vo._prev)
+    if vo._spare is not None:  # the previous frame, which failed tracking
+        put(d, "spare.image", vo._spare[0])
+        put(d, "spare.index", vo._spare[1])
     return d
 
 
@@ -168,3 +171,7 @@ def load_mono_state(vo, d: State) -> None:
     """Put a MonoOdometry into the state `mono_state` returned."""
     load_fields(vo, d, _MONO_ARRAYS, _MONO_SCALARS, "mono VO")
     vo._prev = get(d, "_prev")
+    vo._spare = None  # absent in checkpoints written before the re-initialisation on it
+    if "spare.image" in d:
+        require(d, ("spare.index",), "mono VO")
+        vo._spare = (get(d, "spare.image", np.uint8), int(get(d, "spare.index", scalar=True)))

@@ -211,3 +211,31 @@ def test_mono_source_without_ground_truth_uses_free_scale(tmp_path):
         MonoSource(no_gt, MonoRunConfig(scale_source="gt_speed"))
     with pytest.raises(ValueError, match="'external'"):
         MonoSource(no_gt, MonoRunConfig(scale_source="external"))
+
+
+def test_mono_lost_reference_reinitialises_on_the_failed_frame():
+    """The stereo VO's case (test_stereo_vo.py, a 60 deg turn that takes every tracked
+    feature out of view) for the mono VO: only the turned frame is flagged, the next one is
+    tracked from it and is on the truth, and a checkpoint taken between the two resumes
+    exactly. (The steps after it face a plane, which the essential matrix resolves less well:
+    only their status is asserted.)"""
+    from test_stereo_vo import _turn_at_frame_10
+
+    K, _, gt, lefts, _ = _turn_at_frame_10()
+    vo, steps = MonoOdometry(K, gt_speed()), []
+    for i, img in enumerate(lefts):
+        steps.append(vo.step(img, i, float(np.linalg.norm(gt[i][:3, 3] - gt[i - 1][:3, 3]))
+                             if i else None))
+        if i == 10:
+            state = vo.state_dict()
+    assert [i for i, s in enumerate(steps) if not s.ok] == [10], [s.reason for s in steps]
+    assert steps[11].reason.endswith("tracking lost: re-initialised on frame 10, tracked "
+                                     "from there")
+    err = se3_inverse(se3_inverse(gt[10]) @ gt[11]) @ steps[11].T_prev_curr
+    assert np.linalg.norm(err[:3, 3]) < 0.01 and np.degrees(
+        np.linalg.norm(so3_log(err[:3, :3]))) < 0.1, err
+    resumed = MonoOdometry(K, gt_speed())
+    resumed.load_state_dict(state)
+    again = resumed.step(lefts[11], 11, float(np.linalg.norm(gt[11][:3, 3] - gt[10][:3, 3])))
+    assert again.reason == steps[11].reason
+    np.testing.assert_array_equal(again.T_prev_curr, steps[11].T_prev_curr)
