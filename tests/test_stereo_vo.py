@@ -416,3 +416,19 @@ def test_the_failed_frame_kept_to_reinitialise_on_survives_a_checkpoint():
         sa, sc = a.step(lefts[i], rights[i], i), c.step(lefts[i], rights[i], i)
         assert sa.ok and sc.reason == sa.reason
         np.testing.assert_array_equal(sa.T_prev_curr, sc.T_prev_curr)
+
+
+def test_reinitialisation_spans_a_bad_frame_after_the_lost_one():
+    """The turned frame fails, the next one is blank: the frame after is tracked from the
+    turned one (kept with its own reported pose, not the blank frame's guess), and the
+    motion between the two is measured."""
+    K, b, gt, lefts, rights = _turn_at_frame_10()
+    lefts = list(lefts)
+    lefts[11] = np.zeros_like(lefts[11])
+    est, steps = run_stereo(StereoOdometry(K, b), lefts, rights)
+    assert [i for i, s in enumerate(steps) if not s.ok] == [10, 11]
+    assert "no texture" in steps[11].reason
+    assert steps[12].reason == "tracking lost: re-initialised on frame 10, tracked from there"
+    err = se3_inverse(se3_inverse(gt[10]) @ gt[12]) @ (se3_inverse(est[10]) @ est[12])
+    assert np.linalg.norm(err[:3, 3]) < 0.02, err
+    assert np.degrees(np.linalg.norm(so3_log(err[:3, :3]))) < 0.2, err
