@@ -60,7 +60,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from realtime import set_field  # benchmarks/realtime.py
 
 from loopclosure.acceptance import log10_nfa, pair_inlier_cells
-from loopclosure.config import NFA_MIN_INLIERS, DetectorConfig
+from loopclosure.config import NFA_MIN_INLIERS, DetectorConfig, TemporalConfig
 from loopclosure.decision import relative_tau
 from loopclosure.detector import LoopDetector
 from loopclosure.features import build_extractor
@@ -249,17 +249,15 @@ def _best(row: dict, rule: str, threshold_px: float) -> tuple[int, float]:
 
 
 def evaluate_sequence(data: dict, rule: str, thresholds: list[float], threshold_px: float,
-                      beta: int | None = None, tolerance: int | None = None,
-                      covisible: bool = False) -> dict:
-    """Precision / recall per threshold with the temporal check (beta, tolerance: default the
-    detector's, `TemporalConfig`), and recall at 100 % P.
+                      temporal: TemporalConfig | None = None, covisible: bool = False) -> dict:
+    """Precision / recall per threshold with the temporal check (`temporal`: the run's beta
+    and tolerance; None: the default's), and recall at 100 % P.
 
     covisible: a detection outside the GT rule whose frames are co-visible (synthetic worlds,
     `data["covisible"]`) is correct (`tp_covisible`), not a false positive; recall still
     counts the GT rule's queries only."""
-    temporal = DetectorConfig().temporal
-    beta = temporal.beta if beta is None else beta
-    tolerance = temporal.tolerance_frames if tolerance is None else tolerance
+    temporal = TemporalConfig() if temporal is None else temporal
+    beta, tolerance = temporal.beta, temporal.tolerance_frames
     gt = {(q, m) for q, m in data["gt_pairs"]}
     gt_queries = {q for q, _ in gt}
     seen = {(q, m) for q, m, _f in data.get("covisible", [])} if covisible else set()
@@ -338,25 +336,25 @@ def gather(name: str, cfg: DetectorConfig, work: Path) -> dict:
     raise KeyError(f"no gatherer for {name}")
 
 
-def evaluate(name: str, data: dict, threshold_px: float) -> dict:
-    """Both rules against the item's labels; synthetic worlds also with the co-visible
-    truth (`inliers_covisible`, `nfa_covisible`)."""
-    fn = evaluate_pairs if "pairs" in data else evaluate_sequence
-    out = {"inliers": fn(data, "inliers", TAUS, threshold_px),
-           "nfa": fn(data, "nfa", [-x for x in NFAS], threshold_px),
-           "coverage": fn(data, "coverage", CELLS, threshold_px)}
+def evaluate(name: str, data: dict, cfg: DetectorConfig) -> dict:
+    """Every rule against the item's labels, with the run's RANSAC threshold and temporal
+    check; synthetic worlds also with the co-visible truth (`inliers_covisible`, ...)."""
+    px = cfg.ransac.threshold_px
+
+    def seq(rule: str, grid: list[float], covisible: bool = False) -> dict:
+        return evaluate_sequence(data, rule, grid, px, cfg.temporal, covisible)
+
+    fn = (lambda rule, grid: evaluate_pairs(data, rule, grid, px)) if "pairs" in data else seq
+    out = {"inliers": fn("inliers", TAUS), "nfa": fn("nfa", [-x for x in NFAS]),
+           "coverage": fn("coverage", CELLS)}
     if "pairs" not in data and all("reference_inliers" in r for r in data["rows"]):
-        out["relative"] = evaluate_sequence(data, "relative", ALPHAS, threshold_px)
+        out["relative"] = seq("relative", ALPHAS)
     if "covisible" in data:
-        out["inliers_covisible"] = evaluate_sequence(data, "inliers", TAUS, threshold_px,
-                                                     covisible=True)
-        out["nfa_covisible"] = evaluate_sequence(data, "nfa", [-x for x in NFAS],
-                                                 threshold_px, covisible=True)
-        out["coverage_covisible"] = evaluate_sequence(data, "coverage", CELLS, threshold_px,
-                                                      covisible=True)
+        out["inliers_covisible"] = seq("inliers", TAUS, True)
+        out["nfa_covisible"] = seq("nfa", [-x for x in NFAS], True)
+        out["coverage_covisible"] = seq("coverage", CELLS, True)
         if "relative" in out:
-            out["relative_covisible"] = evaluate_sequence(data, "relative", ALPHAS,
-                                                          threshold_px, covisible=True)
+            out["relative_covisible"] = seq("relative", ALPHAS, True)
     return out
 
 
@@ -431,11 +429,13 @@ def main(argv: list[str] | None = None) -> dict:
                              "from the results file and stop")
     args = parser.parse_args(argv)
     cfg = DetectorConfig()
+    if args.set and (args.label is None or args.heads is not None
+                     or not re.fullmatch(r"[\w.@-]+", args.label)):
+        parser.error("--set needs --label, a file name (letters, digits, _ . @ -), and the "
+                     "shipped heads")
     if args.precision != "f32":
         results_file = PRECISION_RESULTS
     elif args.set:
-        if args.label is None or not re.fullmatch(r"[\w.@-]+", args.label):
-            parser.error("--set needs --label, a file name (letters, digits, _ . @ -)")
         results_file = VARIANT_DIR / f"{args.label}.json"
     else:
         results_file = RESULTS
@@ -452,8 +452,6 @@ def main(argv: list[str] | None = None) -> dict:
         print(markdown_table(run, cfg))
         return run
     if args.set:
-        if args.label is None or args.heads is not None:
-            parser.error("--set needs --label (and the shipped heads)")
         data = cfg.model_dump(mode="json")
         for item in args.set:
             key, sep, value = item.partition("=")
@@ -488,7 +486,7 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"{name}: gathered in {time.perf_counter() - t0:.0f} s", flush=True)
             if args.cache is not None:
                 atomic_write_text(args.cache, json.dumps(cache))
-    results = {name: evaluate(name, cache[name], cfg.ransac.threshold_px) for name in names}
+    results = {name: evaluate(name, cache[name], cfg) for name in names}
     for rule in ("inliers", "nfa", "relative", "coverage", "inliers_covisible",
                  "nfa_covisible", "relative_covisible", "coverage_covisible"):
         print(f"\nrule {rule}: recall at 100 % precision per set")

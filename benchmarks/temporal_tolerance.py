@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from detector_splits import TAUS, evaluate_sequence, gather  # benchmarks/detector_splits.py
 
-from loopclosure.config import DetectorConfig
+from loopclosure.config import DetectorConfig, TemporalConfig
 from loopclosure.splits import ALL_SELECT
 from slam.run_folder import atomic_write_text
 
@@ -36,8 +36,8 @@ TOLERANCES = (2, 5, 10, 20, 40)
 
 def sweep(data: dict, tolerance: int, threshold_px: float) -> dict:
     """The inliers rule's curve at this tolerance (co-visible truth where the set has it)."""
-    return evaluate_sequence(data, "inliers", TAUS, threshold_px, tolerance=tolerance,
-                             covisible="covisible" in data)
+    return evaluate_sequence(data, "inliers", TAUS, threshold_px,
+                             TemporalConfig(tolerance_frames=tolerance), "covisible" in data)
 
 
 def operating_point(curves: dict[str, dict]) -> dict:
