@@ -8,8 +8,10 @@ seeds 3-6 and the fresh seeds 9-11, 600 frames, stereo + LiDAR, as `make demo` r
 `coverage` (min_cells); the distinct second neighbour (`matching.distinct_px`) at two radii,
 with tau and min_cells at their loosest admissible values on select under each
 (detector_splits_variants/ runs distinct_r17.1, distinct_r13.7); and the temporal check's
-tolerance chosen on select (benchmarks/temporal_tolerance.py). Recorded: odometry and
-corrected ATE, loops accepted.
+tolerance chosen on select (benchmarks/temporal_tolerance.py). The back end's loop
+covariance floor per metre of separation (`GRAPH_VARIANTS`, `loop_floor_*`, detector at the
+default) runs only when named in `--only`. Recorded: odometry and corrected ATE, loops
+accepted.
 
 `--size WxH` renders the towns at that size instead (stereo + LiDAR; the select items
 `synthetic/seedN@WxH`, seeds 3-6), so that the rules are also compared on the trajectory
@@ -34,7 +36,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from loopclosure.splits import ALL_SELECT, split_of
+from loopclosure.splits import ALL_SELECT, BACKEND_SELECT, SHIFT_M, SHIFT_SEEDS, split_of
 from slam.config import SlamConfig
 from slam.demo import ensure_world
 from slam.run import run_sequence
@@ -70,31 +72,51 @@ VARIANTS: dict[str, dict] = {
     # at its loosest tau there (30)
     "tolerance20": {"temporal": {"tolerance_frames": 20}},
 }
+LOOP_FLOOR_SLOPES = (0.004, 0.001)
+"""deg and m of loop error per metre of separation on the select towns' loops (RESULTS)."""
+GRAPH_VARIANTS: dict[str, dict] = {
+    f"loop_floor{k}": {"loop_floor_rot_deg_per_m": k * LOOP_FLOOR_SLOPES[0],
+                       "loop_floor_trans_per_m": k * LOOP_FLOOR_SLOPES[1]}
+    for k in (1, 2, 4)}
+"""The back end's loop covariance floor at k times the slopes, detector at the default."""
+ALL_VARIANTS = list(VARIANTS) + list(GRAPH_VARIANTS)
 
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--work", type=Path, default=Path("/tmp/fildslam_acceptance"))
-    parser.add_argument("--only", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
+    parser.add_argument("--only", nargs="+", choices=ALL_VARIANTS, default=list(VARIANTS))
     parser.add_argument("--size", default=None, metavar="WxH",
                         help="render the towns at this size (default 640x192, as the demo)")
     parser.add_argument("--seeds", nargs="+", type=int, default=None,
                         help="only these select towns (default: all at the size)")
+    parser.add_argument("--shift", action="store_true",
+                        help=f"the back end's select towns instead, revisits driven {SHIFT_M:g} "
+                        "m to the left (640x192)")
     args = parser.parse_args(argv)
     size_name = args.size or "640x192"
     if size_name not in SIZES:
         parser.error(f"--size {size_name}: one of {', '.join(SIZES)}")
+    if args.shift and args.size not in (None, "640x192"):
+        parser.error("--shift: the shifted towns are rendered at 640x192 only")
     saved = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"runs": {}}
-    rows = {k: v for k, v in saved["runs"].items() if k.rsplit("/", 1)[1] in VARIANTS}
-    suffix = "" if size_name == "640x192" else f"@{size_name}"
-    for seed in args.seeds or select_seeds(size_name):
+    rows = {k: v for k, v in saved["runs"].items() if k.rsplit("/", 1)[1] in ALL_VARIANTS}
+    suffix = (f"@shift{SHIFT_M:g}" if args.shift
+              else "" if size_name == "640x192" else f"@{size_name}")
+    for seed in args.seeds or (SHIFT_SEEDS if args.shift else select_seeds(size_name)):
         town = f"synthetic/seed{seed}{suffix}"
         assert split_of(town) == "select", town
-        world = (ensure_world(args.work / f"world{seed}", 600, seed, True) if not suffix
-                 else ensure_world(args.work / f"world{seed}_{args.size}", 600, seed, True,
-                                   tuple(int(v) for v in args.size.lower().split("x"))))
+        if args.shift:
+            world = ensure_world(args.work / f"world{seed}_shift{SHIFT_M:g}", 600, seed, True,
+                                 revisit_shift_m=SHIFT_M)
+        elif suffix:
+            world = ensure_world(args.work / f"world{seed}_{args.size}", 600, seed, True,
+                                 tuple(int(v) for v in args.size.lower().split("x")))
+        else:
+            world = ensure_world(args.work / f"world{seed}", 600, seed, True)
         for name in args.only:
-            cfg = SlamConfig.model_validate({"detector": VARIANTS[name]})
+            cfg = SlamConfig.model_validate({"detector": VARIANTS.get(name, {}),
+                                             "graph": GRAPH_VARIANTS.get(name, {})})
             s = run_sequence("kitti", world, args.work / f"run{seed}{suffix}_{name}",
                              config=cfg, sequence="00", progress=False, overwrite=True)
             rows[f"{town}/{name}"] = {
@@ -106,7 +128,7 @@ def main(argv: list[str] | None = None) -> dict:
     for size in SIZES:
         suffix = "" if size == "640x192" else f"@{size}"
         towns = [f"synthetic/seed{s}{suffix}" for s in select_seeds(size)]
-        done = [v for v in VARIANTS if all(f"{t}/{v}" in rows for t in towns)]
+        done = [v for v in ALL_VARIANTS if all(f"{t}/{v}" in rows for t in towns)]
         m = {v: sum(rows[f"{t}/{v}"]["ate_corrected_m"] for t in towns) / len(towns)
              for v in done}
         if m:
@@ -114,9 +136,17 @@ def main(argv: list[str] | None = None) -> dict:
     means = by_size.get("640x192", {})
     print("mean corrected ATE:", {k: {v: round(x, 4) for v, x in m.items()}
                                   for k, m in by_size.items()})
+    shifted_towns = list(BACKEND_SELECT)
+    shifted = {v: sum(rows[f"{t}/{v}"]["ate_corrected_m"] for t in shifted_towns)
+               / len(shifted_towns)
+               for v in ALL_VARIANTS if all(f"{t}/{v}" in rows for t in shifted_towns)}
+    if shifted:
+        print(f"mean corrected ATE, revisits {SHIFT_M:g} m to the left:",
+              {v: round(x, 4) for v, x in shifted.items()})
     result = {"runs": rows, "mean_ate_corrected_m": means,
               "mean_ate_corrected_m_by_size": by_size, "towns_by_size": towns_by_size,
-              "variants": VARIANTS,
+              "mean_ate_corrected_m_shifted": shifted, "shifted_towns": shifted_towns,
+              "variants": VARIANTS, "graph_variants": GRAPH_VARIANTS,
               "machine": platform.platform()}
     atomic_write_text(RESULTS, json.dumps(result, indent=1) + "\n")
     print(f"wrote {RESULTS}")

@@ -466,7 +466,8 @@ def main(argv: list[str] | None = None) -> dict:
     if args.precision != "f32":
         cfg = cfg.model_copy(update={"features": cfg.features.model_copy(
             update={"precision": args.precision})})
-    names = [i.name for i in ITEMS if i.split != "fit" and args.split in ("all", i.split)]
+    names = [i.name for i in ITEMS if i.split != "fit" and i.stage == "detector"
+             and args.split in ("all", i.split)]
     if args.items is not None:
         unknown = sorted(set(args.items) - set(names))
         if unknown:

@@ -8,8 +8,9 @@
 
 tests/test_splits.py fails if the shipped heads name a non-fit item, if a choice in
 `SELECTIONS` names a non-select item, or if the split has a gap or an overlap. The back-end
-studies (KITTI ground-truth poses) are outside this file: they choose nothing about the
-detector.
+studies on KITTI ground-truth poses are outside this file: they choose nothing about the
+detector. The back end's own select towns (`stage="backend"`) are declared here too, but the
+detector chooses nothing on them: they are not in `items()` / `ALL_SELECT`.
 """
 
 from __future__ import annotations
@@ -37,6 +38,13 @@ _SIZES = "does an operating point transfer across image sizes"
 FRESH_SEEDS = (9, 10, 11)
 _FRESH = "fresh select town, declared before any run on it"
 
+#: towns whose same-direction revisit is driven 3.5 m to the left of the first lap's lane
+#: (another lane, SyntheticConfig.revisit_shift_m), declared on 2026-12-24 (sixth session)
+#: before any run on them: the select towns' loops were nearly all under 2 m apart, real
+#: revisits are often a lane apart (docs/RESULTS.md, "A loop covariance floor").
+SHIFT_SEEDS = (3, 4, 5, 6)
+SHIFT_M = 3.5
+
 
 @dataclass(frozen=True)
 class DataItem:
@@ -45,6 +53,7 @@ class DataItem:
     name: str
     split: Split
     what: str
+    stage: Literal["detector", "backend"] = "detector"
 
 
 ITEMS: tuple[DataItem, ...] = (
@@ -95,6 +104,9 @@ ITEMS: tuple[DataItem, ...] = (
     *(DataItem(f"synthetic/seed{s}@yaw30", "select",
                f"synthetic town seed {s}, cameras turned 30 deg after the first lap: {_FRESH}")
       for s in FRESH_SEEDS),
+    *(DataItem(f"synthetic/seed{s}@shift{SHIFT_M:g}", "select",
+               f"synthetic town seed {s}, the revisit driven {SHIFT_M:g} m to the left: the "
+               "back end's choices; no detector choice", "backend") for s in SHIFT_SEEDS),
     DataItem("synthetic/seed0", "test", "synthetic town seed 0 (the demo's and the tests')"),
     DataItem("synthetic/seed2", "test", "synthetic town seed 2"),
     DataItem("vpr_corridor/test", "test",
@@ -105,8 +117,12 @@ ITEMS: tuple[DataItem, ...] = (
              "KITTI 01 frames 0-50 (real highway, no revisit): negatives only"),
 )
 
-#: every select item: the acceptance rule and its thresholds are chosen over all of them.
-ALL_SELECT = tuple(item.name for item in ITEMS if item.split == "select")
+#: every select item of the detector: the acceptance rule and its thresholds are chosen over
+#: all of them.
+ALL_SELECT = tuple(item.name for item in ITEMS if item.split == "select"
+                   and item.stage == "detector")
+#: the back end's select towns beyond the detector's (the revisits from another lane).
+BACKEND_SELECT = tuple(item.name for item in ITEMS if item.stage == "backend")
 
 #: every choice made under this split and the items it was made on (all must be `select`).
 #: Not yet re-made under it (docs/RESULTS.md, "Honest model selection"): the backbone's
@@ -200,9 +216,9 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
 }
 
 
-def items(split: Split) -> list[str]:
-    """Names of the items in one split."""
-    return [item.name for item in ITEMS if item.split == split]
+def items(split: Split, stage: Literal["detector", "backend"] = "detector") -> list[str]:
+    """Names of the items of one stage in one split."""
+    return [item.name for item in ITEMS if item.split == split and item.stage == stage]
 
 
 def split_of(name: str) -> Split:

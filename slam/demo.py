@@ -18,24 +18,27 @@ from slam.run import format_summary, run_sequence
 
 
 def ensure_world(root: Path, frames: int, seed: int, quiet: bool = False,
-                 size: tuple[int, int] | None = None) -> Path:
+                 size: tuple[int, int] | None = None, revisit_shift_m: float = 0.0) -> Path:
     """Render the synthetic world into `root` unless the same one is already there; size:
-    (W, H) of its images (default the town's 640x192)."""
+    (W, H) of its images (default the town's 640x192); revisit_shift_m: the revisit driven in
+    another lane (SyntheticConfig)."""
     from slam.datasets.synthetic import synth_command
     from slam.run_folder import atomic_write_text
 
     stamp = root / "synth_params.json"
-    params = {"frames": frames, "seed": seed} | ({} if size is None else {"size": list(size)})
+    params = ({"frames": frames, "seed": seed} | ({} if size is None else {"size": list(size)})
+              | ({"revisit_shift_m": revisit_shift_m} if revisit_shift_m else {}))
     if stamp.is_file() and json.loads(stamp.read_text()) == params:
         if not quiet:
             print(f"using the synthetic world already rendered in {root}")
         return root
-    dims = {} if size is None else {"width": size[0], "height": size[1]}
+    options = ({} if size is None else {"width": size[0], "height": size[1]}) | (
+        {"revisit_shift_m": revisit_shift_m} if revisit_shift_m else {})
     if quiet:
         with contextlib.redirect_stdout(io.StringIO()):
-            synth_command(root, frames=frames, seed=seed, progress=False, **dims)
+            synth_command(root, frames=frames, seed=seed, progress=False, **options)
     else:
-        synth_command(root, frames=frames, seed=seed, **dims)
+        synth_command(root, frames=frames, seed=seed, **options)
     atomic_write_text(stamp, json.dumps(params))
     return root
 

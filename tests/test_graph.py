@@ -112,6 +112,36 @@ def test_edges_are_the_inserted_odometry_and_accepted_loops():
         np.testing.assert_allclose(e.covariance, LOOP_COV, rtol=1e-9)
 
 
+def test_a_loop_carries_the_floor_per_metre_of_its_separation():
+    """loop_floor_*: the loop factor (and the defence) gets the reported covariance plus
+    white sigmas of slope x the frames' separation; the saved edges carry the same; a
+    cross-session loop too; the default (0) leaves the reported covariance bit for bit."""
+    from slam.backend.sessions import SessionGraph
+
+    gt, steps = circle()
+    loops = [(k, k - 310) for k in range(315, 331, 3)]  # 4-5 m apart on the circle
+    cfg = GraphConfig(loop_floor_rot_deg_per_m=0.004, loop_floor_trans_per_m=0.002)
+    graph, _ = build(gt, steps, loops, cfg)
+    plain, _ = build(gt, steps, loops)
+    edges = {(e.i, e.j): e for e in graph.edges() if e.kind == "loop"}
+    assert len(edges) == len(loops)
+    for rec, ref in zip(graph.loops(), plain.loops(), strict=True):
+        d = np.linalg.norm(true_loop(gt, rec.query_index, rec.match_index)[:3, 3])
+        assert 4.0 < d < 6.0
+        floor = np.diag([np.radians(0.004 * d) ** 2] * 3 + [(0.002 * d) ** 2] * 3)
+        np.testing.assert_allclose(rec.covariance, LOOP_COV + floor, rtol=1e-12)
+        np.testing.assert_allclose(edges[(rec.match_index, rec.query_index)].covariance,
+                                   LOOP_COV + floor, rtol=1e-9)
+        assert np.array_equal(ref.covariance, LOOP_COV)
+    session = SessionGraph(gt[:20], cfg)
+    session.add_odometry(20, gt[0], ODO_COV)
+    session.add_loop(20, 3, np.linalg.inv(gt[3]) @ gt[0], LOOP_COV)
+    d = np.linalg.norm(gt[3, :3, 3] - gt[0, :3, 3])
+    floor = np.diag([np.radians(0.004 * d) ** 2] * 3 + [(0.002 * d) ** 2] * 3)
+    np.testing.assert_allclose(session.cross_loops()[0].covariance, LOOP_COV + floor,
+                               rtol=1e-12)
+
+
 def test_gate_against_the_corrected_map_catches_what_pairwise_tests_cannot_see():
     """Three laps: lap 2 closes on lap 1, lap 3 on lap 2. A pair of mutually consistent loops
     from lap 3 straight to lap 1, 6 m off, has only 300 m odometry legs to every other loop,

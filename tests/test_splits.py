@@ -46,7 +46,8 @@ def test_the_published_split_results_are_of_the_shipped_heads():
 
     run = json.loads(SPLIT_RESULTS.read_text())["runs"]["shipped"]
     assert run["heads_sha256"] == hashlib.sha256(HEADS.read_bytes()).hexdigest()
-    assert set(run["results"]) == {i.name for i in splits.ITEMS if i.split != "fit"}
+    assert set(run["results"]) == {i.name for i in splits.ITEMS
+                                   if i.split != "fit" and i.stage == "detector"}
 
 
 def test_the_shipped_heads_and_layer_won_on_the_select_split():

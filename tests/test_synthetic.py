@@ -444,3 +444,36 @@ def test_revisit_yaw_turns_the_cameras_after_the_first_lap_only():
                           plain.gt_poses)
     with pytest.raises(ValueError, match="lidar off"):
         make_sequence(seed=3, revisit_yaw_deg=30.0, **{**opts, "lidar": True})
+
+
+def test_revisit_shift_drives_the_revisit_in_another_lane():
+    """revisit_shift_m (the back end's select towns): the first lap and the U-turn are
+    unchanged; in the middle of the same-direction revisit the vehicle (cameras and LiDAR)
+    runs exactly shift_m to the left of the plain drive, heading along it; the lane change is
+    smooth (no step faster than the drive's own), and its loops are a lane apart."""
+    from slam.datasets.synthetic.trajectory import PHASE_CIRCUIT, PHASE_SAME
+
+    plain, shifted = make_sequence(seed=3), make_sequence(seed=3, revisit_shift_m=3.5)
+    same = np.nonzero(plain.phases == PHASE_SAME)[0]
+    assert same.size > 80 and np.array_equal(plain.phases, shifted.phases)
+    other = plain.phases != PHASE_SAME
+    assert np.array_equal(plain.gt_poses[other], shifted.gt_poses[other])
+    held = same[41:-41]  # after the lane change, before the change back
+    assert held.size > 10
+    for k in held:
+        left = np.array([-np.sin(plain.drive.yaw[k]), np.cos(plain.drive.yaw[k])])
+        np.testing.assert_allclose(shifted.drive.xy[k], plain.drive.xy[k] + 3.5 * left,
+                                   atol=1e-9)
+        assert shifted.drive.yaw[k] == pytest.approx(plain.drive.yaw[k], abs=1e-9)
+        xy, yaw = shifted.lidar_origin_map(k)  # the LiDAR moves with the vehicle
+        assert yaw == shifted.drive.yaw[k]
+        assert np.linalg.norm(xy - shifted.drive.xy[k]) == pytest.approx(0.27)
+    steps = np.linalg.norm(np.diff(shifted.gt_poses[:, :3, 3], axis=0), axis=1)
+    assert steps.max() < 1.1 * np.linalg.norm(np.diff(plain.gt_poses[:, :3, 3], axis=0),
+                                              axis=1).max()
+    lap = np.nonzero(plain.phases == PHASE_CIRCUIT)[0]
+    gaps = [np.linalg.norm(shifted.gt_poses[lap, :3, 3] - shifted.gt_poses[k, :3, 3],
+                           axis=1).min() for k in held]
+    assert 3.3 < min(gaps) and max(gaps) < 3.7  # the nearest first-lap frame: a lane away
+    assert shifted.loop_matrix[held].any(axis=1).all()  # still loops under the 6 m rule
+    assert np.array_equal(make_sequence(seed=3, revisit_shift_m=0.0).gt_poses, plain.gt_poses)

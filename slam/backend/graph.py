@@ -36,6 +36,7 @@ from slam.backend.graph_types import (
     check_covariance,
     check_pose,
     isam2_params,
+    loop_covariance,
     loop_factors,
     odometry_covariance,
     prior_factor,
@@ -119,7 +120,7 @@ class PoseGraph:
         if q == m:
             raise ValueError(f"loop {q}->{m}: query and match are the same frame")
         Z = check_pose(T_match_query, f"loop {q}->{m}")
-        S = check_covariance(covariance, f"loop {q}->{m}")
+        S = loop_covariance(check_covariance(covariance, f"loop {q}->{m}"), Z, self.config)
         rec = LoopRecord(len(self._records), q, m, Z, S, source)
         self._records.append(rec)
         self._apply(*self._defence.offer(rec, self._pose))

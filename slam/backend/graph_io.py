@@ -30,9 +30,10 @@ def _cov2_to_3(cov2: np.ndarray, flat_sigma: float) -> np.ndarray:
 
 def g2o_config() -> GraphConfig:
     """Config for trusted benchmark graphs: no outlier layers, Gaussian loops, the files'
-    own odometry covariances (no floor)."""
+    own odometry and loop covariances (no floors)."""
     return GraphConfig(loop_kernel="none", odometry_floor_rot_deg_per_m=0.0,
-                       odometry_floor_trans_per_m=0.0,
+                       odometry_floor_trans_per_m=0.0, loop_floor_rot_deg_per_m=0.0,
+                       loop_floor_trans_per_m=0.0,
                        outliers=OutlierConfig(gate=False, pcm=False))
 
 

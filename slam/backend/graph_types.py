@@ -50,6 +50,12 @@ class GraphConfig(BaseModel):
         0.01, ge=0, description="white rotation noise added per metre to odometry factors")
     odometry_floor_trans_per_m: float = Field(
         0.01, ge=0, description="white translation noise added per metre to odometry factors")
+    loop_floor_rot_deg_per_m: float = Field(
+        0.0, ge=0, description="white rotation noise added to a loop per metre of its "
+        "translation (the two frames' separation)")
+    loop_floor_trans_per_m: float = Field(
+        0.0, ge=0, description="white translation noise added to a loop per metre of its "
+        "translation")
     loop_spacing_frames: int = Field(
         3, ge=0, description="wants_loop: a loop whose two ends are both within this many "
         "frames of an accepted loop's adds nothing (0: every loop is wanted)")
@@ -180,6 +186,18 @@ def odometry_covariance(cov: np.ndarray, T: np.ndarray, cfg: GraphConfig) -> np.
     s = float(np.linalg.norm(T[:3, 3]))
     r = np.radians(cfg.odometry_floor_rot_deg_per_m) * s
     t = cfg.odometry_floor_trans_per_m * s
+    return cov + np.diag([r * r] * 3 + [t * t] * 3)
+
+
+def loop_covariance(cov: np.ndarray, T_match_query: np.ndarray, cfg: GraphConfig) -> np.ndarray:
+    """The covariance a loop factor (and the defence) uses: the reported one plus the white
+    floor per metre of the loop's translation (`loop_floor_*`): a loop pose's error grows with
+    the frames' separation, its reported covariance does not (docs/RESULTS.md)."""
+    d = float(np.linalg.norm(T_match_query[:3, 3]))
+    r = np.radians(cfg.loop_floor_rot_deg_per_m) * d
+    t = cfg.loop_floor_trans_per_m * d
+    if r == 0.0 and t == 0.0:
+        return cov
     return cov + np.diag([r * r] * 3 + [t * t] * 3)
 
 

@@ -48,6 +48,7 @@ from slam.backend.graph_types import (
     check_covariance,
     check_pose,
     isam2_params,
+    loop_covariance,
 )
 from slam.backend.outliers import chi2_bound, cycle_error
 
@@ -182,10 +183,10 @@ class SessionGraph(PoseGraph):
             raise ValueError(f"loop {q}->{m}: frame {q} is not in the graph")
         if m < 0:
             raise ValueError(f"loop {q}->{m}: no map frame {m}")
-        rec = LoopRecord(len(self._cross_records), q, m,
-                         check_pose(T_match_query, f"cross-session loop {q}->{m}"),
-                         check_covariance(covariance, f"cross-session loop {q}->{m}"),
-                         source)
+        Z = check_pose(T_match_query, f"cross-session loop {q}->{m}")
+        S = check_covariance(covariance, f"cross-session loop {q}->{m}")
+        rec = LoopRecord(len(self._cross_records), q, m, Z,
+                         loop_covariance(S, Z, self.config), source)
         self._cross_records.append(rec)
         self._test_pairs(rec)
         self._regroup()

@@ -19,7 +19,12 @@ from slam.datasets.factory import register_loader
 from slam.datasets.loop_truth import loops_from_poses
 from slam.datasets.synthetic import render
 from slam.datasets.synthetic.textures import load_photos
-from slam.datasets.synthetic.trajectory import PHASE_CIRCUIT, DriveParams, plan_drive
+from slam.datasets.synthetic.trajectory import (
+    PHASE_CIRCUIT,
+    DriveParams,
+    plan_drive,
+    shift_revisit,
+)
 from slam.datasets.synthetic.world import build_world
 
 KITTI_FX_PER_PX = 718.856 / 1241.0  # KITTI 00 focal length per pixel of image width
@@ -60,6 +65,10 @@ class SyntheticConfig(BaseModel):
         0.0, ge=-60.0, le=60.0, description="camera yaw added to every frame after the first "
         "lap (the cameras turned on the rig, left positive): revisits seen at that angle, "
         "for detector studies; cameras only, so it needs lidar off")
+    revisit_shift_m: float = Field(
+        0.0, ge=-1.0, le=5.0, description="the same-direction revisit driven this far to the "
+        "left of the first lap's lane (a lane change after the lap, and back before the "
+        "U-turn): revisits seen from another lane; the whole vehicle moves, LiDAR too")
 
     @model_validator(mode="after")
     def _check(self) -> SyntheticConfig:
@@ -97,6 +106,7 @@ class SyntheticSequence(Sequence):
         params = DriveParams(speed_mps=config.speed_mps, fps=config.fps)
         self.drive = plan_drive(np.random.default_rng([config.seed, 0]), config.n_frames,
                                 config.revisit_after_s, config.same_fraction, params)
+        self.drive = shift_revisit(self.drive, config.revisit_shift_m, config.fps)
         self._photos = load_photos(config.photo_dir)
         self._world = None
         f = config.focal

@@ -15,11 +15,14 @@ A sequence shorter than one lap has no revisit. The lane path is the street cent
 to the right lane, corners rounded with circular arcs (curvature-limited), speed limited by a
 lateral-acceleration bound and smoothed with acceleration/deceleration limits, so the camera
 sees car-like motion: ~9 m/s on straights, slower in turns; the camera yaw follows the path.
+
+`shift_revisit` moves the same-direction revisit sideways (a lane change after the lap, and
+back before the U-turn), so that the revisits are seen from another lane, as real ones are.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -262,3 +265,28 @@ def _lap_length(xy: np.ndarray, rect: Rectangle, p: DriveParams) -> float:
     d = np.linalg.norm(xy - xy[0], axis=1)
     later = (s > 0.5 * rect.perimeter) & (s < 1.5 * rect.perimeter + 20.0)
     return float(s[later][np.argmin(d[later])])
+
+
+def shift_revisit(drive: Drive, shift_m: float, fps: float, ramp_frames: int = 40) -> Drive:
+    """The drive with its same-direction revisit (PHASE_SAME) moved `shift_m` to the left
+    (negative: right). The shift ramps in over the phase's first `ramp_frames` frames and out
+    over its last ones before a U-turn (smoothstep: a lane change of ramp_frames / fps s);
+    the heading turns with the lateral velocity, so the camera still looks along the path."""
+    same = np.nonzero(drive.phase == PHASE_SAME)[0]
+    if shift_m == 0.0 or same.size == 0:
+        return drive
+    n = len(drive.phase)
+    i = np.arange(n, dtype=np.float64)
+    ramp = min(ramp_frames, max(same.size // 2, 1))
+    up = np.clip((i - same[0]) / ramp, 0.0, 1.0)
+    back = same[-1] + 1 < n  # a U-turn follows: change back first
+    down = np.clip((same[-1] + 1 - i) / ramp, 0.0, 1.0) if back else np.ones(n)
+    u = np.minimum(up, down)
+    lateral = shift_m * u * u * (3.0 - 2.0 * u)
+    outside = (i < same[0]) | (i > same[-1])
+    lateral[outside] = 0.0
+    rate = np.gradient(lateral) * fps  # m/s sideways
+    rate[outside] = 0.0
+    left = np.stack([-np.sin(drive.yaw), np.cos(drive.yaw)], axis=1)
+    yaw = drive.yaw + np.arctan2(rate, np.maximum(drive.speed, 0.1))
+    return replace(drive, xy=drive.xy + lateral[:, None] * left, yaw=yaw)

@@ -103,14 +103,16 @@ def write_kitti_layout(sequence, out_dir: str | Path, sequence_id: str = "00",
 
 def synth_command(out: Path, frames: int = 600, seed: int = 0, width: int = 640,
                   height: int = 192, lidar: bool = True, photo_dir: Path | None = None,
-                  progress: bool = True, revisit_yaw_deg: float = 0.0) -> Path:
+                  progress: bool = True, revisit_yaw_deg: float = 0.0,
+                  revisit_shift_m: float = 0.0) -> Path:
     """`fildslam synth OUT`: write a synthetic world, print a short summary (and, with
     `progress`, a bar over the rendered frames on stderr)."""
     from slam.datasets.synthetic import make_sequence
 
     start = time.perf_counter()
     seq = make_sequence(n_frames=frames, seed=seed, width=width, height=height, lidar=lidar,
-                        photo_dir=photo_dir, revisit_yaw_deg=revisit_yaw_deg)
+                        photo_dir=photo_dir, revisit_yaw_deg=revisit_yaw_deg,
+                        revisit_shift_m=revisit_shift_m)
     if progress:
         print(f"building the synthetic town (seed {seed}) ...", file=sys.stderr, flush=True)
     write_kitti_layout(seq, out, progress=progress)
