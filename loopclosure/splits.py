@@ -196,6 +196,14 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "mean at 640x192 is higher; at 1241x376 seed 6 likewise, 0.0254 -> 0.0270 m "
     "(benchmarks/temporal_tolerance.py, acceptance_ate.json variant tolerance20)":
         ALL_SELECT,
+    "graph.loop_floor_rot_deg_per_m = graph.loop_floor_trans_per_m = 0 (no loop covariance "
+    "floor per metre of separation): k x (0.004 deg, 1 mm) per metre, k = 1 / 2 / 4, raises "
+    "the 640x192 towns' mean loop-corrected ATE (0.06783 / 0.06806 / 0.06844 m against "
+    "0.06768), so no k passes the declared rule (not higher in any group); it is lower at "
+    "1241x376 and in the towns revisited from another lane (benchmarks/acceptance_ate.py, "
+    "variants loop_floor*; benchmarks/loop_covariance.py)":
+        tuple(n for n in ALL_SELECT if n.startswith("synthetic/") and "yaw" not in n)
+        + BACKEND_SELECT,
     "loop_pose.use_rig_offset = True (benchmarks/loop_pose_offset.py: stereo-only towns "
     "with an injected (1, 1) px offset, corrected ATE 0.1735 m mean against 0.1876 m "
     "without, lower on all four; clean towns identical. Adopted first on the physics and "
