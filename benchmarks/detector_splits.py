@@ -29,7 +29,8 @@ precision, recall, and the recall at 100 % precision of the sweep.
 
 Updates benchmarks/results/detector_splits.json: one entry per heads file (`runs.shipped`,
 `runs.heads_e20`, ...: the file's sha256, fit items and local layer, each item's split and
-curves); a heads file runs at its own local layer. `--table` prints a run's markdown table.
+curves); a heads file runs at its own local layer and input normalisation. `--table` prints
+a run's markdown table.
 Runs with `--precision bf16 | int8` (the shipped heads with the CNN in reduced precision, a
 runtime comparison) go to benchmarks/results/detector_splits_precision.json instead, same
 schema, so that neither file grows past a few MB; `--table --precision P` reads it.
@@ -459,10 +460,11 @@ def main(argv: list[str] | None = None) -> dict:
                 parser.error(f"--set {item!r}: expected KEY=VALUE")
             set_field(data, key, value)
         cfg = DetectorConfig.model_validate(data)
-    if args.heads is not None:  # the heads' own layer (a layer candidate carries its own)
-        layer = torch.load(args.heads, weights_only=True)["meta"].get("layer")
+    if args.heads is not None:  # the heads' own layer and input (a candidate carries its own)
+        meta = torch.load(args.heads, weights_only=True)["meta"]
         cfg = cfg.model_copy(update={"features": cfg.features.model_copy(
-            update={"heads_path": args.heads, "local_layer": layer})})
+            update={"heads_path": args.heads, "local_layer": meta.get("layer"),
+                    "input_normalisation": meta.get("input_normalisation", "imagenet")})})
     if args.precision != "f32":
         cfg = cfg.model_copy(update={"features": cfg.features.model_copy(
             update={"precision": args.precision})})

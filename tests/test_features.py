@@ -248,6 +248,32 @@ def test_fit_pca_on_extractor_features_and_heads_round_trip(ext, tmp_path):
         assert torch.equal(again.attention[k], v)
 
 
+def test_input_normalisation_is_the_heads_and_a_mismatch_is_named(ext, tmp_path):
+    """features.input_normalisation: TF Lite's (x - 127) / 128 reaches the CNN exactly; heads
+    record the input they were fitted on (no record: ImageNet, as every older file), and an
+    extractor refuses heads fitted on the other input, naming the file."""
+    from loopclosure.features.backbones import NORMALISATIONS
+
+    heads = load_heads(ext.heads_file)
+    assert "input_normalisation" not in heads.meta  # the shipped file: fitted on ImageNet's
+    with pytest.raises(ValueError, match="heads fitted on 'imagenet' input.*'tflite'"):
+        build_extractor(FeatureConfig(input_normalisation="tflite", runtime="torch"))
+    heads.meta["input_normalisation"] = "tflite"
+    save_heads(tmp_path / "tflite.pt", heads)
+    tflite = build_extractor(FeatureConfig(input_normalisation="tflite", runtime="torch",
+                                           heads_path=tmp_path / "tflite.pt"))
+    assert tflite.pca is not None
+    assert (tflite.backbone.mean, tflite.backbone.std) == NORMALISATIONS["tflite"]
+    grey = np.arange(256, dtype=np.uint8).reshape(16, 16)
+    x = tflite.backbone.normalise_numpy(grey)
+    np.testing.assert_array_equal(x[0, 0], (grey.astype(np.float32) - 127.0) / 128.0)
+    np.testing.assert_array_equal(x[0], np.stack([x[0, 0]] * 3))
+    np.testing.assert_allclose(ext.backbone.normalise_numpy(grey)[0, 2],
+                               (grey - IMAGENET_MEAN[2]) / IMAGENET_STD[2], atol=1e-5)
+    with pytest.raises(ValueError, match="tflite.pt: heads fitted on 'tflite'"):
+        build_extractor(FeatureConfig(heads_path=tmp_path / "tflite.pt", runtime="torch"))
+
+
 def test_train_attention_is_deterministic_and_learns(ext, tmp_path):
     from loopclosure.features.train import train_attention
 

@@ -27,6 +27,10 @@ DEFAULT_LAYERS = {
 }
 IMAGENET_MEAN = (0.485 * 255, 0.456 * 255, 0.406 * 255)
 IMAGENET_STD = (0.229 * 255, 0.224 * 255, 0.225 * 255)
+#: FeatureConfig.input_normalisation -> (mean, std) on 0..255: ImageNet's, or TF Lite's
+#: (x - 127) / 128, the input range EfficientNet-Lite was trained on.
+NORMALISATIONS = {"imagenet": (IMAGENET_MEAN, IMAGENET_STD),
+                  "tflite": ((127.0,) * 3, (128.0,) * 3)}
 
 
 @dataclass
@@ -89,17 +93,16 @@ def build_backbone(cfg: FeatureConfig) -> Backbone:
     if cfg.backbone == "resnet50":
         module, heads = load_resnet50(cfg.checkpoint, cfg.allow_random_weights)
         weights = str(cfg.checkpoint) if cfg.checkpoint else "random (allow_random_weights)"
-        return Backbone("resnet50", module, {"layer3": 1024}, IMAGENET_MEAN, IMAGENET_STD,
-                        weights, heads)
+        return Backbone("resnet50", module, {"layer3": 1024},
+                        *NORMALISATIONS[cfg.input_normalisation], weights, heads)
     # The packaged ImageNet weights are always available: never random weights here.
     path = Path(cfg.checkpoint) if cfg.checkpoint is not None else package_weights_path()
     module = fuse_batchnorm(load_efficientnet_lite0(path))
     weights = str(path)
-    # ImageNet mean/std. The stem BatchNorm statistics fit (x - 127) / 128 (TF Lite's input
-    # range) more closely, but ImageNet normalisation (2.2x that contrast) retrieves better:
-    # vpr_corridor recall@1 0.739 vs 0.640 (head, GeM, scale 2.0, measured once while
-    # choosing; benchmarks/features.py --accuracy gives 0.766 for the final default).
+    # Input normalisation: cfg.input_normalisation (the default chosen on select). The stem
+    # BatchNorm statistics fit (x - 127) / 128 (TF Lite's input range) more closely, but
+    # ImageNet normalisation is 2.2x that contrast.
     # BatchNorm folded + channels-last input: 6.5 s -> 4.4 s for a KITTI local pass on one
     # loaded core (same outputs to 1e-5 relative).
-    return Backbone("efficientnet-lite0", module, dict(TAP_CHANNELS), IMAGENET_MEAN, IMAGENET_STD,
-                    weights, channels_last=True)
+    return Backbone("efficientnet-lite0", module, dict(TAP_CHANNELS),
+                    *NORMALISATIONS[cfg.input_normalisation], weights, channels_last=True)

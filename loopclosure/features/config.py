@@ -50,6 +50,10 @@ class FeatureConfig(BaseModel):
         "images get a larger scale than global_scale (None = always global_scale)")
     global_layer: str | None = None
     local_layer: str | None = None
+    input_normalisation: Literal["imagenet", "tflite"] = Field(
+        "imagenet", description="the CNN's input (x - mean) / std on 0..255 grey: ImageNet's "
+        "per-channel mean and std, or TF Lite's (x - 127) / 128; heads are fitted on one and "
+        "record it (chosen on select, loopclosure/splits.py)")
     pooling: Literal["gap", "gem"] = "gem"
     gem_p: float = Field(3.0, ge=1.0)
     local_method: Literal["attention", "sift", "xfeat"] = "attention"

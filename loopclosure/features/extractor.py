@@ -97,6 +97,12 @@ class FeatureExtractor:
                                  f"choose from {sorted(backbone.channels)}")
         self.heads_file = heads_file
         self.meta = heads.meta
+        fitted_on = heads.meta.get("input_normalisation", "imagenet")  # older heads: ImageNet
+        if (heads.attention is not None or heads.pca is not None) \
+                and fitted_on != cfg.input_normalisation:
+            raise ValueError(f"{heads_file or backbone.weights}: heads fitted on "
+                             f"{fitted_on!r} input, the config asks for "
+                             f"{cfg.input_normalisation!r} (features.input_normalisation)")
         self.attention = None
         self.attention_source = L2_SOURCE
         head_layer = heads.meta.get("layer", self.local_layer)

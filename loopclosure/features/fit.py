@@ -146,12 +146,15 @@ def fit_heads(data: Path, drives: dict[str, Path], cfg: FeatureConfig, epochs: i
         "score_threshold": threshold, "threshold_quantile": quantile,
         "attention_training": {**places, "epochs": epochs, "lr": lr, "seed": seed},
         "pca_images": desc, "pca_dim": cfg.pca_dim, "pca_whiten": whiten,
+        "input_normalisation": cfg.input_normalisation,
         "fit_items": fit_items, "drive_frames": drive_frames,
         "date": datetime.date.today().isoformat(),
         "command": "python -m loopclosure.features.fit"
                    + "".join(f" --drive {k}={d}" for k, d in drives_named.items())
                    + f" --epochs {epochs}"
-                   + (f" --local-layer {cfg.local_layer}" if cfg.local_layer else ""),
+                   + (f" --local-layer {cfg.local_layer}" if cfg.local_layer else "")
+                   + (f" --input-normalisation {cfg.input_normalisation}"
+                      if cfg.input_normalisation != "imagenet" else ""),
     }
     return Heads(attention=state, pca=pca, meta=meta)
 
@@ -171,6 +174,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--local-layer", default=None,
                     help="backbone tap of the local features (default: the backbone's)")
     ap.add_argument("--checkpoint", type=Path, default=None)
+    ap.add_argument("--input-normalisation", choices=["imagenet", "tflite"], default="imagenet")
     ap.add_argument("--epochs", type=int, default=40,
                     help="training epochs: 40 was chosen on select against the paper's 20 "
                          "(loopclosure/splits.py, SELECTIONS)")
@@ -184,7 +188,8 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     torch.set_num_threads(args.threads)
     cfg = FeatureConfig(backbone=args.backbone, checkpoint=args.checkpoint,
-                        local_layer=args.local_layer)
+                        local_layer=args.local_layer,
+                        input_normalisation=args.input_normalisation)
     drives = {}
     for spec in args.drive:
         name, eq, folder = spec.partition("=")

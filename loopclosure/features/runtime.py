@@ -306,7 +306,8 @@ class OpenVINORunner(_ExportedRunner):
             base = super().model(name)
             nncf = _import_nncf()
             key = dict(self.key(name), precision="int8", calibration=CALIBRATION_VERSION,
-                       nncf_version=nncf.__version__)
+                       nncf_version=nncf.__version__,
+                       input=[list(self.backbone.mean), list(self.backbone.std)])
             folder = export_cache.cached_export(self.cache_dir, key, self.files,
                                                 lambda out: self._quantise(nncf, base, out))
             self.entries["local-int8"] = folder
