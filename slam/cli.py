@@ -252,6 +252,9 @@ def synth(out: Annotated[Path, typer.Argument(help="output root (KITTI layout)")
           lidar: Annotated[bool, typer.Option(help="render 64-beam LiDAR scans")] = True,
           photo_dir: Annotated[Path | None, typer.Option(
               help="folder of real photos pasted on facades")] = None,
+          revisit_shift: Annotated[float, typer.Option(
+              help="drive the same-direction revisit this many metres to the left of the "
+              "first lap's lane (another lane)")] = 0.0,
           quiet: QuietOpt = False) -> None:
     """Render the synthetic revisit town in the KITTI odometry layout (+ loops/00.npy)."""
     from pydantic import ValidationError
@@ -260,16 +263,18 @@ def synth(out: Annotated[Path, typer.Argument(help="output root (KITTI layout)")
 
     if out.exists() and not out.is_dir():
         _fail(ValueError(f"OUT {out} is a file, not a folder"))
-    options = {"frames": "n_frames", "width": "width", "height": "height", "seed": "seed"}
+    options = {"frames": "n_frames", "width": "width", "height": "height", "seed": "seed",
+               "revisit-shift": "revisit_shift_m"}
     try:
-        SyntheticConfig(n_frames=frames, seed=seed, width=width, height=height, lidar=lidar)
+        SyntheticConfig(n_frames=frames, seed=seed, width=width, height=height, lidar=lidar,
+                        revisit_shift_m=revisit_shift)
     except ValidationError as exc:
         names = {v: k for k, v in options.items()}
         _fail(ValueError("; ".join(
             (f"--{names.get(str(e['loc'][0]), e['loc'][0])} {e['input']!r}: " if e["loc"]
              else "") + e["msg"] for e in exc.errors())))
     synth_command(out, frames=frames, seed=seed, width=width, height=height, lidar=lidar,
-                  photo_dir=photo_dir, progress=not quiet)
+                  photo_dir=photo_dir, progress=not quiet, revisit_shift_m=revisit_shift)
 
 
 @app.command("eval")

@@ -134,10 +134,12 @@ def test_synth_bad_options_fail_before_rendering(tmp_path):
                    "--frames 0", "greater than or equal to 2")
     _fails_cleanly(runner.invoke(app, ["synth", str(tmp_path / "b"), "--width", "8"]),
                    "--width 8", "greater than or equal to 64")
+    _fails_cleanly(runner.invoke(app, ["synth", str(tmp_path / "c"), "--revisit-shift", "9"]),
+                   "--revisit-shift 9", "less than or equal to 5")
     (tmp_path / "file").write_text("x")
     _fails_cleanly(runner.invoke(app, ["synth", str(tmp_path / "file"), "--frames", "3"]),
                    str(tmp_path / "file"), "is a file")
-    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    assert not any((tmp_path / n).exists() for n in "abc")
 
 
 def test_synth_shows_progress(tmp_path):

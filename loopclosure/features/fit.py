@@ -7,7 +7,8 @@ threshold, and save everything with metadata. Only items of the `fit` split
         --drive synthetic/seed1=/tmp/worlds/seed1/sequences/00/image_0 \
         --out loopclosure/weights/efficientnet_lite0_heads.pt
 
-(the same tensors on a rerun: training is deterministic for a seed);
+(training is deterministic for a seed on one CPU; on another the attention weights come out
+within about 1e-5 relative, the PCA the same: docs/RESULTS.md);
 benchmarks/results/detector_splits.json measures them and the candidates they were chosen
 from.
 
@@ -30,9 +31,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from loopclosure.features.backbones import build_backbone
 from loopclosure.features.config import FeatureConfig
-from loopclosure.features.extractor import FeatureExtractor, build_extractor, validate_image
+from loopclosure.features.extractor import FeatureExtractor, validate_image
 from loopclosure.features.heads import PCA, Heads, fit_pca_array, save_heads
+from loopclosure.features.runtime import resolve_device
 from loopclosure.features.train import IMAGE_SUFFIXES, read_grey, train_attention
 from loopclosure.splits import items, split_of
 
@@ -127,9 +130,12 @@ def fit_heads(data: Path, drives: dict[str, Path], cfg: FeatureConfig, epochs: i
     check_fit_items(fit_items)
     drives_named = drives
     drives = list(drives.values())
-    # torch eager: the attention head changes below, nothing is worth exporting.
-    ext = build_extractor(cfg.model_copy(update={"heads_path": None, "score_threshold": 0.0,
-                                                 "runtime": "torch"}))
+    # torch eager: the attention head changes below, nothing is worth exporting; no heads
+    # (the shipped ones may be fitted on another input normalisation).
+    cfg_fit = cfg.model_copy(update={"heads_path": None, "score_threshold": 0.0,
+                                     "runtime": "torch"})
+    ext = FeatureExtractor(cfg_fit, build_backbone(cfg_fit), Heads(), None,
+                           resolve_device(cfg_fit.device), "torch")
     with tempfile.TemporaryDirectory(prefix="fildslam_places_") as tmp:
         places = build_place_folder(data, drives, Path(tmp), chunk, drive_stride, drive_frames)
         state = train_attention(ext.backbone, tmp, epochs=epochs, lr=lr, seed=seed,
