@@ -508,6 +508,7 @@ def main(argv: list[str] | None = None) -> dict:
     run = saved["runs"].get(label, {"results": {}})
     run.update({"heads": str(heads_file), "heads_sha256": file_sha256(heads_file),
                 "heads_fit_items": meta.get("fit_items"), "heads_layer": meta.get("layer"),
+                "heads_input_normalisation": meta.get("input_normalisation", "imagenet"),
                 "heads_sources": meta.get("attention_training", {}).get("sources"),
                 "precision": args.precision})
     if args.precision != "f32":  # tests/test_splits.py: a note keeps it out of the candidates

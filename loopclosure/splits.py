@@ -125,10 +125,9 @@ ALL_SELECT = tuple(item.name for item in ITEMS if item.split == "select"
 BACKEND_SELECT = tuple(item.name for item in ITEMS if item.stage == "backend")
 
 #: every choice made under this split and the items it was made on (all must be `select`).
-#: Not yet re-made under it (docs/RESULTS.md, "Honest model selection"): the backbone's
-#: input normalisation (ImageNet mean / std, loopclosure/features/backbones.py) and the
-#: RANSAC method (FM_RANSAC, picked before the split on all corridor queries; also the
-#: fastest of OpenCV's F estimators on KITTI pairs, docs/RESULTS.md "Loop detection").
+#: Not yet re-made under it (docs/RESULTS.md, "Honest model selection"): the RANSAC method
+#: (FM_RANSAC, picked before the split on all corridor queries; also the fastest of
+#: OpenCV's F estimators on KITTI pairs, docs/RESULTS.md "Loop detection").
 #: (The early stop, chosen with seed 2, is off by default since the screened walk: the
 #: paper's decision, nothing to choose.)
 SELECTIONS: dict[str, tuple[str, ...]] = {
@@ -143,6 +142,11 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "co-visible truth) 0.801, against 0.792 for stage4 and stage6 heads fitted the same way; "
     "at tau 30 stage6 recalls 0.934-0.942 on the towns, stage5 0.959-1.0 (detector_splits.json "
     "runs shipped, heads_stage4, heads_stage6; with the GPS-style labels stage6 had tied)":
+        HEADS_SELECT,
+    "features.input_normalisation = imagenet (ImageNet's mean / std; heads fitted the same "
+    "way on TF Lite's (x - 127) / 128, run heads_tflite: mean recall at 100 % precision over "
+    "these 5 items 0.792 against 0.801, the corridor's 0.000 against 0.055, and a look-alike "
+    "on seed 4 at tau 30; detector_splits.json)":
         HEADS_SELECT,
     "features.global_layer = head, pooling = gem (recall@1 of the corridor's select queries "
     "0.764; head + GAP 0.636, stage5 + GAP 0.618, stage6 + GeM 0.600; "

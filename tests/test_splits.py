@@ -15,6 +15,7 @@ from loopclosure import splits
 from loopclosure.acceptance import epipolar_alpha, log10_nfa
 from loopclosure.config import DetectorConfig
 from loopclosure.features.backbones import DEFAULT_LAYERS
+from loopclosure.features.config import FeatureConfig
 
 REPO = Path(__file__).resolve().parents[1]
 HEADS = REPO / "loopclosure" / "weights" / "efficientnet_lite0_heads.pt"
@@ -51,7 +52,8 @@ def test_the_published_split_results_are_of_the_shipped_heads():
 
 
 def test_the_shipped_heads_and_layer_won_on_the_select_split():
-    """Among the fit-only candidates measured in the results file (heads and local layers),
+    """Among the fit-only candidates measured in the results file (heads, local layers, input
+    normalisations),
     the shipped heads at the shipped layer have the best mean recall at 100 % precision over
     the select items, the towns with the co-visible truth (no test item decides)."""
     runs = json.loads(SPLIT_RESULTS.read_text())["runs"]
@@ -68,6 +70,11 @@ def test_the_shipped_heads_and_layer_won_on_the_select_split():
                   and all(splits.split_of(n) == "fit" for n in r["heads_fit_items"])}
     assert "shipped" in candidates and len(candidates) >= 5
     assert {r["heads_layer"] for r in candidates.values()} >= {"stage4", "stage5", "stage6"}
+    # the input normalisation too: TF Lite's (x - 127) / 128 against ImageNet's (older runs
+    # name none: their heads were fitted on ImageNet's)
+    inputs = {r.get("heads_input_normalisation", "imagenet") for r in candidates.values()}
+    assert inputs == {"imagenet", "tflite"}
+    assert FeatureConfig().input_normalisation == "imagenet"
     best = max(candidates, key=lambda k: select_mean(candidates[k]))
     assert candidates[best]["heads_sha256"] == candidates["shipped"]["heads_sha256"]
 
