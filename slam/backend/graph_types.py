@@ -191,8 +191,10 @@ def odometry_covariance(cov: np.ndarray, T: np.ndarray, cfg: GraphConfig) -> np.
 
 def loop_covariance(cov: np.ndarray, T_match_query: np.ndarray, cfg: GraphConfig) -> np.ndarray:
     """The covariance a loop factor (and the defence) uses: the reported one plus the white
-    floor per metre of the loop's translation (`loop_floor_*`): a loop pose's error grows with
-    the frames' separation, its reported covariance does not (docs/RESULTS.md)."""
+    floor per metre of the loop's translation (`loop_floor_*`), for loop poses whose error
+    grows with the frames' separation while their reported covariance does not. Off by
+    default: on the select towns it made far loops' covariances honest without lowering the
+    ATE (docs/RESULTS.md, "Back end under real drift")."""
     d = float(np.linalg.norm(T_match_query[:3, 3]))
     r = np.radians(cfg.loop_floor_rot_deg_per_m) * d
     t = cfg.loop_floor_trans_per_m * d
