@@ -107,6 +107,9 @@ ITEMS: tuple[DataItem, ...] = (
     *(DataItem(f"synthetic/seed{s}@shift{SHIFT_M:g}", "select",
                f"synthetic town seed {s}, the revisit driven {SHIFT_M:g} m to the left: the "
                "back end's choices; no detector choice", "backend") for s in SHIFT_SEEDS),
+    DataItem(f"synthetic/seed2@shift{SHIFT_M:g}", "test",
+             f"synthetic town seed 2, the revisit driven {SHIFT_M:g} m to the left: the back "
+             "end on revisits from another lane (tests/test_pipeline.py)", "backend"),
     DataItem("synthetic/seed0", "test", "synthetic town seed 0 (the demo's and the tests')"),
     DataItem("synthetic/seed2", "test", "synthetic town seed 2"),
     DataItem("vpr_corridor/test", "test",
@@ -122,7 +125,8 @@ ITEMS: tuple[DataItem, ...] = (
 ALL_SELECT = tuple(item.name for item in ITEMS if item.split == "select"
                    and item.stage == "detector")
 #: the back end's select towns beyond the detector's (the revisits from another lane).
-BACKEND_SELECT = tuple(item.name for item in ITEMS if item.stage == "backend")
+BACKEND_SELECT = tuple(item.name for item in ITEMS if item.stage == "backend"
+                       and item.split == "select")
 
 #: every choice made under this split and the items it was made on (all must be `select`).
 #: Not yet re-made under it (docs/RESULTS.md, "Honest model selection"): the RANSAC method

@@ -43,6 +43,12 @@ SYNTHETIC_KITTI_OPTIONS = {"n_frames": 520, "seed": 0, "lidar_azimuth_steps": 90
 the test session short: ~40 same-direction revisit frames > 400 frames after their first
 visit, a U-turn, then ~20 opposite-direction frames with no loops. `make demo` uses 600."""
 
+SYNTHETIC_SHIFTED_OPTIONS = {"n_frames": 600, "seed": 2, "lidar_azimuth_steps": 900,
+                             "revisit_shift_m": 3.5}
+"""The session world `synthetic_shifted` (test item synthetic/seed2@shift3.5): town seed 2 at
+the select towns' 600 frames, its same-direction revisit driven 3.5 m to the left (a lane
+change, ~3 s in the other lane, and back before the U-turn)."""
+
 SYNTHETIC_SMALL_OPTIONS = {"n_frames": 360, "seed": 0, "lidar": False, "revisit_after_s": 20.0,
                            "loop_min_gap_s": 15.0, "same_fraction": 1.0}
 """The session world `synthetic_small`: 360 frames, stereo only, a ~29 s lap then ~70
@@ -100,6 +106,12 @@ def synthetic_kitti(tmp_path_factory) -> Path:
     OUT/poses/00.txt, OUT/loops/00.npy. Open it with
     `load_sequence("kitti", OUT, sequence="00")`; per-frame phases are in synthetic.json."""
     return _write_synthetic(tmp_path_factory, "synthetic_kitti", SYNTHETIC_KITTI_OPTIONS)
+
+
+@pytest.fixture(scope="session")
+def synthetic_shifted(tmp_path_factory) -> Path:
+    """Like `synthetic_kitti`, for SYNTHETIC_SHIFTED_OPTIONS (revisits from another lane)."""
+    return _write_synthetic(tmp_path_factory, "synthetic_shifted", SYNTHETIC_SHIFTED_OPTIONS)
 
 
 @pytest.fixture(scope="session")

@@ -85,6 +85,29 @@ def test_back_end_keeps_issue_9s_demo_ratio_on_the_odometry_it_was_set_with(synt
     assert ratio <= 0.207
 
 
+@pytest.mark.slow
+def test_revisits_from_another_lane_on_a_test_town(synthetic_shifted, tmp_path):
+    """Test town seed 2 with its revisit driven 3.5 m to the left (declared before its first
+    run; the back end's select towns of that kind chose nothing here but the floor's
+    absence): at the default the detector keeps precision 1.0 with the co-visible truth, the
+    graph keeps no loop off by more than 5 cm or 0.5 deg and uses loops from the other lane,
+    and the corrected ATE is at most 35 % of the odometry's (the plain test town's bound)."""
+    from slam.loop_table import read_loops_csv
+
+    summary = run_sequence("kitti", synthetic_shifted, tmp_path / "run", sequence="00",
+                           progress=False)
+    print(f"lane-apart revisits: ATE {summary['ate_odometry_m']:.4f} -> "
+          f"{summary['ate_corrected_m']:.4f} m, {summary['n_loops_accepted']} loops, detector "
+          f"precision {summary['covisible_truth']['precision']:.3f}, recall "
+          f"{summary['recall']:.3f}")
+    assert summary["covisible_truth"]["precision"] == 1.0
+    assert summary["accepted_loop_max_pose_err_m"] <= 0.05
+    assert summary["accepted_loop_max_pose_err_deg"] <= 0.5
+    accepted = [r for r in read_loops_csv(tmp_path / "run" / "loops.csv") if r.graph_accepted]
+    assert sum(r.gt_distance_m > 3.0 for r in accepted) >= 5  # a lane apart
+    assert summary["ate_corrected_m"] <= 0.35 * summary["ate_odometry_m"]
+
+
 def test_no_false_loop_survives(full_run):
     """Every loop kept joins the same place (GT poses) with a metric pose close to the truth.
 
