@@ -8,7 +8,8 @@ seeds 3-6 and the fresh seeds 9-11, 600 frames, stereo + LiDAR, as `make demo` r
 `coverage` (min_cells); the distinct second neighbour (`matching.distinct_px`) at two radii,
 with tau and min_cells at their loosest admissible values on select under each
 (detector_splits_variants/ runs distinct_r17.1, distinct_r13.7); and the temporal check's
-tolerance chosen on select (benchmarks/temporal_tolerance.py). The back end's loop
+tolerance chosen on select (benchmarks/temporal_tolerance.py); the RANSAC method chosen on
+select (USAC_MAGSAC at its tau 28). The back end's loop
 covariance floor per metre of separation (`GRAPH_VARIANTS`, `loop_floor_*`, detector at the
 default) runs only when named in `--only`. Recorded: odometry and corrected ATE, loops
 accepted.
@@ -71,6 +72,9 @@ VARIANTS: dict[str, dict] = {
     # the temporal check's tolerance chosen on select (benchmarks/temporal_tolerance.py),
     # at its loosest tau there (30)
     "tolerance20": {"temporal": {"tolerance_frames": 20}},
+    # the RANSAC method re-chosen on select (detector_splits_variants/ransac_*), at its
+    # loosest tau there
+    "ransac_magsac": {"ransac": {"method": "USAC_MAGSAC"}, "min_inliers": 28},
 }
 LOOP_FLOOR_SLOPES = (0.004, 0.001)
 """deg and m of loop error per metre of separation on the select towns' loops (RESULTS)."""

@@ -181,13 +181,16 @@ POLICIES = {
     "distinct": {"matching": {"distinct_px": DISTINCT_PX}, "min_inliers": DISTINCT_TAU},
     "distinct_coverage": {"matching": {"distinct_px": DISTINCT_PX},  # its loosest cells
                           "acceptance": {"rule": "coverage", "min_cells": 15}},
+    # the RANSAC method re-chosen on select, at its loosest tau there (docs/RESULTS.md)
+    "ransac_magsac": {"ransac": {"method": "USAC_MAGSAC"}, "min_inliers": 28},
     "default": {},
 }
 """Verification policies timed on the same queries: the paper's (every candidate matched,
 RANSAC from 8 matches), the default without row screening (similarity order), the default
 with an early stop at 3 x tau (on by default until the screened walk), the default with the
 int8 similarity kernel instead of float32 (the same pairs), issue 12's candidate rules (the
-coverage rule, the distinct second neighbour with tau and with coverage), and the default
+coverage rule, the distinct second neighbour with tau and with coverage), USAC_MAGSAC for the
+fundamental matrix at its tau, and the default
 (RANSAC only where it can matter; row screening: every candidate's sample, then by sampled
 matches)."""
 

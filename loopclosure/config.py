@@ -72,9 +72,9 @@ class RansacConfig(_Strict):
 
     method: RansacMethod = Field(
         "FM_RANSAC",
-        description="paper: RANSAC. FM_RANSAC re-ranked vpr_corridor better than USAC_MAGSAC "
-        "(recall@1 0.57 vs 0.51, all queries, before the fit / select / test split: not "
-        "re-chosen) and both separate the EuRoC pairs",
+        description="paper: RANSAC. FM_RANSAC, kept on select (loopclosure/splits.py "
+        "SELECTIONS): USAC_MAGSAC recalls more at its loosest tau (28) but its "
+        "loop-corrected ATE is not lower at every image size (preset `magsac`)",
     )
     threshold_px: float = Field(3.0, gt=0.0, description="epipolar distance threshold, pixels")
     confidence: float = Field(0.999, gt=0.0, lt=1.0)

@@ -1,7 +1,7 @@
 """Named detector presets (`fildslam loops --config NAME` accepts these names too).
 
 - "default" / "paper": DetectorConfig() - the paper's parameters and its RANSAC (OpenCV
-  FM_RANSAC, which also measured better than MAGSAC++ for re-ranking), fixed tau.
+  FM_RANSAC, kept on select against MAGSAC++ and USAC_ACCURATE), fixed tau.
 - "relative": the relative acceptance rule (tau scaled to the camera's own same-place
   inliers, never above tau; for cameras whose revisits give fewer inliers than tau).
 - "coverage": the coverage acceptance rule (at least 12 inliers, spread over 11 of the 8 x 8
@@ -19,7 +19,10 @@
   towns gain 0.04-0.10 recall, tau 30 stays admissible), but the extra loops it let in on
   two select towns raised their loop-corrected ATE, so it is not the default
   (loopclosure/splits.py SELECTIONS).
-- "magsac": the same with OpenCV USAC_MAGSAC (MAGSAC++).
+- "magsac": OpenCV USAC_MAGSAC (MAGSAC++) for the fundamental matrix, with tau 28, its
+  loosest tau with precision 1.0 on every select set: a higher mean select recall than
+  FM_RANSAC at tau 30, and a lower loop-corrected ATE on the select towns at 320x96 and
+  1241x376 but not at 640x192, so not the default (loopclosure/splits.py SELECTIONS).
 - "fast": the paper's low-cost scales (s_g = s_l = 0.25, 8 ms extraction in the paper), at
   most 500 local features, ef = 20 (the value the paper's text selects).
 - "realtime": the local pass capped at 250,000 input pixels (`local_max_pixels`): on KITTI
@@ -71,8 +74,12 @@ def _angled_revisits() -> DetectorConfig:
     return DetectorConfig.model_validate({"temporal": {"tolerance_frames": ANGLED_TOLERANCE}})
 
 
+MAGSAC_TAU = 28
+
+
 def _magsac() -> DetectorConfig:
-    return DetectorConfig.model_validate({"ransac": {"method": "USAC_MAGSAC"}})
+    return DetectorConfig.model_validate({"ransac": {"method": "USAC_MAGSAC"},
+                                          "min_inliers": MAGSAC_TAU})
 
 
 def _fast() -> DetectorConfig:

@@ -129,9 +129,6 @@ BACKEND_SELECT = tuple(item.name for item in ITEMS if item.stage == "backend"
                        and item.split == "select")
 
 #: every choice made under this split and the items it was made on (all must be `select`).
-#: Not yet re-made under it (docs/RESULTS.md, "Honest model selection"): the RANSAC method
-#: (FM_RANSAC, picked before the split on all corridor queries; also the fastest of
-#: OpenCV's F estimators on KITTI pairs, docs/RESULTS.md "Loop detection").
 #: (The early stop, chosen with seed 2, is off by default since the screened walk: the
 #: paper's decision, nothing to choose.)
 SELECTIONS: dict[str, tuple[str, ...]] = {
@@ -212,6 +209,15 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "variants loop_floor*; benchmarks/loop_covariance.py)":
         tuple(n for n in ALL_SELECT if n.startswith("synthetic/") and "yaw" not in n)
         + BACKEND_SELECT,
+    "detector.ransac.method = FM_RANSAC and preset `magsac` = USAC_MAGSAC with tau 28: "
+    "FM_RANSAC / USAC_MAGSAC / USAC_ACCURATE (3 px, set before the study), each at its "
+    "loosest tau with precision 1.0 on every select set (30 / 28 / 32), mean recall over the "
+    "23 items 0.8726 / 0.8748 / 0.8726; MAGSAC is best, but its loop-corrected ATE is higher "
+    "at 640x192 (0.06784 against 0.06768 m; lower at 320x96, 0.3784 against 0.3864, and "
+    "1241x376, 0.0233 against 0.0249), so FM_RANSAC stays (detector_splits_variants/"
+    "ransac_*.json, acceptance_ate.json variant ransac_magsac, "
+    "loop_detection_policies_ransac.json)":
+        ALL_SELECT,
     "loop_pose.use_rig_offset = True (benchmarks/loop_pose_offset.py: stereo-only towns "
     "with an injected (1, 1) px offset, corrected ATE 0.1735 m mean against 0.1876 m "
     "without, lower on all four; clean towns identical. Adopted first on the physics and "

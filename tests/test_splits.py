@@ -358,6 +358,46 @@ def test_the_temporal_tolerance_was_chosen_on_select():
     assert means[f"tolerance{ANGLED_TOLERANCE}"] > means["inliers"]
 
 
+def test_the_ransac_method_was_judged_on_select():
+    """FM_RANSAC against USAC_MAGSAC and USAC_ACCURATE, each at its loosest tau with
+    precision 1.0 on every select set: MAGSAC recalls most (USAC_ACCURATE ties FM_RANSAC),
+    but its loop-corrected ATE is higher at 640x192 (lower at 320x96 and 1241x376), so
+    FM_RANSAC stays the default and MAGSAC at its tau is the `magsac` preset."""
+    from loopclosure.presets import MAGSAC_TAU, get_preset
+
+    runs = json.loads(SPLIT_RESULTS.read_text())["runs"]
+    variants = [json.loads(f.read_text())["runs"] for f in
+                sorted(SPLIT_RESULTS.with_name("detector_splits_variants").glob("ransac_*.json"))]
+    methods = {"FM_RANSAC": runs["shipped"]}
+    methods.update({r["config_overrides"][0].split("=")[1]: r for runs_ in variants
+                    for r in runs_.values()})
+    assert set(methods) == {"FM_RANSAC", "USAC_MAGSAC", "USAC_ACCURATE"}
+    assert all(r["heads_sha256"] == runs["shipped"]["heads_sha256"] for r in methods.values())
+    score = {}
+    for method, run in methods.items():
+        blocks = _select_blocks(run["results"], "inliers")  # every select set
+        tau = _loosest(blocks)
+        score[method] = (round(sum(_at(b, tau)["recall"] for b in blocks), 9), tau)
+    assert score["FM_RANSAC"][1] == DetectorConfig().min_inliers
+    # a tie keeps FM_RANSAC (the stored recalls are rounded to 6 digits)
+    assert score["USAC_ACCURATE"][0] == pytest.approx(score["FM_RANSAC"][0], abs=1e-5)
+    assert max(score, key=lambda m: score[m][0]) == "USAC_MAGSAC"
+    assert score["USAC_MAGSAC"][1] == MAGSAC_TAU
+    preset = get_preset("magsac")
+    assert (preset.ransac.method, preset.min_inliers) == ("USAC_MAGSAC", MAGSAC_TAU)
+    ate = json.loads(ACCEPTANCE_ATE.read_text())
+    assert ate["variants"]["ransac_magsac"] == {"ransac": {"method": "USAC_MAGSAC"},
+                                                "min_inliers": MAGSAC_TAU}
+    means = ate["mean_ate_corrected_m_by_size"]
+    assert means["640x192"]["ransac_magsac"] > means["640x192"]["inliers"]  # fails the check
+    assert means["1241x376"]["ransac_magsac"] < means["1241x376"]["inliers"]
+    assert DetectorConfig().ransac.method == "FM_RANSAC"
+    timing = json.loads((REPO / "benchmarks" / "results" / "loop_detection_policies_ransac.json")
+                        .read_text())["scaling"]["policies"]
+    assert timing["ransac_magsac"]["config"] == ate["variants"]["ransac_magsac"]
+    assert timing["default"]["config"] == {}
+
+
 def test_the_loop_covariance_floor_was_judged_on_select_and_stays_off():
     """The back end's loop floor per metre of separation, k = 1 / 2 / 4 times the select
     towns' error slopes: adopted only if its mean loop-corrected ATE is not higher in any
