@@ -9,10 +9,13 @@ bursts of 20 mutually consistent wrong loops; `slam.backend.simulation`; with `-
 pairs, and a kept one must be within 1 m of the truth), fed online to
 `slam.backend.graph.PoseGraph` with the default GraphConfig. Each cell is compared with the
 oracle of the same run: only the true loops, Gaussian, batch Levenberg-Marquardt, the same
-odometry factors. Prints one table and writes benchmarks/results/backend_drift.json.
+odometry factors. `--loop-covs 0.04` reports the loops' covariance 25x too small (their
+sigmas 5x), as the real loop poses' are on the towns revisited from another lane
+(docs/RESULTS.md). Prints one table and writes benchmarks/results/backend_drift.json.
 
     .venv/bin/python benchmarks/backend_drift.py [--sequences 00 02] [--scales 0.015]
-        [--biases 0.01] [--covs 1 0.1] [--kinds none random] [--workers 2]
+        [--biases 0.01] [--covs 1 0.1] [--kinds none random] [--loop-covs 0.04]
+        [--workers 2]
 """
 
 from __future__ import annotations
@@ -63,7 +66,8 @@ def run_cell(cell: dict) -> dict:
                                    heading_bias_deg=cell["heading_bias_deg"],
                                    reported_cov_scale=cell["reported_cov_scale"]),
         loops=LoopSimConfig(seed=cell["seed"], wrong_fraction=0.0 if kind == "none" else 0.3,
-                            wrong_kind="random" if kind == "none" else kind))
+                            wrong_kind="random" if kind == "none" else kind,
+                            reported_cov_scale=cell.get("loop_reported_cov_scale", 1.0)))
     sim = simulate(gt, matrix, sim_cfg)
     config = GraphConfig()
     t0 = time.perf_counter()
@@ -107,6 +111,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--covs", type=float, nargs="+", default=[1.0, 0.1],
                         help="reported covariance / white-noise covariance")
     parser.add_argument("--kinds", nargs="+", default=["none", "random", "aliasing", "burst"])
+    parser.add_argument("--loop-covs", type=float, nargs="+", default=[1.0],
+                        help="reported loop covariance / loop noise covariance")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path,
@@ -114,8 +120,9 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     cells = [{"sequence": q, "scale_error": s, "heading_bias_deg": b, "reported_cov_scale": c,
               "wrong_kind": k, "seed": args.seed}
-             for q, s, b, c, k in itertools.product(args.sequences, args.scales, args.biases,
-                                                    args.covs, args.kinds)]
+             | ({"loop_reported_cov_scale": lc} if lc != 1.0 else {})
+             for q, s, b, c, k, lc in itertools.product(args.sequences, args.scales, args.biases,
+                                                        args.covs, args.kinds, args.loop_covs)]
     load = os.getloadavg()[0]
     t0 = time.perf_counter()
     head = (f"{'seq':3s} {'scale':>5s} {'bias':>5s} {'cov':>4s} {'wrong':8s} {'ATE DR':>7s}"

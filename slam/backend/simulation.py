@@ -65,6 +65,9 @@ class LoopSimConfig(BaseModel):
     max_loop_distance_m: float = Field(10.0, gt=0, description="drop labelled pairs farther")
     rot_sigma: float = Field(0.005, gt=0, description="loop rotation noise, rad")
     trans_sigma: float = Field(0.05, gt=0, description="loop translation noise, m")
+    reported_cov_scale: float = Field(
+        1.0, gt=0, description="reported loop covariance = noise covariance x this (< 1: "
+        "over-confident, as real loop poses are: docs/RESULTS.md)")
     wrong_fraction: float = Field(0.0, ge=0, lt=1, description="share of wrong loops")
     wrong_kind: WrongKind = "random"
     random_min_distance_m: float = Field(50.0, gt=0, description="true distance, random kind")
@@ -312,7 +315,7 @@ def simulate(gt: np.ndarray, loop_matrix: np.ndarray, cfg: SimConfig) -> SimRun:
     steps, odo_cov = simulate_odometry(gt, cfg.odometry, np.random.default_rng(cfg.odometry.seed))
     lc = cfg.loops
     rng = np.random.default_rng([lc.seed, 1])
-    loop_cov = diag_covariance(lc.rot_sigma, lc.trans_sigma)
+    loop_cov = lc.reported_cov_scale * diag_covariance(lc.rot_sigma, lc.trans_sigma)
     true_loops = [
         SimLoop(q, m, _noisy(np.linalg.inv(gt[m]) @ gt[q], lc, rng), loop_cov, True)
         for q, m in select_true_pairs(loop_matrix, gt, lc.loop_every, lc.max_loop_distance_m)
