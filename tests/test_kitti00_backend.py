@@ -42,10 +42,11 @@ def kitti00(data_dir):
     return kitti_ground_truth("00", data_dir)
 
 
-def run_case(gt, matrix, fraction=0.0, kind="random", seed=0, **odometry):
+def run_case(gt, matrix, fraction=0.0, kind="random", seed=0, loop_cov_scale=1.0, **odometry):
     sim = simulate(gt, matrix, SimConfig(
         odometry=OdometrySimConfig(seed=seed, **odometry),
-        loops=LoopSimConfig(seed=seed, wrong_fraction=fraction, wrong_kind=kind)))
+        loops=LoopSimConfig(seed=seed, wrong_fraction=fraction, wrong_kind=kind,
+                            reported_cov_scale=loop_cov_scale)))
     result = run_online(sim, GraphConfig())
     return sim, result, ate(result.poses, gt).rmse, ate(oracle_poses(sim), gt).rmse
 
@@ -112,6 +113,23 @@ def test_bursts_of_consistent_wrong_loops_on_kitti05_hardest_drift(data_dir):
     assert len(pairs) >= 0.9 * len(bursts) and np.median(motion_err) < 0.15
     assert min(np.linalg.norm(c[:3, 3] - gt[lp.query, :3, 3])
                for c, lp in zip(claimed, bursts, strict=True)) > 12.0
+    assert_targets(result, ate_m, oracle_m)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "open: PCM trusts the loops' reported covariance. Real loop poses report sigmas 2-2.6x "
+    "too small in rotation on KITTI 06 (the fit snippet, loop_pose_real.json) and 4-5x on "
+    "the lane-apart select towns; with 2x here, PCM rejects true loops as inconsistent with "
+    "each other: here 377 of 454 kept (453 with honest covariances), and about half at 5x "
+    "over the drift sweep (backend_drift_loop_cov.json). "
+    "The defence has a drift model for the odometry, none yet for the loops "
+    "(docs/RESULTS.md). strict: this fails once the loops are kept"))
+def test_true_loops_survive_over_confident_loop_covariances(data_dir):
+    """KITTI 05 (seed 1, test), 1.5 % / 0.01 deg per frame drift, every loop's covariance
+    reported 4x too small (sigmas 2x), no wrong loop: the targets hold."""
+    gt, matrix = kitti_ground_truth("05", data_dir)
+    _sim, result, ate_m, oracle_m = run_case(gt, matrix, seed=1, loop_cov_scale=0.25,
+                                             scale_error=0.015, heading_bias_deg=0.01)
     assert_targets(result, ate_m, oracle_m)
 
 
