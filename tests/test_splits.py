@@ -53,9 +53,9 @@ def test_the_published_split_results_are_of_the_shipped_heads():
 
 def test_the_shipped_heads_and_layer_won_on_the_select_split():
     """Among the fit-only candidates measured in the results file (heads, local layers, input
-    normalisations),
-    the shipped heads at the shipped layer have the best mean recall at 100 % precision over
-    the select items, the towns with the co-visible truth (no test item decides)."""
+    normalisations), the shipped heads at the shipped layer have the best mean recall at
+    100 % precision over the select items, the towns with the co-visible truth (no test item
+    decides)."""
     runs = json.loads(SPLIT_RESULTS.read_text())["runs"]
 
     def select_mean(run):
@@ -427,7 +427,7 @@ def test_the_loop_covariance_floor_was_judged_on_select_and_stays_off():
 def test_revisits_from_another_lane_keep_no_wrong_loop():
     """The back end's select towns whose revisit runs 3.5 m to the left: at the default the
     detector keeps precision 1.0 (co-visible truth), the graph keeps no loop off by more than
-    3 cm, and the corrected ATE is under a third of the odometry's on every town
+    3 cm, and the corrected ATE is under 40 % of the odometry's on every town
     (benchmarks/loop_covariance.py, acceptance_ate.py --shift)."""
     cov = json.loads((REPO / "benchmarks" / "results" / "loop_covariance.json").read_text())
     assert cov["variant"] == "inliers"
