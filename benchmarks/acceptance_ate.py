@@ -83,6 +83,9 @@ GRAPH_VARIANTS: dict[str, dict] = {
                        "loop_floor_trans_per_m": k * LOOP_FLOOR_SLOPES[1]}
     for k in (1, 2, 4)}
 """The back end's loop covariance floor at k times the slopes, detector at the default."""
+GRAPH_VARIANTS["defence_floor"] = {"outliers": {"loop_floor_rot_deg": 0.13,
+                                                "loop_floor_trans_m": 0.04}}
+"""The defence's white loop floor (its tests only, not the factors; docs/RESULTS.md)."""
 ALL_VARIANTS = list(VARIANTS) + list(GRAPH_VARIANTS)
 
 

@@ -69,7 +69,7 @@ def run_cell(cell: dict) -> dict:
                             wrong_kind="random" if kind == "none" else kind,
                             reported_cov_scale=cell.get("loop_reported_cov_scale", 1.0)))
     sim = simulate(gt, matrix, sim_cfg)
-    config = GraphConfig()
+    config = GraphConfig.model_validate({"outliers": cell.get("outliers", {})})
     t0 = time.perf_counter()
     result = run_online(sim, config)
     online_s = time.perf_counter() - t0
@@ -113,6 +113,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--kinds", nargs="+", default=["none", "random", "aliasing", "burst"])
     parser.add_argument("--loop-covs", type=float, nargs="+", default=[1.0],
                         help="reported loop covariance / loop noise covariance")
+    parser.add_argument("--defence-floor", type=float, nargs=2, default=None,
+                        metavar=("ROT_DEG", "TRANS_M"),
+                        help="outliers.loop_floor_rot_deg / loop_floor_trans_m of the cells")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path,
@@ -121,6 +124,9 @@ def main(argv: list[str] | None = None) -> dict:
     cells = [{"sequence": q, "scale_error": s, "heading_bias_deg": b, "reported_cov_scale": c,
               "wrong_kind": k, "seed": args.seed}
              | ({"loop_reported_cov_scale": lc} if lc != 1.0 else {})
+             | ({"outliers": {"loop_floor_rot_deg": args.defence_floor[0],
+                              "loop_floor_trans_m": args.defence_floor[1]}}
+                if args.defence_floor else {})
              for q, s, b, c, k, lc in itertools.product(args.sequences, args.scales, args.biases,
                                                         args.covs, args.kinds, args.loop_covs)]
     load = os.getloadavg()[0]

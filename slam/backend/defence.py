@@ -162,7 +162,7 @@ class LoopDefence:
             return ([rec], []) if rec.status == "accepted" else ([], [])
         before = set(self.pcm.excluded())
         self.pcm.add(rec.loop_id, self.pos[rec.query_index], self.pos[rec.match_index],
-                     rec.T_match_query, rec.covariance, self.chain)
+                     rec.T_match_query, self._tested(rec), self.chain)
         toggled = before ^ self.pcm.excluded()
         waiting = {p for p in self.pcm.consistent[rec.loop_id] if p not in self._accepted}
         changed = {rec.loop_id} | waiting | toggled
@@ -224,6 +224,14 @@ class LoopDefence:
         self._held.discard(lid)
         rec.status, rec.reason = self.pcm.verdict(lid)
 
+    def _tested(self, rec: LoopRecord) -> np.ndarray:
+        """The loop's covariance in the defence's tests: the factor's plus the white floor
+        (`loop_floor_*`), as the drift model adds to the odometry's."""
+        r, t = np.radians(self.config.loop_floor_rot_deg), self.config.loop_floor_trans_m
+        if r == 0.0 and t == 0.0:
+            return rec.covariance
+        return rec.covariance + np.diag([r * r] * 3 + [t * t] * 3)
+
     def _try_accept(self, rec: LoopRecord, estimate: Estimate, support: int | None) -> None:
         """Gate the loop against the corrected estimate; accept, hold or reject it."""
         cfg = self.config
@@ -232,7 +240,7 @@ class LoopDefence:
             metres, frames, anchors = self.paths.shortest(self.pos[m], self.pos[q])
             rel = path_covariance(metres, frames, cfg.drift)
             T_mq = np.linalg.inv(estimate(m)) @ estimate(q)
-            rec.chi2 = gate_chi2(T_mq, rec.T_match_query, rec.covariance, rel)
+            rec.chi2 = gate_chi2(T_mq, rec.T_match_query, self._tested(rec), rel)
             bound = chi2_bound(cfg.gate_probability)
             if rec.chi2 > bound:
                 long_path = np.sqrt(rel[3, 3]) >= cfg.gate_override_min_sigma_m
