@@ -116,7 +116,7 @@ def summary(runs: list[Path]) -> dict:
             "reported": table(loops, 0.0, 0.0),
             "floored": {k: {"graph": g, "bins": table(loops, g["loop_floor_rot_deg_per_m"],
                                                       g["loop_floor_trans_per_m"])}
-                        for k, g in GRAPH_VARIANTS.items()}}
+                        for k, g in GRAPH_VARIANTS.items() if k.startswith("loop_floor")}}
 
 
 def print_summary(name: str, s: dict) -> None:

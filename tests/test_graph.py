@@ -336,3 +336,40 @@ def test_a_group_does_not_carry_a_loop_that_short_odometry_contradicts(override_
     else:
         assert final.reason.startswith("gate:") and "by odometry alone" in final.reason
     assert sum(r.status == "accepted" for r in graph.loops()) >= 5
+
+
+def test_the_defence_floor_keeps_over_confident_true_loops_and_not_a_wrong_one():
+    """outliers.loop_floor_*: true loops whose reported sigmas are 5x too small (noise
+    5 cm / 0.3 deg, reported 1 cm / 0.06 deg) fail PCM against each other without the floor
+    and pass with it; a loop 1 m off still does not get in; the factors keep the reported
+    covariance."""
+    gt, steps = circle()
+    rng = np.random.default_rng(3)
+    true_sig = np.sqrt(np.diag(LOOP_COV))
+    pairs = [(k, k - 314) for k in range(315, 331, 2)]
+    measured = {(q, m): true_loop(gt, q, m) @ se3_exp(rng.normal(size=6) * true_sig)
+                for q, m in pairs}
+    wrong = (322, 8)  # the right frames (between two true loops), its pose 1 m off
+    measured[wrong] = true_loop(gt, *wrong) @ se3_exp([0, 0, 0, 1.0, 0, 0])
+    reported = LOOP_COV / 25.0
+
+    def run(floor):
+        cfg = GraphConfig(outliers=OutlierConfig(loop_floor_rot_deg=floor[0],
+                                                 loop_floor_trans_m=floor[1]))
+        graph = PoseGraph(cfg)
+        graph.add_odometry(0, np.eye(4), ODO_COV)
+        for k, s in enumerate(steps, start=1):
+            graph.add_odometry(k, s, ODO_COV)
+            for (q, m), Z in measured.items():
+                if q == k:
+                    graph.add_loop(q, m, Z, reported)
+            graph.update()
+        graph.poses()
+        return {(r.query_index, r.match_index): r for r in graph.loops()}
+
+    plain, floored = run((0.0, 0.0)), run((0.3, 0.05))
+    kept = {name: sum(recs[p].status == "accepted" for p in pairs)
+            for name, recs in (("plain", plain), ("floored", floored))}
+    assert kept["plain"] < 0.8 * len(pairs) and kept["floored"] == len(pairs), kept
+    assert floored[wrong].status != "accepted"
+    assert all(np.array_equal(r.covariance, reported) for r in floored.values())

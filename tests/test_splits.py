@@ -413,7 +413,7 @@ def test_the_loop_covariance_floor_was_judged_on_select_and_stays_off():
     assert set(splits.BACKEND_SELECT) <= set(splits.SELECTIONS[key])
     assert ate["shifted_towns"] == list(splits.BACKEND_SELECT)
     groups = {**ate["mean_ate_corrected_m_by_size"], "shift": ate["mean_ate_corrected_m_shifted"]}
-    floors = ate["graph_variants"]
+    floors = [k for k in ate["graph_variants"] if k.startswith("loop_floor")]
     assert len(floors) == 3
     for name in floors:
         for size, towns in ate["towns_by_size"].items():
