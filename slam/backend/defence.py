@@ -2,8 +2,10 @@
 
 Decisions for each offered loop, in this order (the design and why: docs/RESULTS.md, "Back end"):
 1. Consistency among loops first (`slam.backend.outliers.ConsistencySet`): PCM over cycles
-   whose odometry legs are short, weighed by the reported covariance plus the drift model, so
-   a group of true loops is recognised however far the odometry has drifted. A loop needs
+   whose odometry legs are short, weighed by the reported covariances plus the drift model
+   (odometry) and the loop floor (`loop_floor_*`, loops), so a group of true loops is
+   recognised however far the odometry has drifted and however over-confident the loop
+   poses' covariances are. A loop needs
    `pcm_min_support` consistent partners and must survive the vertex cover.
 2. Then the gate against the corrected estimate, weighed by the drift model along the
    shortest path between the loop's two frames through the graph (odometry legs plus loops
