@@ -116,21 +116,17 @@ def test_bursts_of_consistent_wrong_loops_on_kitti05_hardest_drift(data_dir):
     assert_targets(result, ate_m, oracle_m)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "open: PCM trusts the loops' reported covariance. Real loop poses report sigmas 2-2.6x "
-    "too small in rotation on KITTI 06 (the fit snippet, loop_pose_real.json) and 4-5x on "
-    "the lane-apart select towns; with 2x here, PCM rejects true loops as inconsistent with "
-    "each other: here 377 of 454 kept (453 with honest covariances), and about half at 5x "
-    "over the drift sweep (backend_drift_loop_cov.json). "
-    "The defence has a drift model for the odometry, none yet for the loops "
-    "(docs/RESULTS.md). strict: this fails once the loops are kept"))
 def test_true_loops_survive_over_confident_loop_covariances(data_dir):
     """KITTI 05 (seed 1, test), 1.5 % / 0.01 deg per frame drift, every loop's covariance
-    reported 4x too small (sigmas 2x), no wrong loop: the targets hold."""
+    reported 4x too small (sigmas 2x, as real loop poses' are), no wrong loop: the targets
+    hold with the defence's loop floor (without it PCM kept 377 of the 454 true loops)."""
     gt, matrix = kitti_ground_truth("05", data_dir)
-    _sim, result, ate_m, oracle_m = run_case(gt, matrix, seed=1, loop_cov_scale=0.25,
-                                             scale_error=0.015, heading_bias_deg=0.01)
+    sim, result, ate_m, oracle_m = run_case(gt, matrix, seed=1, loop_cov_scale=0.25,
+                                            scale_error=0.015, heading_bias_deg=0.01)
     assert_targets(result, ate_m, oracle_m)
+    plain = GraphConfig(outliers=OutlierConfig(loop_floor_rot_deg=0.0, loop_floor_trans_m=0.0))
+    without = run_online(sim, plain).summary()
+    assert without["kept_true"] < 0.9 * without["loops_true"]  # the failure the floor fixes
 
 
 def test_pcm_alone_rejects_almost_every_wrong_loop(kitti00):

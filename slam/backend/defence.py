@@ -227,8 +227,9 @@ class LoopDefence:
         rec.status, rec.reason = self.pcm.verdict(lid)
 
     def _tested(self, rec: LoopRecord) -> np.ndarray:
-        """The loop's covariance in the defence's tests: the factor's plus the white floor
-        (`loop_floor_*`), as the drift model adds to the odometry's."""
+        """The loop's covariance in PCM's cycle tests: the factor's plus the white floor
+        (`loop_floor_*`), as the drift model adds to the odometry's. (The gate keeps the
+        reported one: with the floor, a loop 1.2 deg off over 3 m of odometry passed it.)"""
         r, t = np.radians(self.config.loop_floor_rot_deg), self.config.loop_floor_trans_m
         if r == 0.0 and t == 0.0:
             return rec.covariance
@@ -242,7 +243,7 @@ class LoopDefence:
             metres, frames, anchors = self.paths.shortest(self.pos[m], self.pos[q])
             rel = path_covariance(metres, frames, cfg.drift)
             T_mq = np.linalg.inv(estimate(m)) @ estimate(q)
-            rec.chi2 = gate_chi2(T_mq, rec.T_match_query, self._tested(rec), rel)
+            rec.chi2 = gate_chi2(T_mq, rec.T_match_query, rec.covariance, rel)
             bound = chi2_bound(cfg.gate_probability)
             if rec.chi2 > bound:
                 long_path = np.sqrt(rel[3, 3]) >= cfg.gate_override_min_sigma_m

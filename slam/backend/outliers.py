@@ -54,11 +54,12 @@ class OutlierConfig(BaseModel):
         "model position sigma, as pcm_support_sigma_m): a shorter path is a witness against "
         "the loop, not drift beyond the model")
     loop_floor_rot_deg: float = Field(
-        0.0, ge=0, description="white rotation sigma the defence adds to a loop's covariance "
-        "in its tests (PCM, gate): a loop pose is less certain than its first-order "
-        "covariance says; the factor keeps the reported covariance")
+        0.13, ge=0, description="white rotation sigma PCM adds to a loop's covariance in "
+        "its cycle tests: a loop pose is less certain than its first-order covariance says; "
+        "the gate and the factor keep the reported covariance. Fitted on the fit split's "
+        "real loop poses (the per-axis sigma of their median error)")
     loop_floor_trans_m: float = Field(
-        0.0, ge=0, description="white translation sigma, as loop_floor_rot_deg")
+        0.04, ge=0, description="white translation sigma, as loop_floor_rot_deg")
     gnc_weight_threshold: float = Field(0.5, gt=0, lt=1)
     gnc_probability: float = Field(0.99, gt=0, lt=1, description="GNC inlier cost bound")
     gnc_iterations: int = Field(10, ge=0, description="iSAM2 iterations after GNC removals")
