@@ -85,7 +85,9 @@ GRAPH_VARIANTS: dict[str, dict] = {
 """The back end's loop covariance floor at k times the slopes, detector at the default."""
 GRAPH_VARIANTS["defence_floor"] = {"outliers": {"loop_floor_rot_deg": 0.13,
                                                 "loop_floor_trans_m": 0.04}}
-"""The defence's white loop floor (its tests only, not the factors; docs/RESULTS.md)."""
+"""The defence's white loop floor, now the default in PCM. Its rows were measured with the floor
+in PCM and the gate (commit 49e1783); the shipped default leaves the gate as before
+(docs/RESULTS.md, "A loop floor in the defence")."""
 ALL_VARIANTS = list(VARIANTS) + list(GRAPH_VARIANTS)
 
 

@@ -218,6 +218,14 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "ransac_*.json, acceptance_ate.json variant ransac_magsac, "
     "loop_detection_policies_ransac.json)":
         ALL_SELECT,
+    "graph.outliers.loop_floor_rot_deg = 0.13, loop_floor_trans_m = 0.04 (PCM's loop floor; "
+    "the value fitted on kitti_snippets/seq1's loop poses, the per-axis sigma of their median "
+    "error): adopted because the drift sweep's cells still meet their targets and the select "
+    "towns' loop-corrected ATE is the same, to 5e-15 m, with the same loops accepted, at "
+    "every size and on the lane-apart towns (measured with the floor in the gate too; "
+    "acceptance_ate.json variant defence_floor, backend_drift_defence_floor.json)":
+        tuple(n for n in ALL_SELECT if n.startswith("synthetic/") and "yaw" not in n)
+        + BACKEND_SELECT,
     "loop_pose.use_rig_offset = True (benchmarks/loop_pose_offset.py: stereo-only towns "
     "with an injected (1, 1) px offset, corrected ATE 0.1735 m mean against 0.1876 m "
     "without, lower on all four; clean towns identical. Adopted first on the physics and "

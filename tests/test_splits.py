@@ -424,6 +424,38 @@ def test_the_loop_covariance_floor_was_judged_on_select_and_stays_off():
         assert groups["640x192"][name] > groups["640x192"]["inliers"]
 
 
+def test_the_defence_loop_floor_was_adopted_by_its_declared_rule():
+    """PCM's loop floor (the fit split's value) is the default because the drift sweep's
+    cells all meet their targets with it and the select towns' loop-corrected ATE is the
+    same (the same loops, equal up to the graph's float rounding) in every group; with loops
+    whose covariance is 25x over-confident it keeps more true loops than without, and no
+    wrong one."""
+    from slam.backend.outliers import OutlierConfig
+
+    results = REPO / "benchmarks" / "results"
+    floor = {"loop_floor_rot_deg": 0.13, "loop_floor_trans_m": 0.04}
+    assert OutlierConfig().model_dump(include=set(floor)) == floor
+    ate = json.loads(ACCEPTANCE_ATE.read_text())
+    assert ate["graph_variants"]["defence_floor"] == {"outliers": floor}
+    towns = {n.rsplit("/", 1)[0] for n in ate["runs"]}
+    assert len(towns) == 19
+    for town in towns:
+        a, b = ate["runs"][f"{town}/defence_floor"], ate["runs"][f"{town}/inliers"]
+        assert a["n_loops_accepted"] == b["n_loops_accepted"], town
+        assert abs(a["ate_corrected_m"] - b["ate_corrected_m"]) < 1e-12, town
+    for name, n_cells in (("backend_drift_defence_floor.json", 384),
+                          ("backend_drift_pose_defence_floor.json", 8)):
+        sweep = json.loads((results / name).read_text())
+        assert sweep["n_cells"] == sweep["cells_meeting_targets"] == n_cells, name
+        assert all(c["outliers"] == floor for c in sweep["cells"]), name
+    over = {name: json.loads((results / name).read_text())["cells"] for name in
+            ("backend_drift_loop_cov.json", "backend_drift_loop_cov_defence_floor.json")}
+    assert all(c["loop_reported_cov_scale"] == 0.04 for cells in over.values() for c in cells)
+    assert all(c["kept_wrong"] == 0 for cells in over.values() for c in cells)
+    before, after = (min(c["true_kept_fraction"] for c in cells) for cells in over.values())
+    assert after > before + 0.2
+
+
 def test_revisits_from_another_lane_keep_no_wrong_loop():
     """The back end's select towns whose revisit runs 3.5 m to the left: at the default the
     detector keeps precision 1.0 (co-visible truth), the graph keeps no loop off by more than
