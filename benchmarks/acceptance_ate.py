@@ -10,8 +10,9 @@ with tau and min_cells at their loosest admissible values on select under each
 (detector_splits_variants/ runs distinct_r17.1, distinct_r13.7); and the temporal check's
 tolerance chosen on select (benchmarks/temporal_tolerance.py); the RANSAC method chosen on
 select (USAC_MAGSAC at its tau 28). The back end's loop
-covariance floor per metre of separation (`GRAPH_VARIANTS`, `loop_floor_*`, detector at the
-default) runs only when named in `--only`. Recorded: odometry and corrected ATE, loops
+covariance floor per metre of separation (`PER_METRE_FLOORS`, `loop_floor_*`) and the
+defence's loop floor (`GRAPH_VARIANTS`), detector at the default, run only when named in
+`--only`. Recorded: odometry and corrected ATE, loops
 accepted.
 
 `--size WxH` renders the towns at that size instead (stereo + LiDAR; the select items
@@ -78,16 +79,19 @@ VARIANTS: dict[str, dict] = {
 }
 LOOP_FLOOR_SLOPES = (0.004, 0.001)
 """deg and m of loop error per metre of separation on the select towns' loops (RESULTS)."""
-GRAPH_VARIANTS: dict[str, dict] = {
+PER_METRE_FLOORS: dict[str, dict] = {
     f"loop_floor{k}": {"loop_floor_rot_deg_per_m": k * LOOP_FLOOR_SLOPES[0],
                        "loop_floor_trans_per_m": k * LOOP_FLOOR_SLOPES[1]}
     for k in (1, 2, 4)}
 """The back end's loop covariance floor at k times the slopes, detector at the default."""
-GRAPH_VARIANTS["defence_floor"] = {"outliers": {"loop_floor_rot_deg": 0.13,
-                                                "loop_floor_trans_m": 0.04}}
-"""The defence's white loop floor, now the default in PCM. Its rows were measured with the floor
-in PCM and the gate (commit 49e1783); the shipped default leaves the gate as before
-(docs/RESULTS.md, "A loop floor in the defence")."""
+GRAPH_VARIANTS: dict[str, dict] = {
+    **PER_METRE_FLOORS,
+    # the defence's white loop floor, now the default in PCM. Its rows were measured with
+    # the floor in PCM and the gate (commit 49e1783); the shipped default leaves the gate as
+    # before (docs/RESULTS.md, "A loop floor in the defence")
+    "defence_floor": {"outliers": {"loop_floor_rot_deg": 0.13, "loop_floor_trans_m": 0.04}},
+}
+"""GraphConfig overrides run with the detector at the default."""
 ALL_VARIANTS = list(VARIANTS) + list(GRAPH_VARIANTS)
 
 

@@ -10,7 +10,7 @@ select towns at the three sizes, and the back end's towns whose revisit runs in 
 ground-truth separation it reports the pose error against the truth over the reported sigma
 (translation: the error over the square root of the covariance's translation trace; rotation
 likewise), median and 90th percentile (a calibrated Gaussian gives 0.89 / 1.44 for
-translation), and the same with the covariance floor of each `acceptance_ate.GRAPH_VARIANTS`
+translation), and the same with the covariance floor of each `acceptance_ate.PER_METRE_FLOORS`
 added (`loop_floor_*`, the slopes times the loop's measured translation). Also the
 least-squares slope of the error against the separation, from which the floor's slopes were
 taken, and per run what its summary.json says of the loops (accepted, accepted outside the
@@ -33,7 +33,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from benchmarks.acceptance_ate import GRAPH_VARIANTS, SIZES, select_seeds
+from benchmarks.acceptance_ate import PER_METRE_FLOORS, SIZES, select_seeds
 from loopclosure.splits import SHIFT_M, SHIFT_SEEDS
 from slam.loop_table import read_loops_csv
 from slam.run_folder import atomic_write_text
@@ -116,7 +116,7 @@ def summary(runs: list[Path]) -> dict:
             "reported": table(loops, 0.0, 0.0),
             "floored": {k: {"graph": g, "bins": table(loops, g["loop_floor_rot_deg_per_m"],
                                                       g["loop_floor_trans_per_m"])}
-                        for k, g in GRAPH_VARIANTS.items() if k.startswith("loop_floor")}}
+                        for k, g in PER_METRE_FLOORS.items()}}
 
 
 def print_summary(name: str, s: dict) -> None:

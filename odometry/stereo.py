@@ -169,6 +169,8 @@ class StereoOdometry:
                 return self._fail_keeping(left_u8, right_u8, index, why, t0)
             # the reference's features are gone: start again on the last failed frame
             restart = spare[2]
+            # the kept pose is the reported one unless the gap moved it since: pass the very
+            # object then, so that `_track_reference` sees "reported pose = reference"
             self._initialise(spare[0], spare[1], restart, self._T_w_out if np.array_equal(
                 spare[3], self._T_w_out) else spare[3], timings)
             try:

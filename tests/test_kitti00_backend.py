@@ -126,6 +126,8 @@ def test_true_loops_survive_over_confident_loop_covariances(data_dir):
     assert_targets(result, ate_m, oracle_m)
     plain = GraphConfig(outliers=OutlierConfig(loop_floor_rot_deg=0.0, loop_floor_trans_m=0.0))
     without = run_online(sim, plain).summary()
+    print(f"loops 2x over-confident: {result.summary()['kept_true']} of "
+          f"{without['loops_true']} true loops kept, {without['kept_true']} without the floor")
     assert without["kept_true"] < 0.9 * without["loops_true"]  # the failure the floor fixes
 
 
