@@ -25,7 +25,9 @@ precision, recall, and the recall at 100 % precision of the sweep.
   ground_truth_new.npy;
 - kitti_snippets/seq2: its 51 frames may only retrieve the 51 of seq1 (other places):
   negatives only;
-- euroc_pairs: the 2 loop pairs and the 4 non-loop pairs between them, matched directly.
+- euroc_pairs: the 2 loop pairs and the 4 non-loop pairs between them, matched directly,
+  on the left images as the pipeline gets them (undistorted and rectified); the raw
+  images' counts are kept beside them (`pairs_raw`).
 
 Updates benchmarks/results/detector_splits.json: one entry per heads file (`runs.shipped`,
 `runs.heads_e20`, ...: the file's sha256, fit items and local layer, each item's split and
@@ -67,6 +69,7 @@ from loopclosure.detector import LoopDetector
 from loopclosure.features import build_extractor
 from loopclosure.splits import ITEMS, split_of, vpr_places
 from loopclosure.verification import verify
+from slam.datasets import load_sequence
 from slam.run_folder import atomic_write_text
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -181,10 +184,18 @@ def gather_kitti_negatives(cfg: DetectorConfig) -> dict:
     return {"rows": rows[len(f1):], "gt_pairs": [], "n": len(imgs)}
 
 
-def gather_euroc(cfg: DetectorConfig) -> dict:
+def euroc_left_images(rectified: bool = True) -> list[np.ndarray]:
+    """The EuRoC pairs' left images 0-3: as the pipeline gets them (slam/datasets/euroc.py,
+    undistorted and rectified), or raw (k1 = -0.28, which a fundamental matrix cannot model)."""
     root = DATA / "euroc_loop_pairs"
+    if not rectified:
+        return [_grey(root / f"left_img_{k}.png") for k in range(4)]
+    seq = load_sequence("euroc", root)
+    return [seq[k].left for k in range(4)]
+
+
+def _euroc_pairs(imgs: list[np.ndarray], cfg: DetectorConfig) -> list[dict]:
     ext = build_extractor(cfg.features)
-    imgs = [_grey(root / f"left_img_{k}.png") for k in range(4)]
     feats = [ext.extract_local(img) for img in imgs]
     pairs = []
     for a, b, true in [(0, 1, 1), (2, 3, 1), (0, 2, 0), (0, 3, 0), (1, 2, 0), (1, 3, 0)]:
@@ -194,7 +205,15 @@ def gather_euroc(cfg: DetectorConfig) -> dict:
         pairs.append({"query": b, "match": a, "true": true, "matches": v.n_matches,
                       "inliers": v.n_inliers, "cells": cells,
                       "size": [int(imgs[b].shape[1]), int(imgs[b].shape[0])]})
-    return {"pairs": pairs}
+    return pairs
+
+
+def gather_euroc(cfg: DetectorConfig) -> dict:
+    """The pairs scored on the pipeline's (rectified) images; the raw images' counts kept
+    beside them (`pairs_raw`, scored on nothing: docs/RESULTS.md, "EuRoC through the
+    product's loader")."""
+    return {"pairs": _euroc_pairs(euroc_left_images(), cfg),
+            "pairs_raw": _euroc_pairs(euroc_left_images(rectified=False), cfg)}
 
 
 def _round_points(node, digits: int = 6):
@@ -350,6 +369,10 @@ def evaluate(name: str, data: dict, cfg: DetectorConfig) -> dict:
            "coverage": fn("coverage", CELLS)}
     if "pairs" not in data and all("reference_inliers" in r for r in data["rows"]):
         out["relative"] = seq("relative", ALPHAS)
+    if "pairs_raw" in data:  # reported beside the pairs, scored on nothing
+        out["raw_images"] = {"pairs": [{k: q[k] for k in ("query", "match", "true", "matches",
+                                                         "inliers", "cells")}
+                                       for q in data["pairs_raw"]]}
     if "covisible" in data:
         out["inliers_covisible"] = seq("inliers", TAUS, True)
         out["nfa_covisible"] = seq("nfa", [-x for x in NFAS], True)

@@ -268,9 +268,10 @@ def test_precision_is_one_at_the_default_on_every_test_set(rule):
         assert _rule_block(test[name], rule)["recall_at_100_precision"] >= 0.95
 
 
-@pytest.mark.xfail(strict=True, reason="EuRoC img_0/img_1 has 18 inliers of 27 ratio-test "
-                   "matches here (20 the other way round) with the fit-only heads, under tau = "
-                   "30: recall 0.5 at the default against 1.0 at 100 % precision (tau <= 18)")
+@pytest.mark.xfail(strict=True, reason="EuRoC img_0/img_1 has 18 inliers of 26 ratio-test "
+                   "matches here (the pipeline's rectified images; 18 of 27 raw) with the "
+                   "fit-only heads, under tau = 30: recall 0.5 at the default against 1.0 at "
+                   "100 % precision (tau <= 18)")
 def test_euroc_recall_at_the_default_is_within_0_1_of_its_best():
     results = json.loads(SPLIT_RESULTS.read_text())["runs"]["shipped"]["results"]
     block = results["euroc_pairs"]["inliers"]
