@@ -25,6 +25,9 @@ precision, recall, and the recall at 100 % precision of the sweep.
   ground_truth_new.npy;
 - kitti_snippets/seq2: its 51 frames may only retrieve the 51 of seq1 (other places):
   negatives only;
+- kitti_snippets/seq2@stereo-revisit: KITTI 01 as a stereo revisit (the right camera's odd
+  frames 1000 s after the left camera's even ones, KITTI 06's frames before them as
+  distractors; slam/datasets/stereo_revisit.py), the towns' GT rule on the poses;
 - euroc_pairs: the 2 loop pairs and the 4 non-loop pairs between them, matched directly,
   on the left images as the pipeline gets them (undistorted and rectified); the raw
   images' counts are kept beside them (`pairs_raw`).
@@ -70,6 +73,7 @@ from loopclosure.features import build_extractor
 from loopclosure.splits import ITEMS, split_of, vpr_places
 from loopclosure.verification import verify
 from slam.datasets import load_sequence
+from slam.datasets.stereo_revisit import stereo_revisit_stream
 from slam.run_folder import atomic_write_text
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -182,6 +186,17 @@ def gather_kitti_negatives(cfg: DetectorConfig) -> dict:
     kcfg = cfg.model_copy(update={"psi_s": len(f1) / 10.0})
     rows = _run_sequence(imgs, [i / 10.0 for i in range(len(imgs))], kcfg, fps=10.0)
     return {"rows": rows[len(f1):], "gt_pairs": [], "n": len(imgs)}
+
+
+def gather_stereo_revisit(cfg: DetectorConfig) -> dict:
+    """KITTI 01 as a stereo revisit after KITTI 06's frames (slam/datasets/stereo_revisit.py);
+    the rows of the queries only, as for the negatives."""
+    root = DATA / "kitti_stereo_snippets"
+    stream = stereo_revisit_stream(load_sequence("kitti", root / "seq2"),
+                                   load_sequence("kitti", root / "seq1"))
+    rows = _run_sequence(stream.images, stream.timestamps, cfg, fps=10.0)
+    return {"rows": rows[stream.n_database:],
+            "gt_pairs": np.argwhere(stream.loop_matrix > 0).tolist(), "n": len(stream.images)}
 
 
 def euroc_left_images(rectified: bool = True) -> list[np.ndarray]:
@@ -351,6 +366,8 @@ def gather(name: str, cfg: DetectorConfig, work: Path) -> dict:
         return gather_vpr(name.split("/")[1], cfg)
     if name == "kitti_snippets/seq2":
         return gather_kitti_negatives(cfg)
+    if name == "kitti_snippets/seq2@stereo-revisit":
+        return gather_stereo_revisit(cfg)
     if name == "euroc_pairs":
         return gather_euroc(cfg)
     raise KeyError(f"no gatherer for {name}")

@@ -118,6 +118,11 @@ ITEMS: tuple[DataItem, ...] = (
              "EuRoC V1_01 loop pairs img_0-img_1, img_2-img_3 and the non-loop img_0-img_2"),
     DataItem("kitti_snippets/seq2", "test",
              "KITTI 01 frames 0-50 (real highway, no revisit): negatives only"),
+    DataItem("kitti_snippets/seq2@stereo-revisit", "test",
+             "KITTI 01 frames 0-50 as a stereo revisit (slam/datasets/stereo_revisit.py): the "
+             "left camera's even frames, then the right camera's odd frames 1000 s later, "
+             "after KITTI 06 frames 0-50 as distractors (real, 1241x376), declared on "
+             "2026-12-24 (seventh session) before any run on it"),
 )
 
 #: every select item of the detector: the acceptance rule and its thresholds are chosen over

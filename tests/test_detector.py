@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -14,6 +15,9 @@ from loopclosure.detector import STAGES, LoopDetector
 from loopclosure.evaluation import temporal_scores
 from loopclosure.types import LocalFeatures
 from loopclosure.verification import sampson_errors, verify
+
+SPLIT_RESULTS = (Path(__file__).resolve().parents[1] / "benchmarks" / "results"
+                 / "detector_splits.json")
 
 K = np.array([[400.0, 0, 320], [0, 400.0, 240], [0, 0, 1]])
 
@@ -476,6 +480,41 @@ def test_kitti_different_places_never_detected(kitti):
     assert sum(len(r.candidates) for r in queries) > 0
     assert not any(r.accepted for r in results)
     print("max inliers seq2 -> seq1:", max(r.n_inliers for r in queries))
+
+
+@pytest.mark.slow
+def test_kitti_stereo_revisit_found_at_the_default_without_a_false_loop():
+    """KITTI 01 as a stereo revisit (test item `kitti_snippets/seq2@stereo-revisit`; the right
+    camera's odd frames revisit the left camera's even ones, after KITTI 06's frames as
+    distractors): the default detector, live, keeps precision 1.0 against the poses' truth and
+    a recall within 0.1 of the recall at 100 % P that benchmarks/detector_splits.py recorded,
+    so the results file and the code agree."""
+    import json
+
+    from slam.datasets import load_sequence
+    from slam.datasets.stereo_revisit import stereo_revisit_stream
+
+    stream = stereo_revisit_stream(load_sequence("kitti", shared_path("kitti_stereo_snippets",
+                                                                      "seq2")),
+                                   load_sequence("kitti", shared_path("kitti_stereo_snippets",
+                                                                      "seq1")))
+    det = LoopDetector(DetectorConfig(), fps=10.0)
+    accepted = []
+    for i, (img, t) in enumerate(zip(stream.images, stream.timestamps, strict=True)):
+        r = det.process(img, i, timestamp=t)
+        if r.accepted:
+            accepted.append((i, r.match_index))
+    queries = np.flatnonzero(stream.loop_matrix.any(axis=1))
+    assert len(queries) == len(stream.images) - stream.n_database  # every query revisits
+    false = [(q, m) for q, m in accepted if not stream.loop_matrix[q, m]]
+    recall = len(accepted) / len(queries)
+    best = json.loads(SPLIT_RESULTS.read_text())["runs"]["shipped"]["results"][
+        "kitti_snippets/seq2@stereo-revisit"]["inliers"]["recall_at_100_precision"]
+    print(f"stereo revisit: {len(accepted)} of {len(queries)} queries accepted, false {false}, "
+          f"recall at 100 % P recorded {best:.3f}")
+    assert not false
+    assert all(q >= stream.n_database for q, _ in accepted)
+    assert recall >= best - 0.1
 
 
 def _skew(t):

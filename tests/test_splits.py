@@ -248,13 +248,13 @@ def test_the_distinct_second_neighbour_was_judged_on_select():
 def test_precision_is_one_at_the_default_on_every_test_set(rule):
     """Issue 12's target on the test split, at the shipped operating point (and at the
     relative and coverage rules'): no false loop (towns: co-visible truth; corridor, EuRoC, KITTI
-    negatives: their labels), and on the towns and the corridor a recall within 0.1 of the
-    recall at 100 % precision."""
+    negatives: their labels), and on every test set with revisits but EuRoC (the towns, the
+    corridor, the KITTI stereo revisit) a recall within 0.1 of the recall at 100 % precision."""
     results = json.loads(SPLIT_RESULTS.read_text())["runs"]["shipped"]["results"]
     cfg = DetectorConfig()
     test = {n: r for n, r in results.items() if r["split"] == "test"}
     assert {"synthetic/seed0", "synthetic/seed2", "vpr_corridor/test", "euroc_pairs",
-            "kitti_snippets/seq2"} <= set(test)
+            "kitti_snippets/seq2", "kitti_snippets/seq2@stereo-revisit"} <= set(test)
     for name, r in test.items():
         block = _rule_block(r, rule)
         point = {"relative": cfg.acceptance.relative_alpha, "coverage":
