@@ -41,11 +41,13 @@ from slam.backend.simulation import (
     OdometrySimConfig,
     SimConfig,
     kitti_ground_truth,
+    replay_odometry,
     simulate,
 )
 from slam.backend.study import oracle_poses, run_online
 from slam.metrics import ate
 from slam.run_folder import atomic_write_text
+from slam.trajectory import read_kitti_poses
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("FILDSLAM_SHARED_DATA", ROOT.parent / "shared" / "data"))
@@ -69,6 +71,9 @@ def run_cell(cell: dict) -> dict:
                             wrong_kind="random" if kind == "none" else kind,
                             reported_cov_scale=cell.get("loop_reported_cov_scale", 1.0)))
     sim = simulate(gt, matrix, sim_cfg)
+    if cell.get("odometry_file"):  # a real VO's estimate instead of the simulated drift
+        sim = replay_odometry(sim, read_kitti_poses(DATA / cell["odometry_file"]),
+                              sim.odo_covariance)
     config = GraphConfig.model_validate({"outliers": cell.get("outliers", {})})
     t0 = time.perf_counter()
     result = run_online(sim, config)

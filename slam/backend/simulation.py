@@ -332,6 +332,18 @@ def simulate(gt: np.ndarray, loop_matrix: np.ndarray, cfg: SimConfig) -> SimRun:
     return SimRun(gt=gt, steps=steps, odo_covariance=odo_cov, loops=loops)
 
 
+def replay_odometry(sim: SimRun, poses: np.ndarray, covariance: np.ndarray) -> SimRun:
+    """The same loops over another odometry of the same frames, e.g. a real VO's estimate
+    (S-PTAM's of KITTI 00): its consecutive steps, each reported with `covariance`."""
+    poses = np.asarray(poses, np.float64)
+    if poses.shape != sim.gt.shape:
+        raise ValueError(f"odometry poses {poses.shape} do not match the run's {sim.gt.shape}")
+    if not np.isfinite(poses).all():
+        raise ValueError("odometry poses contain NaN or infinite values")
+    return SimRun(gt=sim.gt, steps=relative_steps(poses),
+                  odo_covariance=np.asarray(covariance, np.float64), loops=sim.loops)
+
+
 # ----- the KITTI ground truth of the studies -------------------------------------------------
 KITTI_SEQUENCES = ("00", "02", "05", "08")
 
