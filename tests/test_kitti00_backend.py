@@ -22,6 +22,7 @@ from slam.backend.simulation import (
     OdometrySimConfig,
     SimConfig,
     kitti_ground_truth,
+    replay_odometry,
     simulate,
 )
 from slam.backend.study import oracle_poses, run_online
@@ -161,3 +162,46 @@ def test_true_loops_with_failed_poses_do_not_bend_the_map(kitti00):
     s = result.summary()
     assert s["kept_true"] >= 0.95 * s["loops_true"], s
     assert ate_m <= 1.02 * oracle_m, (ate_m, oracle_m)
+
+
+def sptam_case(gt, matrix, data_dir, seed, kind="none", loop_cov_scale=1.0):
+    """KITTI 00 with S-PTAM's odometry (a real stereo SLAM's estimate, no loop closed, 3.74 m
+    ATE; docs/RESULTS.md "A real VO's drift"), reported with the simulated VO's white noise;
+    loops as in the drift sweep."""
+    sim = simulate(gt, matrix, SimConfig(
+        odometry=OdometrySimConfig(seed=seed),
+        loops=LoopSimConfig(seed=seed, wrong_fraction=0.0 if kind == "none" else 0.3,
+                            wrong_kind="random" if kind == "none" else kind,
+                            reported_cov_scale=loop_cov_scale)))
+    sptam = read_kitti_poses(data_dir / "kitti00_trajectories" / "KITTI_00_SPTAM.txt")
+    sim = replay_odometry(sim, sptam, sim.odo_covariance)
+    result = run_online(sim, GraphConfig())
+    return sim, result, ate(result.poses, gt).rmse, ate(oracle_poses(sim), gt).rmse, \
+        ate(sptam, gt).rmse
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "S-PTAM's steps err by 0.15-0.2 deg per axis, frame to frame (pose jitter), 4x the "
+    "reported white noise; the drift model allows 0.005 deg per frame on short legs, so PCM "
+    "finds true loops inconsistent over short cycles and drops 10-12 % of them (721 of 802 "
+    "kept, seed 0): docs/RESULTS.md, 'A real VO's drift'"))
+def test_true_loops_kept_under_sptam_real_drift(kitti00, data_dir):
+    sim, result, ate_m, oracle_m, sptam_m = sptam_case(*kitti00, data_dir, seed=0)
+    print("S-PTAM odometry:", result.summary()["kept_true"], "of", result.summary()["loops_true"],
+          f"true loops kept; ATE {sptam_m:.3f} -> {ate_m:.3f} m (oracle {oracle_m:.3f})")
+    assert ate_m < sptam_m
+    assert_targets(result, ate_m, oracle_m)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "with S-PTAM's odometry, bursts of wrong loops, loops 2x over-confident, seed 4: the true "
+    "loops near frames 3424-3433 are lost to the jitter above, and a burst 3454-3468 -> "
+    "3335-3348 gets in through the gate's override for groups over long paths (chi2 ~340 "
+    "against 27.9); 28 wrong loops kept, ATE 26 m: docs/RESULTS.md, 'A real VO's drift'"))
+def test_no_burst_survives_under_sptam_real_drift(kitti00, data_dir):
+    sim, result, ate_m, oracle_m, sptam_m = sptam_case(*kitti00, data_dir, seed=4, kind="burst",
+                                                       loop_cov_scale=0.25)
+    s = result.summary()
+    print(f"S-PTAM odometry, bursts: {s['kept_wrong']} wrong loops kept, ATE {ate_m:.3f} m")
+    assert s["kept_wrong"] == 0
+    assert ate_m < sptam_m
