@@ -62,6 +62,12 @@ def run_cell(cell: dict) -> dict:
     if seq not in _GT:
         _GT[seq] = kitti_ground_truth(seq, DATA)
     gt, matrix = _GT[seq]
+    odometry = None
+    if cell.get("odometry_file"):  # a real VO's estimate: its pose 0 is ground-truth frame
+        first = cell.get("odometry_first_frame", 0)  # `first`, so the run starts there
+        odometry = read_kitti_poses(DATA / cell["odometry_file"])
+        gt, matrix = gt[first:], matrix[first:, first:]
+        odometry = odometry[:len(gt)]
     kind = cell["wrong_kind"]
     sim_cfg = SimConfig(
         odometry=OdometrySimConfig(seed=cell["seed"], scale_error=cell["scale_error"],
@@ -71,9 +77,8 @@ def run_cell(cell: dict) -> dict:
                             wrong_kind="random" if kind == "none" else kind,
                             reported_cov_scale=cell.get("loop_reported_cov_scale", 1.0)))
     sim = simulate(gt, matrix, sim_cfg)
-    if cell.get("odometry_file"):  # a real VO's estimate instead of the simulated drift
-        sim = replay_odometry(sim, read_kitti_poses(DATA / cell["odometry_file"]),
-                              sim.odo_covariance)
+    if odometry is not None:  # instead of the simulated drift
+        sim = replay_odometry(sim, odometry, sim.odo_covariance)
     config = GraphConfig.model_validate({"outliers": cell.get("outliers", {})})
     t0 = time.perf_counter()
     result = run_online(sim, config)

@@ -31,6 +31,10 @@ from slam.run_folder import atomic_write_text
 from slam.trajectory import read_kitti_poses
 
 ODOMETRY = "kitti00_trajectories/KITTI_00_SPTAM.txt"
+#: the ground-truth frame of S-PTAM's pose 0: its steps match the ground truth's one frame
+#: later (per-axis step error 0.05-0.09 deg against 0.15-0.20 unshifted; its last pose is a
+#: copy of the one before), docs/RESULTS.md "A real VO's drift"
+FIRST_FRAME = 1
 #: (wrong-loop kind, reported loop covariance / loop noise covariance) of the settings
 SETTINGS = (("none", 1.0), ("none", 0.25), ("random", 0.25), ("aliasing", 0.25),
             ("burst", 0.25))
@@ -38,7 +42,8 @@ SETTINGS = (("none", 1.0), ("none", 0.25), ("random", 0.25), ("aliasing", 0.25),
 
 def cells(seeds: list[int]) -> list[dict]:
     """One cell per setting and seed; the simulated drift's parameters are unused (0)."""
-    return [{"sequence": "00", "odometry_file": ODOMETRY, "scale_error": 0.0,
+    return [{"sequence": "00", "odometry_file": ODOMETRY, "odometry_first_frame": FIRST_FRAME,
+             "scale_error": 0.0,
              "heading_bias_deg": 0.0, "reported_cov_scale": 1.0, "wrong_kind": kind,
              "seed": seed} | ({"loop_reported_cov_scale": lc} if lc != 1.0 else {})
             for kind, lc in SETTINGS for seed in seeds]
@@ -51,10 +56,11 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", type=Path,
                         default=ROOT / "benchmarks" / "results" / "backend_real_drift.json")
     args = parser.parse_args(argv)
-    gt = read_kitti_poses(DATA / "kitti00_trajectories" / "KITTI_00_gt.txt")
-    sptam_ate = ate(read_kitti_poses(DATA / ODOMETRY), gt).rmse
+    gt = read_kitti_poses(DATA / "kitti00_trajectories" / "KITTI_00_gt.txt")[FIRST_FRAME:]
+    sptam_ate = ate(read_kitti_poses(DATA / ODOMETRY)[:len(gt)], gt).rmse
     t0 = time.perf_counter()
-    print(f"S-PTAM's own ATE on KITTI 00: {sptam_ate:.3f} m")
+    print(f"S-PTAM's own ATE on KITTI 00 frames {FIRST_FRAME}-{FIRST_FRAME + len(gt) - 1}: "
+          f"{sptam_ate:.3f} m")
     print(f"{'wrong':8s} {'loop cov':>8s} {'seed':>4s} {'ATE DR':>7s} {'ATE':>7s} {'oracle':>7s}"
           f" {'ratio':>5s} {'true kept':>9s} {'wrong':>7s} ok", flush=True)
     rows = []
@@ -69,7 +75,7 @@ def main(argv: list[str] | None = None) -> dict:
                   f" {r['kept_wrong']:3d}/{r['loops_wrong']:<3d}"
                   f" {'yes' if r['meets_targets'] else 'NO'}", flush=True)
     report = {
-        "odometry": ODOMETRY, "sptam_ate_m": sptam_ate, "cells": rows,
+        "odometry": ODOMETRY, "odometry_first_frame": FIRST_FRAME, "sptam_ate_m": sptam_ate, "cells": rows,
         "targets": {k: v for k, v in TARGETS.items() if k != "ms_per_frame_mean_kitti00"}
         | {"ate_below_sptam": True},
         "cells_meeting_targets": sum(r["meets_targets"] for r in rows), "n_cells": len(rows),

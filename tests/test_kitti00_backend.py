@@ -164,44 +164,65 @@ def test_true_loops_with_failed_poses_do_not_bend_the_map(kitti00):
     assert ate_m <= 1.02 * oracle_m, (ate_m, oracle_m)
 
 
+SPTAM_FIRST_FRAME = 1  # S-PTAM's pose 0 is ground-truth frame 1 (docs/RESULTS.md)
+
+
 def sptam_case(gt, matrix, data_dir, seed, kind="none", loop_cov_scale=1.0):
-    """KITTI 00 with S-PTAM's odometry (a real stereo SLAM's estimate, no loop closed, 3.74 m
-    ATE; docs/RESULTS.md "A real VO's drift"), reported with the simulated VO's white noise;
-    loops as in the drift sweep."""
+    """KITTI 00 frames 1-4540 with S-PTAM's odometry (a real stereo SLAM's estimate, no loop
+    closed, 3.59 m ATE; docs/RESULTS.md "A real VO's drift"), reported with the simulated
+    VO's white noise; loops as in the drift sweep."""
+    k = SPTAM_FIRST_FRAME
+    gt, matrix = gt[k:], matrix[k:, k:]
     sim = simulate(gt, matrix, SimConfig(
         odometry=OdometrySimConfig(seed=seed),
         loops=LoopSimConfig(seed=seed, wrong_fraction=0.0 if kind == "none" else 0.3,
                             wrong_kind="random" if kind == "none" else kind,
                             reported_cov_scale=loop_cov_scale)))
-    sptam = read_kitti_poses(data_dir / "kitti00_trajectories" / "KITTI_00_SPTAM.txt")
+    sptam = read_kitti_poses(data_dir / "kitti00_trajectories" / "KITTI_00_SPTAM.txt")[:len(gt)]
     sim = replay_odometry(sim, sptam, sim.odo_covariance)
     result = run_online(sim, GraphConfig())
     return sim, result, ate(result.poses, gt).rmse, ate(oracle_poses(sim), gt).rmse, \
         ate(sptam, gt).rmse
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "S-PTAM's steps err by 0.15-0.2 deg per axis, frame to frame (pose jitter), 4x the "
-    "reported white noise; the drift model allows 0.005 deg per frame on short legs, so PCM "
-    "finds true loops inconsistent over short cycles and drops 10-12 % of them (721 of 802 "
-    "kept, seed 0): docs/RESULTS.md, 'A real VO's drift'"))
+def test_sptam_odometry_is_one_frame_behind_the_ground_truth(kitti00, data_dir):
+    """S-PTAM's steps match the ground truth's one frame later, 4x better in rotation, and
+    its last pose repeats the one before: its pose k is ground-truth frame k + 1."""
+    from odometry.geometry import se3_log
+    from slam.backend.simulation import relative_steps
+
+    gt, _ = kitti00
+    sptam = read_kitti_poses(data_dir / "kitti00_trajectories" / "KITTI_00_SPTAM.txt")
+    s, g = se3_log(relative_steps(sptam)), se3_log(relative_steps(gt))
+
+    def rot_error(shift):
+        e = s[:len(s) - 1, :3] - g[shift:len(s) - 1 + shift, :3]
+        return np.degrees(np.median(np.linalg.norm(e, axis=1)))
+
+    print(f"S-PTAM median step rotation error: {rot_error(0):.3f} deg as stored, "
+          f"{rot_error(1):.3f} deg one frame later")
+    assert rot_error(1) < rot_error(0) / 3
+    assert np.array_equal(sptam[-1], sptam[-2])
+
+
 def test_true_loops_kept_under_sptam_real_drift(kitti00, data_dir):
-    sim, result, ate_m, oracle_m, sptam_m = sptam_case(*kitti00, data_dir, seed=0)
+    """A real VO's drift (S-PTAM) with honest loop covariances (loop seed 0): every target,
+    and the ATE well below S-PTAM's own."""
+    _, result, ate_m, oracle_m, sptam_m = sptam_case(*kitti00, data_dir, seed=0)
     print("S-PTAM odometry:", result.summary()["kept_true"], "of", result.summary()["loops_true"],
           f"true loops kept; ATE {sptam_m:.3f} -> {ate_m:.3f} m (oracle {oracle_m:.3f})")
-    assert ate_m < sptam_m
+    assert ate_m < sptam_m / 2
     assert_targets(result, ate_m, oracle_m)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "with S-PTAM's odometry, bursts of wrong loops, loops 2x over-confident, seed 4: the true "
-    "loops near frames 3424-3433 are lost to the jitter above, and a burst 3454-3468 -> "
-    "3335-3348 gets in through the gate's override for groups over long paths (chi2 ~340 "
-    "against 27.9); 28 wrong loops kept, ATE 26 m: docs/RESULTS.md, 'A real VO's drift'"))
 def test_no_burst_survives_under_sptam_real_drift(kitti00, data_dir):
-    sim, result, ate_m, oracle_m, sptam_m = sptam_case(*kitti00, data_dir, seed=4, kind="burst",
+    """S-PTAM's drift, 30 % wrong loops in consistent bursts, every loop 2x over-confident
+    (loop seed 4): every target."""
+    _, result, ate_m, oracle_m, sptam_m = sptam_case(*kitti00, data_dir, seed=4, kind="burst",
                                                        loop_cov_scale=0.25)
     s = result.summary()
-    print(f"S-PTAM odometry, bursts: {s['kept_wrong']} wrong loops kept, ATE {ate_m:.3f} m")
-    assert s["kept_wrong"] == 0
-    assert ate_m < sptam_m
+    print(f"S-PTAM odometry, bursts: {s['kept_wrong']} of {s['loops_wrong']} wrong loops kept, "
+          f"{s['kept_true']} of {s['loops_true']} true; ATE {ate_m:.3f} m")
+    assert s["loops_wrong"] > 300
+    assert ate_m < sptam_m / 2
+    assert_targets(result, ate_m, oracle_m)
