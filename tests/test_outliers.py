@@ -173,3 +173,23 @@ def test_bad_loop_covariance_is_rejected_with_a_clear_error(bad):
     graph.add_odometry(1, se3_exp([0, 0, 0, 0, 0, 1.0]), ODO_COV)
     with pytest.raises(ValueError, match="loop 1->0"):
         graph.add_loop(1, 0, np.eye(4), bad)
+
+
+def test_replay_odometry_keeps_the_loops_and_checks_its_input():
+    """A real VO's poses replace the simulated steps exactly; a wrong length or a NaN pose
+    is refused with the reason."""
+    from slam.backend.simulation import SimConfig, replay_odometry, simulate
+
+    rng = np.random.default_rng(3)
+    gt = compose_steps(se3_exp(rng.normal(scale=[0.01] * 3 + [0.5] * 3, size=(30, 6))))
+    sim = simulate(gt, np.zeros((31, 31), np.uint8), SimConfig())
+    vo = compose_steps(se3_exp(rng.normal(scale=[0.01] * 3 + [0.5] * 3, size=(30, 6))))
+    cov = np.eye(6) * 1e-4
+    again = replay_odometry(sim, vo, cov)
+    assert np.allclose(again.dead_reckoning, vo) and again.loops is sim.loops
+    assert np.array_equal(again.odo_covariance, cov) and again.gt is sim.gt
+    with pytest.raises(ValueError, match="do not match"):
+        replay_odometry(sim, vo[:-1], cov)
+    vo[4, 0, 3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        replay_odometry(sim, vo, cov)
