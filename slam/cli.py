@@ -113,7 +113,11 @@ def demo(out: OutOpt = Path("runs/demo"),
 def run(kind: KindArg, path: PathArg, out: OutOpt,
         sequence: Annotated[str, typer.Option(help="KITTI sequence id")] = "00",
         odometry: Annotated[str | None, typer.Option(
-            help="stereo | mono | lidar | gt-noisy (default: from the config)")] = None,
+            help="stereo | mono | lidar | gt-noisy | poses (default: from the config)")] = None,
+        odometry_poses: Annotated[Path | None, typer.Option(
+            "--odometry-poses", help="your own odometry's trajectory (KITTI or TUM) as the "
+            "odometry: implies --odometry poses (options: the config's poses_odometry)")]
+        = None,
         config: ConfigOpt = None,
         gt_loops: Annotated[Path | None, typer.Option(
             "--gt-loops", help="loop ground truth (.mat/.npy/.txt) for recall figures")] = None,
@@ -154,6 +158,8 @@ def run(kind: KindArg, path: PathArg, out: OutOpt,
     Your own images: `fildslam run folder LEFT --right RIGHT --fx F --cx CX --cy CY
     --baseline B` (or `--camera cam.yaml`); these also come from the config's `dataset:`
     section, the options winning. A ROS bag: `fildslam run rosbag BAG [--topic left=/x]`.
+    Your own odometry: `--odometry-poses traj.txt` corrects that trajectory instead of
+    running a VO (KITTI rows by frame, or TUM rows by time).
     `--checkpoint-every N` then `--resume` continues a killed run exactly."""
     _setup_logging(verbose, quiet)
     from slam.datasets.base import DatasetError
@@ -164,7 +170,8 @@ def run(kind: KindArg, path: PathArg, out: OutOpt,
              "poses": poses, "fps": fps, "times": times, "camera": camera}
     try:
         summary = run_sequence(kind, path, out, config_path=config, sequence=sequence,
-                               odometry=odometry, gt_loops_path=gt_loops, max_frames=max_frames,
+                               odometry=odometry, odometry_poses=odometry_poses,
+                               gt_loops_path=gt_loops, max_frames=max_frames,
                                threads=threads, overwrite=overwrite, save_map=save_map,
                                observer=_observer(viz, viz_save),
                                dataset={k: v for k, v in given.items() if v is not None},

@@ -21,8 +21,7 @@ from slam.backend.graph_types import GraphConfig
 from slam.backend.sessions import CrossSessionConfig
 from slam.backend.simulation import OdometrySimConfig
 from slam.datasets.base import DatasetError
-
-OdometryKind = Literal["stereo", "mono", "lidar", "gt-noisy"]
+from slam.odometry_sources import OdometryKind, PosesOdometryConfig
 
 
 class RunConfig(BaseModel):
@@ -100,6 +99,9 @@ class SlamConfig(BaseModel):
         "free (see MonoRunConfig)")
     lidar: LidarOdometryConfig = Field(default_factory=LidarOdometryConfig)
     gt_noise: OdometrySimConfig = Field(default_factory=OdometrySimConfig)
+    poses_odometry: PosesOdometryConfig = Field(
+        default_factory=PosesOdometryConfig,
+        description="run.odometry: poses, your own odometry's trajectory file")
     loop_pose: LoopPoseConfig = Field(default_factory=LoopPoseConfig)
     graph: GraphConfig = Field(default_factory=GraphConfig)
     sessions: CrossSessionConfig = Field(
@@ -109,7 +111,7 @@ class SlamConfig(BaseModel):
     def odometry_config(self):
         """The config model of the selected odometry source."""
         return {"stereo": self.stereo_vo, "mono": self.mono_vo, "lidar": self.lidar,
-                "gt-noisy": self.gt_noise}[self.run.odometry]
+                "gt-noisy": self.gt_noise, "poses": self.poses_odometry}[self.run.odometry]
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> SlamConfig:

@@ -7,17 +7,19 @@ of a `Frame`, so the pipeline never branches on the odometry kind.
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 from typing import Any, Literal, Protocol
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from odometry.types import OdometryStep
 from slam.backend.simulation import OdometrySimConfig, simulate_odometry
-from slam.datasets.base import Frame, Sequence
+from slam.datasets.base import DatasetError, Frame, Sequence
 
 log = logging.getLogger(__name__)
 
-OdometryKind = Literal["stereo", "mono", "lidar", "gt-noisy"]
+OdometryKind = Literal["stereo", "mono", "lidar", "gt-noisy", "poses"]
 #: a replayed LiDAR odometry may differ from the checkpointed steps by kiss-icp's own
 #: run-to-run jitter (parallel reductions, about 1e-14 m), not more
 LIDAR_REPLAY_TOLERANCE = 1e-9
@@ -199,10 +201,116 @@ class GtNoisySource:
             raise ValueError(f"gt-noisy odometry has no state, got {sorted(state)[:3]}")
 
 
+class PosesOdometryConfig(BaseModel):
+    """Your own odometry's trajectory as the odometry source (`run.odometry: poses`): the
+    steps between its consecutive poses, each reported with these sigmas."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    path: Path | None = Field(None, description="KITTI or TUM pose file (--odometry-poses)")
+    format: Literal["auto", "kitti", "tum"] = "auto"
+    first_frame: int = Field(
+        0, ge=0, description="KITTI rows: the sequence frame of the file's first pose (e.g. 1 "
+        "for the S-PTAM estimate of KITTI 00 shipped with evo)")
+    max_time_offset_s: float = Field(
+        0.02, gt=0, description="TUM rows: a frame takes the pose within this of its time")
+    rot_sigma_deg: float = Field(0.05, gt=0, description="reported sigma of a step, deg")
+    trans_sigma_m: float = Field(0.01, gt=0, description="reported sigma of a step, m")
+    missing_rot_sigma_deg: float = Field(
+        3.0, gt=0, description="sigma of the guessed step of a frame with no pose, deg")
+    missing_trans_sigma_m: float = Field(
+        1.0, gt=0, description="sigma of the guessed step of a frame with no pose, m")
+
+
+class PosesSource:
+    """Steps from a trajectory file, frame by frame (KITTI rows by frame number from
+    `first_frame`, TUM rows by timestamp). A frame with no pose (outside the file, or no TUM
+    row near its time) gets the constant-velocity guess with the `missing_*` sigmas
+    and `ok=False`, logged; the next frame with a pose steps from that guess to the file's
+    pose, so the chain keeps the file's trajectory after the gap."""
+
+    kind = "poses"
+
+    def __init__(self, sequence: Sequence, config: PosesOdometryConfig | None = None):
+        self.config = cfg = config or PosesOdometryConfig()
+        if cfg.path is None:
+            raise ValueError("odometry 'poses' needs a pose file: --odometry-poses FILE (or "
+                             "poses_odometry.path in the config)")
+        path = Path(cfg.path)
+        if not path.is_file():
+            raise DatasetError(path, "odometry pose file not found")
+        from slam.trajectory import read_poses
+
+        stamps, poses = read_poses(path, cfg.format)
+        n = len(sequence)
+        self._poses: list[np.ndarray | None] = [None] * n
+        if stamps is None:
+            for r, pose in enumerate(poses[: max(n - cfg.first_frame, 0)]):
+                self._poses[cfg.first_frame + r] = pose
+        else:
+            self._by_time(path, sequence, stamps, poses)
+        if not any(p is not None for p in self._poses):
+            raise DatasetError(path, f"no pose for any of the {n} frames of {sequence.name}")
+        self.path = path
+        r, t = np.radians(cfg.rot_sigma_deg), cfg.trans_sigma_m
+        self._covariance = np.diag([r * r] * 3 + [t * t] * 3)
+        r, t = np.radians(cfg.missing_rot_sigma_deg), cfg.missing_trans_sigma_m
+        self._missing_covariance = np.diag([r * r] * 3 + [t * t] * 3)
+        self._reset()
+
+    def _by_time(self, path: Path, sequence: Sequence, stamps, poses) -> None:
+        from slam.trajectory import associate_by_time
+
+        frames, rows = associate_by_time(np.asarray(sequence.timestamps, np.float64), stamps,
+                                         self.config.max_time_offset_s)
+        for f, r in zip(frames, rows, strict=True):
+            self._poses[int(f)] = poses[int(r)]
+
+    def _reset(self) -> None:
+        self._file_pose = np.full((4, 4), np.nan)  # the file's pose of the last posed frame
+        self._since = np.eye(4)  # guessed motion since that frame
+        self._last_step = np.eye(4)
+
+    def step(self, frame: Frame) -> OdometryStep:
+        i = frame.index
+        pose = self._poses[i] if 0 <= i < len(self._poses) else None
+        anchored = np.isfinite(self._file_pose).all()
+        if pose is not None and (i == 0 or anchored):
+            T = np.eye(4) if i == 0 else np.linalg.inv(self._file_pose @ self._since) @ pose
+            self._file_pose, self._since = pose, np.eye(4)
+            if i:
+                self._last_step = T
+            return OdometryStep(index=i, T_prev_curr=T, covariance=self._covariance,
+                                reason="poses")
+        guess = np.eye(4) if i == 0 else self._last_step
+        if pose is not None:  # the file starts here: anchor on this frame, guess its step
+            self._file_pose, self._since = pose, np.eye(4)
+            reason = (f"{self.path}: first pose at frame {i}; the step from frame {i - 1} is "
+                      "guessed")
+        else:
+            self._since = self._since @ guess
+            reason = f"{self.path}: no pose for frame {i}; constant-velocity guess"
+        log.warning("odometry %s", reason)
+        return OdometryStep(index=i, T_prev_curr=guess, covariance=self._missing_covariance,
+                            ok=False, reason=reason)
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        return {"file_pose": self._file_pose.copy(), "since": self._since.copy(),
+                "last_step": self._last_step.copy()}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        missing = {"file_pose", "since", "last_step"} - set(state)
+        if missing:
+            raise ValueError(f"poses odometry state lacks {sorted(missing)}")
+        self._file_pose = np.asarray(state["file_pose"], np.float64).copy()
+        self._since = np.asarray(state["since"], np.float64).copy()
+        self._last_step = np.asarray(state["last_step"], np.float64).copy()
+
+
 def make_odometry_source(kind: OdometryKind, sequence: Sequence, config=None) -> OdometrySource:
     """The odometry source named `kind`, configured by its stage config."""
     sources = {"stereo": StereoSource, "mono": MonoSource, "lidar": LidarSource,
-               "gt-noisy": GtNoisySource}
+               "gt-noisy": GtNoisySource, "poses": PosesSource}
     if kind not in sources:
         raise ValueError(f"unknown odometry source {kind!r}; choose one of {sorted(sources)}")
     return sources[kind](sequence, config)

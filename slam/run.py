@@ -43,6 +43,7 @@ def build_pipeline(sequence: Sequence, config: SlamConfig) -> Pipeline:
 def run_sequence(kind: str, path: str | Path, out: str | Path, *,
                  config: SlamConfig | None = None, config_path: str | Path | None = None,
                  sequence: str = "00", odometry: str | None = None,
+                 odometry_poses: str | Path | None = None,
                  gt_loops_path: str | Path | None = None, max_frames: int | None = None,
                  threads: int | None = None, overwrite: bool = False,
                  save_map: str | Path | None = None,
@@ -103,6 +104,11 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     if config is None:
         config = SlamConfig.from_yaml(config_path) if config_path else SlamConfig()
     updates = {}
+    if odometry_poses is not None:  # your own odometry's trajectory: --odometry poses
+        if odometry not in (None, "poses"):
+            raise ValueError(f"--odometry-poses is the 'poses' odometry; --odometry {odometry} "
+                             "asks for another")
+        odometry = "poses"
     if odometry is not None:
         updates["odometry"] = odometry
     if max_frames is not None:
@@ -118,6 +124,9 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         sections["run"] = config.run.model_copy(update=updates)
     if dataset:
         sections["dataset"] = config.dataset.model_copy(update=dataset)
+    if odometry_poses is not None:
+        sections["poses_odometry"] = config.poses_odometry.model_copy(
+            update={"path": Path(odometry_poses)})
     if sections:
         # re-check the changed fields (model_copy does not validate)
         config = SlamConfig.model_validate(config.model_copy(update=sections).model_dump())
