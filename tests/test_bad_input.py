@@ -309,10 +309,22 @@ def test_bad_camera_yaml_names_file_and_key(tmp_path):
     seq = _seq(tmp_path)
     cam = tmp_path / "camchain.yaml"
     cam.write_text("cam0:\n  camera_model: pinhole\n  intrinsics: [700, 700, 20, 12]\n"
-                   "  distortion_model: radtan\n  distortion_coeffs: [-0.28, 0.07, 0, 0]\n"
+                   "  distortion_model: equidistant\n  distortion_coeffs: [-0.28, 0.07, 0, 0]\n"
                    "  resolution: [40, 24]\n")
-    with raises_for(cam, "cam0.distortion_coeffs", "undistorted"):
+    with raises_for(cam, "cam0.distortion_model 'equidistant'", "undistort the images first"):
         load_sequence("folder", seq / "image_0", camera_file=cam)
+    cam.write_text("cam0:\n  intrinsics: [700, 700, 20, 12]\n  distortion_coeffs: [-0.28, "
+                   "0.07, 0, 0]\n")
+    with raises_for(cam, "resolution is needed to undistort"):
+        load_sequence("folder", seq / "image_0", camera_file=cam)
+    cam.write_text("cam0:\n  intrinsics: [700, 700, 20, 12]\n  distortion_coeffs: [-0.28, "
+                   "0.07, 0]\n  resolution: [40, 24]\n")
+    with raises_for(cam, "cam0.distortion_coeffs must be 4, 5 or 8"):
+        load_sequence("folder", seq / "image_0", camera_file=cam)
+    cam.write_text("cam0:\n  intrinsics: [700, 700, 20, 12]\n  distortion_coeffs: [-0.28, "
+                   "0.07, 0, 0]\n  resolution: [40, 24]\n")
+    with raises_for(cam, "--fx cannot override", "undistorts"):
+        load_sequence("folder", seq / "image_0", camera_file=cam, fx=650.0)
     cam.write_text("cam0:\n  intrinsics: [700, 700, 20, 12]\n  resolution: [640, 480]\n")
     with raises_for(cam, "640x480", "40x24"):
         load_sequence("folder", seq / "image_0", camera_file=cam)

@@ -70,3 +70,75 @@ def test_camera_yaml_styles_match_kitti_calib(seq1, tmp_path, style):
                         baseline_m=0.3)
     assert seq.calibration.fx == 500.0 and seq.calibration.fy == cal.fy
     assert seq.calibration.baseline_m == 0.3
+
+
+def _euroc_camchain(tmp_path):
+    """The EuRoC pair's sensor files written as one Kalibr camchain (cam1 from cam0 =
+    T_BS_right^-1 T_BS_left), the raw images linked into left/ and right/ folders and the raw
+    left camera's poses (body pose x T_BS_left) in a KITTI file."""
+    from slam.datasets.euroc import read_body_poses, read_sensor_yaml
+    from slam.trajectory import write_kitti_poses
+
+    root = shared_path("euroc_loop_pairs")
+    left, right = (read_sensor_yaml(root / f"sensor{s}.yaml") for s in ("Left", "Right"))
+    T = np.linalg.inv(right.T_BS) @ left.T_BS
+
+    def cam(c, extra=""):
+        k = [float(c.K[0, 0]), float(c.K[1, 1]), float(c.K[0, 2]), float(c.K[1, 2])]
+        return (f"  camera_model: pinhole\n  intrinsics: {k}\n  distortion_model: radtan\n"
+                "  distortion_coeffs: "
+                f"{[float(v) for v in c.dist]}\n  resolution: [{c.resolution[0]}, "
+                f"{c.resolution[1]}]\n{extra}")
+
+    rows = "".join(f"  - {[float(v) for v in row]}\n" for row in T)
+    (tmp_path / "camchain.yaml").write_text("cam0:\n" + cam(left) + "cam1:\n"
+                                            + cam(right, "  T_cn_cnm1:\n" + rows))
+    for side, d in (("left", "l"), ("right", "r")):
+        (tmp_path / d).mkdir()
+        for k in range(4):
+            (tmp_path / d / f"{k:06d}.png").symlink_to(root / f"{side}_img_{k}.png")
+    body = read_body_poses(root / "body_poses_tum.txt")
+    raw = np.stack([body[f"img_{k}"][1] @ left.T_BS for k in range(4)])
+    write_kitti_poses(tmp_path / "poses.txt", raw)
+    return root
+
+
+def test_raw_kalibr_camchain_is_rectified_as_the_euroc_loader_does(tmp_path):
+    """A raw stereo camchain (k1 = -0.28, cam1 rotated): the folder loader undistorts and
+    rectifies like the EuRoC loader (the reference): the same K, baseline, pixels and the
+    poses moved to the rectified left camera."""
+    root = _euroc_camchain(tmp_path)
+    euroc = load_sequence("euroc", root)
+    folder = load_sequence("folder", tmp_path / "l", right=tmp_path / "r",
+                           camera_file=tmp_path / "camchain.yaml", poses=tmp_path / "poses.txt")
+    np.testing.assert_allclose(folder.calibration.K, euroc.calibration.K, atol=1e-9)
+    assert folder.calibration.baseline_m == pytest.approx(euroc.calibration.baseline_m, abs=1e-12)
+    for k in range(4):
+        a, b = folder[k], euroc[k]
+        assert np.array_equal(a.left, b.left) and np.array_equal(a.right, b.right)
+        np.testing.assert_allclose(a.gt_pose, b.gt_pose, atol=1e-9)
+    raw = load_sequence("folder", tmp_path / "l").__getitem__(0).left
+    assert not np.array_equal(raw, folder[0].left)  # the images did change
+
+
+def test_distorted_mono_camera_is_undistorted(tmp_path):
+    """An OpenCV camera_info with K and D (no projection matrix): images undistorted with
+    OpenCV's maps (alpha 0), the calibration is the new camera matrix."""
+    import cv2
+
+    root = shared_path("euroc_loop_pairs")
+    (tmp_path / "l").mkdir()
+    (tmp_path / "l" / "000000.png").symlink_to(root / "left_img_0.png")
+    K = np.array([[458.654, 0, 367.215], [0, 457.296, 248.375], [0, 0, 1]])
+    D = np.array([-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05])
+    (tmp_path / "cam.yaml").write_text(
+        "image_width: 752\nimage_height: 480\ncamera_matrix:\n  rows: 3\n  cols: 3\n  data: "
+        f"{K.ravel().tolist()}\ndistortion_model: plumb_bob\ndistortion_coefficients:\n"
+        f"  rows: 1\n  cols: 4\n  data: {D.tolist()}\n")
+    seq = load_sequence("folder", tmp_path / "l", camera_file=tmp_path / "cam.yaml")
+    new_K, _ = cv2.getOptimalNewCameraMatrix(K, D, (752, 480), 0)
+    np.testing.assert_allclose(seq.calibration.K, new_K, atol=1e-9)
+    raw = cv2.imread(str(root / "left_img_0.png"), cv2.IMREAD_GRAYSCALE)
+    ref = cv2.undistort(raw, K, D, None, new_K)
+    diff = np.abs(seq[0].left.astype(int) - ref.astype(int))
+    assert np.median(diff) == 0 and diff.mean() < 1.0  # remap vs undistort: the same maps

@@ -196,7 +196,9 @@ def load_folder(
     frame times are index / fps (`timestamps_invented`).
     camera_file: a Kalibr / OpenCV / ORB-SLAM camera YAML (slam/datasets/camera_yaml.py) giving
     K and, for stereo, the baseline. fx, fy, cx, cy, baseline_m override it; any intrinsic
-    still missing comes from `guess_K` (f = 1.2 * max(w, h), centre).
+    still missing comes from `guess_K` (f = 1.2 * max(w, h), centre). A raw camera (distorted,
+    or an unrectified pair) is undistorted / rectified on read; its poses are taken as the
+    raw left camera's and moved to the rectified one; it takes no override.
     """
     path = Path(path)
     fx, fy = _positive("fx (--fx)", fx), _positive("fy (--fy)", fy)
@@ -227,6 +229,14 @@ def load_folder(
                                f"{cam.image_size[1]} but the images in {path} are "
                                f"{width}x{height}")
         K = cam.K.copy()
+        if cam.rectifier is not None:
+            given = [n for n, v in (("--fx", fx), ("--fy", fy), ("--cx", cx), ("--cy", cy),
+                                    ("--baseline", baseline_m)) if v is not None]
+            if given:
+                raise DatasetError(camera_file, f"{' '.join(given)} cannot override a camera "
+                                   "that the loader undistorts / rectifies: its calibration is "
+                                   "the rectified camera's")
+            log.info("%s: %s; images undistorted / rectified on read", camera_file, cam.style)
         if baseline_m is None:
             baseline_m = cam.baseline_m
     for (r, c), value in {(0, 0): fx, (1, 1): fy, (0, 2): cx, (1, 2): cy}.items():
@@ -245,6 +255,8 @@ def load_folder(
             )
         if stamps is not None:
             check_increasing(pose_path, stamps)
+        if cam is not None and cam.T_raw_rect is not None:  # the raw camera's poses
+            pose_array = pose_array @ cam.T_raw_rect
     if times is not None:
         times_path = _resolve(path, times)
         stamps = read_timestamps(times_path)
@@ -263,4 +275,5 @@ def load_folder(
         right_files=right_files,
         poses=pose_array,
         timestamps=stamps,
+        image_transform=None if cam is None else cam.rectifier,
     )
