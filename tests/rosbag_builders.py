@@ -55,13 +55,15 @@ def compressed_msg(ts, image: np.ndarray, stamp_ns: int, fmt: str = "png"):
                 format=fmt, data=buf.reshape(-1).astype(np.uint8))
 
 
-def camera_info_msg(ts, P: np.ndarray, size: tuple[int, int], stamp_ns: int):
-    """sensor_msgs/CameraInfo of a rectified camera with projection matrix P (3x4)."""
+def camera_info_msg(ts, P: np.ndarray, size: tuple[int, int], stamp_ns: int, d=None):
+    """sensor_msgs/CameraInfo of a rectified camera with projection matrix P (3x4) (and
+    distortion `d` of the raw camera, default none)."""
     P = np.asarray(P, dtype=np.float64).reshape(3, 4)
+    d = np.zeros(5) if d is None else np.asarray(d, dtype=np.float64)
     roi = make(ts, "sensor_msgs/msg/RegionOfInterest", x_offset=0, y_offset=0, height=0,
                width=0, do_rectify=False)
     return make(ts, "sensor_msgs/msg/CameraInfo", header=header(ts, stamp_ns), height=size[1],
-                width=size[0], distortion_model="plumb_bob", d=np.zeros(5),
+                width=size[0], distortion_model="plumb_bob", d=d,
                 k=P[:, :3].reshape(-1).copy(), r=np.eye(3).reshape(-1), p=P.reshape(-1).copy(),
                 binning_x=0, binning_y=0, roi=roi)
 

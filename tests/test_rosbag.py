@@ -222,6 +222,31 @@ def test_stereo_pairs_by_header_stamp_not_bag_time(tmp_path):
     assert len(mono) == 4 and mono.calibration.baseline_m is None and mono[0].right is None
 
 
+def test_raw_images_with_distortion_are_flagged(tmp_path, caplog):
+    """A camera_info with distortion beside an image topic that is not `..._rect`: the images
+    are used as they are (P's intrinsics), with a warning naming both topics; a rect topic
+    gets none."""
+    ts = typestore(2)
+    P = np.array([[400.0, 0, 20, 0], [0, 400.0, 10, 0], [0, 0, 1, 0]])
+    for topic in ("/cam0/image_raw", "/cam0/image_rect"):
+        msgs = []
+        for k in range(3):
+            stamp = k * 10**8
+            msgs.append((topic, "sensor_msgs/msg/Image", TIME_BASE_NS + stamp,
+                         image_msg(ts, np.full((20, 40), k, np.uint8), stamp)))
+            msgs.append(("/cam0/camera_info", "sensor_msgs/msg/CameraInfo", TIME_BASE_NS + stamp,
+                         camera_info_msg(ts, P, (40, 20), stamp, d=[-0.28, 0.07, 0, 0, 0])))
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="slam.datasets.rosbag"):
+            seq = load_sequence("rosbag", write_bag(tmp_path / topic.replace("/", "_"), 2, msgs))
+        assert np.allclose(seq.calibration.K, P[:, :3]) and len(seq) == 3
+        flagged = [r.getMessage() for r in caplog.records if "does not look rectified" in
+                   r.getMessage()]
+        assert (len(flagged) == 1) == topic.endswith("raw"), flagged
+        if flagged:
+            assert "/cam0/camera_info" in flagged[0] and topic in flagged[0]
+
+
 def test_importing_the_cli_loads_neither_rosbags_nor_rerun():
     code = ("import sys, slam.cli, slam.run, slam.datasets.rosbag, slam.datasets.factory as f;"
             "f.available_kinds();"

@@ -9,7 +9,9 @@ bag when the frame is accessed (one reader, behind a lock: the pipeline reads fr
   a warning). LiDAR-only bags: one frame per PointCloud2, like the `scans` loader (empty
   image, identity K and T_cam_lidar).
 - Intrinsics from the left camera_info: P[:, :3] when P is set (the rectified camera), else
-  K. Stereo baseline from the two P matrices (right P[0, 3] = -fx * B).
+  K. Stereo baseline from the two P matrices (right P[0, 3] = -fx * B). The images are used
+  as they are: a camera_info with distortion beside a topic whose name has no "rect" is
+  logged as a warning (rectify first, or give the image_rect topic).
 - Topics are options (`left`, `right`, `info_left`, `info_right`, `lidar`); left out, they
   are detected (see `choose_topics` in slam/datasets/ros_topics.py).
 """
@@ -26,6 +28,7 @@ import numpy as np
 from slam.datasets.base import Calibration, DatasetError, Frame, Sequence
 from slam.datasets.ros_messages import (
     MessageError,
+    camera_matrices,
     decode_compressed,
     decode_image,
     decode_pointcloud2,
@@ -258,8 +261,14 @@ def _camera(reader: BagReader, topics: Topics, info: dict, stereo: bool,
             baseline_m: float | None) -> tuple[np.ndarray, float | None]:
     try:
         K = intrinsics(info[topics.info_left])
+        D = camera_matrices(info[topics.info_left])[2]
     except MessageError as exc:
         raise DatasetError(reader.path, f"topic {topics.info_left}: {exc}") from None
+    if np.any(np.abs(D) > 1e-12) and "rect" not in topics.left:
+        log.warning("%s: %s has distortion %s and %s does not look rectified: the images are "
+                    "used as they are, with the rectified intrinsics; rectify them first "
+                    "(image_proc) or give the image_rect topic (--topic left=...)",
+                    reader.path, topics.info_left, np.round(D, 4).tolist(), topics.left)
     if not stereo:
         return K, None
     if baseline_m is not None:
