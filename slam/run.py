@@ -65,7 +65,8 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     baseline_m, right, ...) over the config's `dataset` section; `detect_loops` / `progress`
     override `run`. `checkpoint_every`: write OUT/checkpoint every N frames; `resume`:
     continue from it (slam/maps/checkpoint.py). `map_dir`: run as a new session against
-    that session map (slam/maps/multisession.py; `save_map` then writes the merged map)."""
+    that session map (slam/maps/multisession.py; `save_map` then writes the merged map).
+    `odometry_poses`: a trajectory file as the odometry (`poses`, slam/odometry_sources.py)."""
     from slam.loops import (
         covisibility_check,
         dataset_title,
@@ -86,6 +87,11 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     from slam.threads import apply_thread_budget, pipeline_cnn_threads, pipeline_threads
 
     t_start = time.perf_counter()
+    if odometry_poses is not None:  # your own odometry's trajectory: --odometry poses
+        if odometry not in (None, "poses"):
+            raise ValueError(f"--odometry-poses is the 'poses' odometry; --odometry {odometry} "
+                             "asks for another")
+        odometry = "poses"
     if checkpoint_every is not None and checkpoint_every < 1:
         raise ValueError(f"--checkpoint-every must be >= 1, got {checkpoint_every}")
     session = None
@@ -104,11 +110,6 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     if config is None:
         config = SlamConfig.from_yaml(config_path) if config_path else SlamConfig()
     updates = {}
-    if odometry_poses is not None:  # your own odometry's trajectory: --odometry poses
-        if odometry not in (None, "poses"):
-            raise ValueError(f"--odometry-poses is the 'poses' odometry; --odometry {odometry} "
-                             "asks for another")
-        odometry = "poses"
     if odometry is not None:
         updates["odometry"] = odometry
     if max_frames is not None:

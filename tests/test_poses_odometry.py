@@ -102,6 +102,7 @@ def test_bad_pose_files_are_refused_by_name(world, drifted, tmp_path):
         PosesSource(seq, PosesOdometryConfig(path=far))
     with pytest.raises(ValueError, match="asks for another"):
         run_sequence("kitti", world, tmp_path / "out", odometry="stereo", odometry_poses=far)
+    assert not (tmp_path / "out").exists()  # refused before any output
 
 
 @pytest.mark.slow
