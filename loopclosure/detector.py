@@ -88,8 +88,9 @@ class LoopDetector:
     """Incremental loop-closure detector over a stream of frames.
 
     Frames must be undistorted (pinhole): verification fits a fundamental matrix, which lens
-    distortion breaks (slam/'s loaders undistort, e.g. EuRoC's; raw frames of a strong lens
-    lose the inliers' spread, docs/RESULTS.md "EuRoC through the product's loader").
+    distortion breaks (fildslam's loaders undistort raw EuRoC, Kalibr and OpenCV cameras; on
+    a strong lens's raw frames the inliers bunch up, docs/RESULTS.md "EuRoC through the
+    product's loader").
     image_provider: optional random access to past frames (index -> the grey image given to
     `process`) for lazy local features; without it the detector caches PNG copies.
     """
