@@ -15,7 +15,7 @@ sigmas 5x), as the real loop poses' are on the towns revisited from another lane
 
     .venv/bin/python benchmarks/backend_drift.py [--sequences 00 02] [--scales 0.015]
         [--biases 0.01] [--covs 1 0.1] [--kinds none random] [--loop-covs 0.04]
-        [--workers 2]
+        [--pcm-probability P] [--workers 2]
 """
 
 from __future__ import annotations
@@ -126,6 +126,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--defence-floor", type=float, nargs=2, default=None,
                         metavar=("ROT_DEG", "TRANS_M"),
                         help="outliers.loop_floor_rot_deg / loop_floor_trans_m of the cells")
+    parser.add_argument("--pcm-probability", type=float, default=None,
+                        help="outliers.pcm_probability of the cells (default: the config's)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path,
@@ -134,9 +136,12 @@ def main(argv: list[str] | None = None) -> dict:
     cells = [{"sequence": q, "scale_error": s, "heading_bias_deg": b, "reported_cov_scale": c,
               "wrong_kind": k, "seed": args.seed}
              | ({"loop_reported_cov_scale": lc} if lc != 1.0 else {})
-             | ({"outliers": {"loop_floor_rot_deg": args.defence_floor[0],
-                              "loop_floor_trans_m": args.defence_floor[1]}}
-                if args.defence_floor else {})
+             | ({"outliers": ({"loop_floor_rot_deg": args.defence_floor[0],
+                               "loop_floor_trans_m": args.defence_floor[1]}
+                              if args.defence_floor else {})
+                 | ({"pcm_probability": args.pcm_probability}
+                    if args.pcm_probability is not None else {})}
+                if args.defence_floor or args.pcm_probability is not None else {})
              for q, s, b, c, k, lc in itertools.product(args.sequences, args.scales, args.biases,
                                                         args.covs, args.kinds, args.loop_covs)]
     load = os.getloadavg()[0]
