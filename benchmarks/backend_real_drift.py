@@ -8,7 +8,8 @@ labelled query, honest or 2x over-confident covariance, none or 30 % wrong ones)
 0-4. Same targets, same oracle (docs/RESULTS.md, "A real VO's drift"). Prints one table and
 writes benchmarks/results/backend_real_drift.json.
 
-    .venv/bin/python benchmarks/backend_real_drift.py [--seeds 0 1] [--workers 2]
+    .venv/bin/python benchmarks/backend_real_drift.py [--seeds 0 1] [--pcm-probability P]
+                                                      [--out FILE] [--workers 2]
 """
 
 from __future__ import annotations
@@ -40,18 +41,21 @@ SETTINGS = (("none", 1.0), ("none", 0.25), ("random", 0.25), ("aliasing", 0.25),
             ("burst", 0.25))
 
 
-def cells(seeds: list[int]) -> list[dict]:
+def cells(seeds: list[int], outliers: dict | None = None) -> list[dict]:
     """One cell per setting and seed; the simulated drift's parameters are unused (0)."""
     return [{"sequence": "00", "odometry_file": ODOMETRY, "odometry_first_frame": FIRST_FRAME,
              "scale_error": 0.0,
              "heading_bias_deg": 0.0, "reported_cov_scale": 1.0, "wrong_kind": kind,
              "seed": seed} | ({"loop_reported_cov_scale": lc} if lc != 1.0 else {})
+            | ({"outliers": outliers} if outliers else {})
             for kind, lc in SETTINGS for seed in seeds]
 
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--pcm-probability", type=float, default=None,
+                        help="outliers.pcm_probability of the cells (default: the config's)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path,
                         default=ROOT / "benchmarks" / "results" / "backend_real_drift.json")
@@ -65,7 +69,9 @@ def main(argv: list[str] | None = None) -> dict:
           f" {'ratio':>5s} {'true kept':>9s} {'wrong':>7s} ok", flush=True)
     rows = []
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
-        for r in pool.map(run_cell, cells(args.seeds)):
+        outliers = (None if args.pcm_probability is None
+                    else {"pcm_probability": args.pcm_probability})
+        for r in pool.map(run_cell, cells(args.seeds, outliers)):
             r["meets_targets"] = bool(r["meets_targets"] and r["ate_backend_m"] < sptam_ate)
             rows.append(r)
             print(f"{r['wrong_kind']:8s} {r.get('loop_reported_cov_scale', 1.0):8.2f}"
