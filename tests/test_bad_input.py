@@ -325,6 +325,10 @@ def test_bad_camera_yaml_names_file_and_key(tmp_path):
                    "0.07, 0, 0]\n  resolution: [40, 24]\n")
     with raises_for(cam, "--fx cannot override", "undistorts"):
         load_sequence("folder", seq / "image_0", camera_file=cam, fx=650.0)
+    cam.write_text("Camera.fx: 700\nCamera.fy: 700\nCamera.cx: 20\nCamera.cy: 12\n"
+                   "Camera.k1: -0.28\nCamera.k2: 0.07\nCamera.p1: 0\nCamera.p2: 0\n")
+    with raises_for(cam, "Camera.k1/k2/p1/p2", "undistort / rectify the images first"):
+        load_sequence("folder", seq / "image_0", camera_file=cam)
     cam.write_text("cam0:\n  intrinsics: [700, 700, 20, 12]\n  resolution: [640, 480]\n")
     with raises_for(cam, "640x480", "40x24"):
         load_sequence("folder", seq / "image_0", camera_file=cam)

@@ -75,18 +75,12 @@ def _K(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
 
 
 def _no_distortion(path: Path, coeffs, key: str) -> None:
-    if coeffs is None:
-        return
-    if isinstance(coeffs, dict):
-        coeffs = coeffs.get("data")
-    try:
-        values = np.asarray(coeffs, dtype=np.float64).ravel()
-    except (TypeError, ValueError):
-        raise DatasetError(path, f"{key} is not a list of numbers") from None
-    if np.any(np.abs(values) > 1e-12):
-        raise DatasetError(path, f"{key} {values.tolist()} is not zero: the folder loader reads "
-                           "images as they are, so they must be undistorted / rectified first "
-                           "(or give a projection_matrix of the rectified camera)")
+    """ORB-SLAM's k1/k2/p1/p2: the folder loader does not undistort those."""
+    values = _distortion(path, coeffs, key)
+    if values is not None:
+        raise DatasetError(path, f"{key} {values.tolist()} is not zero: undistort / rectify the "
+                           "images first (or give a Kalibr / OpenCV camera file, which the "
+                           "folder loader undistorts)")
 
 
 def _size(data: dict, wkey: str, hkey: str) -> tuple[int, int] | None:
