@@ -197,7 +197,9 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         extra["session_map"] = str(save_map)
     extra.update(summary_extra or {})
     info = run_info(command, kind, dataset_name or dataset_title(kind, Path(path), seq),
-                    input_paths(path=path, config=config_path, gt_loops=gt_file),
+                    input_paths(path=path, config=config_path, gt_loops=gt_file,
+                                odometry_poses=config.poses_odometry.path
+                                if config.run.odometry == "poses" else None),
                     seq.fps, len(result.odometry_poses), t_start)
     info["inputs"]["sequence"] = sequence
     return write_run_outputs(result, out, pipeline.graph, config.model_dump(mode="json"),

@@ -118,6 +118,7 @@ def test_the_pipeline_corrects_a_given_trajectory(world, drifted, tmp_path):
     print(f"given trajectory: ATE {summary['ate_odometry_m']:.3f} -> "
           f"{summary['ate_corrected_m']:.3f} m, {summary['n_loops_accepted']} loops")
     assert saved["config"]["run"]["odometry"] == "poses"
+    assert saved["inputs"]["odometry_poses"] == str(path.resolve())
     assert summary["n_loops_accepted"] >= 5
     assert summary["ate_corrected_m"] < 0.5 * summary["ate_odometry_m"]
 
