@@ -250,7 +250,12 @@ class PosesSource:
         else:
             self._by_time(path, sequence, stamps, poses)
         if not any(p is not None for p in self._poses):
-            raise DatasetError(path, f"no pose for any of the {n} frames of {sequence.name}")
+            hint = ("" if stamps is None else
+                    f" (its times {stamps[0]:.3f}-{stamps[-1]:.3f} s, the frames' "
+                    f"{float(sequence.timestamps[0]):.3f}-{float(sequence.timestamps[-1]):.3f}"
+                    " s: one clock?)")
+            raise DatasetError(path, f"no pose for any of the {n} frames of {sequence.name}"
+                               + hint)
         self.path = path
         r, t = np.radians(cfg.rot_sigma_deg), cfg.trans_sigma_m
         self._covariance = np.diag([r * r] * 3 + [t * t] * 3)

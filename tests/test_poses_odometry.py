@@ -98,7 +98,7 @@ def test_bad_pose_files_are_refused_by_name(world, drifted, tmp_path):
         PosesSource(seq, PosesOdometryConfig(path=bad))
     far = tmp_path / "far.txt"
     write_tum_poses(far, np.array([1e6, 1e6 + 1]), np.stack([np.eye(4)] * 2))
-    with pytest.raises(DatasetError, match="no pose for any"):
+    with pytest.raises(DatasetError, match=r"no pose for any.*1000000.000-1000001.000 s.*one clock"):
         PosesSource(seq, PosesOdometryConfig(path=far))
     with pytest.raises(ValueError, match="asks for another"):
         run_sequence("kitti", world, tmp_path / "out", odometry="stereo", odometry_poses=far)
