@@ -226,7 +226,7 @@ class PosesSource:
     """Steps from a trajectory file, frame by frame (KITTI rows by frame number from
     `first_frame`, TUM rows by timestamp). A frame with no pose (outside the file, or no TUM
     row near its time) gets the constant-velocity guess with the `missing_*` sigmas
-    and `ok=False`, logged; the next frame with a pose steps from that guess to the file's
+    and `ok=False` (their count logged once); the next frame with a pose steps from that guess to the file's
     pose, so the chain keeps the file's trajectory after the gap."""
 
     kind = "poses"
@@ -257,6 +257,10 @@ class PosesSource:
             raise DatasetError(path, f"no pose for any of the {n} frames of {sequence.name}"
                                + hint)
         self.path = path
+        missing = [i for i, p in enumerate(self._poses) if p is None]
+        if missing:
+            log.warning("%s: %d of %d frames have no pose (the first: %s); each gets a "
+                        "constant-velocity guess", path, len(missing), n, missing[:5])
         r, t = np.radians(cfg.rot_sigma_deg), cfg.trans_sigma_m
         self._covariance = np.diag([r * r] * 3 + [t * t] * 3)
         r, t = np.radians(cfg.missing_rot_sigma_deg), cfg.missing_trans_sigma_m
@@ -295,7 +299,7 @@ class PosesSource:
         else:
             self._since = self._since @ guess
             reason = f"{self.path}: no pose for frame {i}; constant-velocity guess"
-        log.warning("odometry %s", reason)
+        log.debug("odometry %s", reason)  # counted once at the start
         return OdometryStep(index=i, T_prev_curr=guess, covariance=self._missing_covariance,
                             ok=False, reason=reason)
 

@@ -70,15 +70,18 @@ def test_steps_reproduce_the_file_and_bridge_gaps(drifted, tmp_path):
     assert np.allclose(_relative(chain, n - 2, n - 1), _relative(vo, n - 12, n - 11), atol=1e-6)
 
 
-def test_tum_rows_are_taken_by_timestamp(drifted, tmp_path):
+def test_tum_rows_are_taken_by_timestamp(drifted, tmp_path, caplog):
     seq, vo, _ = drifted
     stamps = np.asarray(seq.timestamps) + 0.004  # another clock, within max_time_offset_s
     keep = np.r_[0:60, 64:len(seq)]  # frames 60-63 have no row: a gap inside the file
     path = tmp_path / "vo_tum.txt"
     write_tum_poses(path, stamps[keep], vo[keep])
-    src = PosesSource(seq, PosesOdometryConfig(path=path))
-    steps = [src.step(seq[i]) for i in range(len(seq))]
+    with caplog.at_level("WARNING", logger="slam.odometry_sources"):
+        src = PosesSource(seq, PosesOdometryConfig(path=path))
+        steps = [src.step(seq[i]) for i in range(len(seq))]
     assert [i for i, s in enumerate(steps) if not s.ok] == [60, 61, 62, 63]
+    warned = [r.getMessage() for r in caplog.records]
+    assert len(warned) == 1 and f"4 of {len(seq)} frames have no pose" in warned[0]
     chain = compose_steps(np.stack([s.T_prev_curr for s in steps[1:]]))
     # across the gap the chain rejoins the file's trajectory
     for a, b in ((10, 59), (59, 64), (64, 100)):
