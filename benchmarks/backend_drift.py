@@ -63,11 +63,10 @@ def run_cell(cell: dict) -> dict:
         _GT[seq] = kitti_ground_truth(seq, DATA)
     gt, matrix = _GT[seq]
     odometry = None
-    if cell.get("odometry_file"):  # a real VO's estimate: its pose 0 is ground-truth frame
-        first = cell.get("odometry_first_frame", 0)  # `first`, so the run starts there
-        odometry = read_kitti_poses(DATA / cell["odometry_file"])
+    if cell.get("odometry_file"):  # a real VO's estimate, whose pose 0 is ground-truth frame
+        first = cell.get("odometry_first_frame", 0)  # `first`: the run starts there
         gt, matrix = gt[first:], matrix[first:, first:]
-        odometry = odometry[:len(gt)]
+        odometry = read_kitti_poses(DATA / cell["odometry_file"])[:len(gt)]
     kind = cell["wrong_kind"]
     sim_cfg = SimConfig(
         odometry=OdometrySimConfig(seed=cell["seed"], scale_error=cell["scale_error"],
@@ -133,15 +132,15 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", type=Path,
                         default=ROOT / "benchmarks" / "results" / "backend_drift.json")
     args = parser.parse_args(argv)
+    outliers = {}  # OutlierConfig overrides of every cell
+    if args.defence_floor:
+        outliers["loop_floor_rot_deg"], outliers["loop_floor_trans_m"] = args.defence_floor
+    if args.pcm_probability is not None:
+        outliers["pcm_probability"] = args.pcm_probability
     cells = [{"sequence": q, "scale_error": s, "heading_bias_deg": b, "reported_cov_scale": c,
               "wrong_kind": k, "seed": args.seed}
              | ({"loop_reported_cov_scale": lc} if lc != 1.0 else {})
-             | ({"outliers": ({"loop_floor_rot_deg": args.defence_floor[0],
-                               "loop_floor_trans_m": args.defence_floor[1]}
-                              if args.defence_floor else {})
-                 | ({"pcm_probability": args.pcm_probability}
-                    if args.pcm_probability is not None else {})}
-                if args.defence_floor or args.pcm_probability is not None else {})
+             | ({"outliers": outliers} if outliers else {})
              for q, s, b, c, k, lc in itertools.product(args.sequences, args.scales, args.biases,
                                                         args.covs, args.kinds, args.loop_covs)]
     load = os.getloadavg()[0]

@@ -14,7 +14,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from odometry.types import OdometryStep
-from slam.backend.simulation import OdometrySimConfig, simulate_odometry
+from slam.backend.simulation import OdometrySimConfig, diag_covariance, simulate_odometry
 from slam.datasets.base import DatasetError, Frame, Sequence
 
 log = logging.getLogger(__name__)
@@ -261,10 +261,9 @@ class PosesSource:
         if missing:
             log.warning("%s: %d of %d frames have no pose (the first: %s); each gets a "
                         "constant-velocity guess", path, len(missing), n, missing[:5])
-        r, t = np.radians(cfg.rot_sigma_deg), cfg.trans_sigma_m
-        self._covariance = np.diag([r * r] * 3 + [t * t] * 3)
-        r, t = np.radians(cfg.missing_rot_sigma_deg), cfg.missing_trans_sigma_m
-        self._missing_covariance = np.diag([r * r] * 3 + [t * t] * 3)
+        self._covariance = diag_covariance(np.radians(cfg.rot_sigma_deg), cfg.trans_sigma_m)
+        self._missing_covariance = diag_covariance(np.radians(cfg.missing_rot_sigma_deg),
+                                                   cfg.missing_trans_sigma_m)
         self._reset()
 
     def _by_time(self, path: Path, sequence: Sequence, stamps, poses) -> None:
