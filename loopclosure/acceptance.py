@@ -103,3 +103,63 @@ def pair_inlier_cells(pairs: np.ndarray, query_keypoints: np.ndarray,
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
     return inlier_cells(kq[pairs[:, 0]], km[pairs[:, 1]], keypoint_extent(kq),
                         keypoint_extent(km), grid)
+
+
+# ------------------------------------------------------------------ planar verifications
+# ORB-SLAM2's model selection between a homography and a fundamental matrix (Mur-Artal et al.
+# 2015, Initializer::CheckHomography / CheckFundamental): chi-square gates at 95 % for a
+# 2-dof point transfer (5.991) and a 1-dof epipolar distance (3.841), each in-gate match
+# scoring 5.991 - chi2 in both directions; R_H = S_H / (S_H + S_F) > 0.40 selects H.
+CHI2_H, CHI2_F = 5.991, 3.841
+PLANAR_RH = 0.40  # ORB-SLAM2's own value, not tuned here
+
+
+def _transfer_sq(H: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    p = np.c_[src, np.ones(len(src))] @ H.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        proj = p[:, :2] / p[:, 2:3]
+    d = np.sum((proj - dst) ** 2, axis=1)
+    return np.where(np.isfinite(d), d, np.inf)
+
+
+def _epipolar_sq(F: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Squared distance of dst from the epipolar line F src."""
+    lines = np.c_[src, np.ones(len(src))] @ F.T
+    num = np.sum(lines[:, :2] * dst, axis=1) + lines[:, 2]
+    den = np.sum(lines[:, :2] ** 2, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = num**2 / den
+    return np.where(np.isfinite(d), d, np.inf)
+
+
+def _gated_score(chi2: np.ndarray, gate: float) -> float:
+    return float(np.sum(np.where(chi2 <= gate, CHI2_H - chi2, 0.0)))
+
+
+def homography_score_ratio(pts_query: np.ndarray, pts_match: np.ndarray, F: np.ndarray,
+                           threshold_px: float, seed: int = 0) -> float:
+    """R_H of ORB-SLAM2 over the ratio-test matches (pts_query[i] <-> pts_match[i]) given the
+    verified F (x_query^T F x_match = 0): near 1 when one plane explains the matches as well
+    as F does, which is what a repeated planar pattern elsewhere (a zebra crossing, a poster,
+    floor tiles) gives; sigma so that F's chi-square gate is the RANSAC threshold. 1.0 when
+    no homography can be fitted to fewer than 4 matches, 0.0 when neither model scores."""
+    import cv2  # the detector's dependency already; kept local so the module stays light
+
+    q = np.asarray(pts_query, np.float64).reshape(-1, 2)
+    m = np.asarray(pts_match, np.float64).reshape(-1, 2)
+    if len(q) != len(m):
+        raise ValueError(f"homography_score_ratio: {len(q)} vs {len(m)} points")
+    if len(q) < 4:
+        return 1.0
+    inv_var = CHI2_F / threshold_px**2  # 1 / sigma^2
+    cv2.setRNGSeed(int(seed))
+    H, _ = cv2.findHomography(m, q, cv2.RANSAC, np.sqrt(CHI2_H / inv_var))
+    if H is None or not np.all(np.isfinite(H)) or abs(np.linalg.det(H)) < 1e-12:
+        s_h = 0.0
+    else:
+        s_h = (_gated_score(_transfer_sq(H, m, q) * inv_var, CHI2_H)
+               + _gated_score(_transfer_sq(np.linalg.inv(H), q, m) * inv_var, CHI2_H))
+    F = np.asarray(F, np.float64)
+    s_f = (_gated_score(_epipolar_sq(F, m, q) * inv_var, CHI2_F)
+           + _gated_score(_epipolar_sq(F.T, q, m) * inv_var, CHI2_F))
+    return s_h / (s_h + s_f) if s_h + s_f > 0 else 0.0
