@@ -65,7 +65,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from realtime import set_field  # benchmarks/realtime.py
 
-from loopclosure.acceptance import log10_nfa, pair_inlier_cells
+from loopclosure.acceptance import homography_score_ratio, log10_nfa, pair_inlier_cells
 from loopclosure.config import NFA_MIN_INLIERS, DetectorConfig, TemporalConfig
 from loopclosure.decision import relative_tau
 from loopclosure.detector import LoopDetector
@@ -113,8 +113,10 @@ def _run_sequence(images, times, cfg: DetectorConfig, fps: float) -> list[dict]:
     rows = []
     for i, (img, t) in enumerate(zip(images, times, strict=True)):
         r = det.process(img, i, timestamp=float(t))
+        planar = (None if r.F is None else round(homography_score_ratio(
+            r.query_keypoints, r.match_keypoints, r.F, cfg.ransac.threshold_px, cfg.seed), 4))
         rows.append({"query": i, "size": [int(img.shape[1]), int(img.shape[0])],
-                     "reference_inliers": r.reference_inliers,
+                     "reference_inliers": r.reference_inliers, "planarity": planar,
                      "kept": [-1 if r.match_index is None else int(r.match_index),
                               int(r.n_inlier_cells)],
                      "candidates": [[int(c.index), float(c.similarity), int(c.n_matches),

@@ -63,3 +63,34 @@ def test_coverage_rule_decision_floor_and_message():
     assert (rule_score(cfg, n, c) >= rule_threshold(cfg)).tolist() == [False, True, False]
     paper = DetectorConfig.model_validate({"acceptance": {"rule": "inliers"}})
     assert rule_score(paper, n, c).tolist() == n and rule_threshold(paper) == 30
+
+
+def test_homography_score_ratio_tells_a_plane_from_a_scene_in_depth():
+    """ORB-SLAM2's R_H: a plane seen from two poses scores near 0.5 (H explains the matches
+    as well as F), points spread over 4-20 m in depth well below its 0.40."""
+    import cv2
+
+    from loopclosure.acceptance import PLANAR_RH, homography_score_ratio
+
+    rng = np.random.default_rng(0)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    R, _ = cv2.Rodrigues(np.array([0.0, 0.2, 0.0]))
+    t = np.array([-1.0, 0.0, 0.1])
+
+    def project(X, R, t):
+        x = (K @ (R @ X.T + t[:, None])).T
+        return x[:, :2] / x[:, 2:]
+
+    x, y = rng.uniform(-4, 4, 200), rng.uniform(-3, 3, 200)
+    scenes = {"plane": np.c_[x, y, 8 + 0.3 * x], "depth": np.c_[x, y, rng.uniform(4, 20, 200)]}
+    ratio = {}
+    for name, X in scenes.items():
+        xm = project(X, np.eye(3), np.zeros(3)) + rng.normal(0, 0.7, (200, 2))
+        xq = project(X, R, t) + rng.normal(0, 0.7, (200, 2))
+        F, mask = cv2.findFundamentalMat(xm, xq, cv2.FM_RANSAC, 3.0)
+        keep = mask.ravel().astype(bool)
+        ratio[name] = homography_score_ratio(xq[keep], xm[keep], F, 3.0)
+    assert ratio["plane"] > PLANAR_RH and 0.45 < ratio["plane"] < 0.55
+    assert ratio["depth"] < 0.25
+    with pytest.raises(ValueError, match="3 vs 2 points"):
+        homography_score_ratio(np.zeros((3, 2)), np.zeros((2, 2)), np.eye(3), 3.0)

@@ -399,6 +399,25 @@ def test_the_ransac_method_was_judged_on_select():
     assert timing["default"]["config"] == {}
 
 
+def test_the_planar_rule_was_judged_on_select_and_not_built():
+    """The planar rule (tau for planar verifications only, a lower count for the others) ran
+    on exactly the select sequences and admits no count below tau: seed 6's look-alike at
+    1241x376 is not planar. So the detector has no such rule (docs/RESULTS.md)."""
+    study = json.loads((REPO / "benchmarks" / "results" / "planar_lookalikes.json")
+                       .read_text())["select"]
+    declared = {i.name for i in splits.ITEMS if i.split == "select" and i.stage == "detector"}
+    assert set(study["items"]) == declared
+    lows = study["tau_lows"]
+    admissible = [low for k, low in enumerate(lows)
+                  if all(r["planar"][k]["fp"] == 0 for r in study["results"].values())]
+    assert study["loosest_admissible"] == min(admissible) == DetectorConfig().min_inliers
+    blocker = [la for la in study["results"]["synthetic/seed6@1241x376"]["lookalikes"]
+               if la["inliers"] >= 28]
+    assert blocker and all(la["planarity"] <= study["planar_rh"] for la in blocker)
+    assert "planar" not in DetectorConfig.model_fields["acceptance"].annotation.model_fields[
+        "rule"].annotation.__args__
+
+
 def test_the_loop_covariance_floor_was_judged_on_select_and_stays_off():
     """The back end's loop floor per metre of separation, k = 1 / 2 / 4 times the select
     towns' error slopes: adopted only if its mean loop-corrected ATE is not higher in any
