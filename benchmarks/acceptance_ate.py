@@ -76,6 +76,8 @@ VARIANTS: dict[str, dict] = {
     # the RANSAC method re-chosen on select (detector_splits_variants/ransac_*), at its
     # loosest tau there
     "ransac_magsac": {"ransac": {"method": "USAC_MAGSAC"}, "min_inliers": 28},
+    # XFeat local features (detector_splits_variants/xfeat.json) at their loosest tau there
+    "xfeat16": {"features": {"local_method": "xfeat"}, "min_inliers": 16},
 }
 LOOP_FLOOR_SLOPES = (0.004, 0.001)
 """deg and m of loop error per metre of separation on the select towns' loops (RESULTS)."""

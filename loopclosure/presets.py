@@ -36,7 +36,10 @@
   recall it buys). Pair it with `store.folder` to keep the local features on disk.
 - "sift": SIFT local features (128-d) instead of attention features; int8 local store with a
   128 KiB per-frame budget so all 1000 SIFT features are kept.
-- "xfeat": XFeat local features (64-d), int8 store.
+- "xfeat": XFeat local features (64-d; Potje et al. 2024, trained on real photographs), int8
+  store, tau 16: its loosest tau with precision 1.0 on every select set (the paper's 30 for
+  the attention features). Not the default: the product's detector is FILD++'s one CNN with
+  two passes (loopclosure/splits.py SELECTIONS, docs/RESULTS.md "XFeat local features").
 """
 
 from __future__ import annotations
@@ -108,9 +111,13 @@ def _sift() -> DetectorConfig:
     )
 
 
+XFEAT_TAU = 16  # benchmarks/results/detector_splits_variants/xfeat.json
+
+
 def _xfeat() -> DetectorConfig:
     return DetectorConfig.model_validate(
-        {"features": {"local_method": "xfeat"}, "store": {"dtype": "int8"}}
+        {"features": {"local_method": "xfeat"}, "store": {"dtype": "int8"},
+         "min_inliers": XFEAT_TAU}
     )
 
 

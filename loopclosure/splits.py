@@ -223,6 +223,13 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "ransac_*.json, acceptance_ate.json variant ransac_magsac, "
     "loop_detection_policies_ransac.json)":
         ALL_SELECT,
+    "preset `xfeat` = XFeat local features with tau 16, its loosest tau with precision 1.0 "
+    "on every select set; mean recall over the 23 items 0.8821 against 0.8726 for the "
+    "attention features at 30, but the loop-corrected ATE is higher at 320x96 (0.3881 "
+    "against 0.3864 m; lower at 640x192, 0.0659 against 0.0677, and 1241x376, 0.0232 against "
+    "0.0249), so not the default; the attention features stay by the declared protocol "
+    "(detector_splits_variants/xfeat.json, acceptance_ate.json variant xfeat16)":
+        ALL_SELECT,
     "graph.outliers.loop_floor_rot_deg = 0.13, loop_floor_trans_m = 0.04 (PCM's loop floor; "
     "the value fitted on kitti_snippets/seq1's loop poses, the per-axis sigma of their median "
     "error): adopted because the drift sweep's cells still meet their targets and the select "

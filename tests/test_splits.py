@@ -279,6 +279,56 @@ def test_euroc_recall_at_the_default_is_within_0_1_of_its_best():
     assert at["recall"] >= block["recall_at_100_precision"] - 0.1
 
 
+XFEAT_RUN = SPLIT_RESULTS.with_name("detector_splits_variants") / "xfeat.json"
+
+
+def test_the_xfeat_preset_tau_was_chosen_on_select():
+    """XFeat local features with the shipped global pass: tau is their loosest with precision
+    1.0 on every select set (16), where they recall more than the attention features at 30;
+    their loop-corrected ATE is higher at 320x96 (lower at 640x192 and 1241x376), so, like
+    MAGSAC, they stay a preset, and the declared protocol keeps FILD++'s attention features
+    the default whatever the study showed."""
+    from loopclosure.presets import XFEAT_TAU, get_preset
+
+    run = json.loads(XFEAT_RUN.read_text())["runs"]["xfeat"]
+    shipped = json.loads(SPLIT_RESULTS.read_text())["runs"]["shipped"]
+    assert run["config_overrides"] == ["features.local_method=xfeat"]
+    assert run["heads_sha256"] == shipped["heads_sha256"]
+    blocks = _select_blocks(run["results"], "inliers")
+    assert _loosest(blocks) == XFEAT_TAU
+    base = _select_blocks(shipped["results"], "inliers")
+    recall = sum(_at(b, XFEAT_TAU)["recall"] for b in blocks) / len(blocks)
+    assert recall > sum(_at(b, 30)["recall"] for b in base) / len(base) + 0.005
+    preset = get_preset("xfeat")
+    assert (preset.features.local_method, preset.min_inliers) == ("xfeat", XFEAT_TAU)
+    ate = json.loads(ACCEPTANCE_ATE.read_text())
+    assert ate["variants"]["xfeat16"] == {"features": {"local_method": "xfeat"},
+                                          "min_inliers": XFEAT_TAU}
+    means = ate["mean_ate_corrected_m_by_size"]
+    assert means["320x96"]["xfeat16"] > means["320x96"]["inliers"]  # fails the gate
+    assert means["640x192"]["xfeat16"] < means["640x192"]["inliers"]
+    assert DetectorConfig().features.local_method == "attention"
+
+
+def test_the_xfeat_preset_meets_the_targets_on_every_test_set():
+    """Measured once after the choice (docs/RESULTS.md): at tau 16, precision 1.0 on every
+    test set and a recall within 0.1 of the recall at 100 % precision on each, the EuRoC
+    pairs included (both loops, no non-loop)."""
+    from loopclosure.presets import XFEAT_TAU
+
+    results = json.loads(XFEAT_RUN.read_text())["runs"]["xfeat"]["results"]
+    test = {n: r for n, r in results.items() if r["split"] == "test"}
+    assert set(test) == set(splits.items("test"))
+    assert "euroc_pairs" in test and "kitti_snippets/seq2@stereo-revisit" in test
+    for name, r in test.items():
+        block = _rule_block(r, "inliers")
+        at = _at(block, XFEAT_TAU)
+        assert at["fp"] == 0, name
+        if block["n_gt_queries"]:
+            assert at["recall"] >= block["recall_at_100_precision"] - 0.1, name
+    assert _at(test["euroc_pairs"]["inliers"], XFEAT_TAU)["recall"] == 1.0
+
+
 def test_log10_nfa_matches_the_orsa_formula_by_exact_arithmetic():
     for n, k, w, h in [(40, 20, 640, 192), (200, 30, 1241, 376), (33, 23, 752, 480)]:
         alpha = 2 * 3.0 * math.hypot(w, h) / (w * h)
