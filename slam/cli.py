@@ -197,10 +197,17 @@ def loops_command(kind: KindArg, path: PathArg, out: OutOpt,
                   max_frames: Annotated[int | None, typer.Option()] = None,
                   stride: Annotated[int, typer.Option(
                       help="process every N-th frame (psi stays in seconds)")] = 1,
+                  fps: Annotated[float | None, typer.Option(
+                      help="frame rate (default: from the timestamps, else 10)")] = None,
+                  times: Annotated[Path | None, typer.Option(
+                      help="folder: one timestamp (s) per image, increasing")] = None,
                   threads: ThreadsOpt = None,
                   overwrite: OverwriteOpt = False,
                   verbose: VerboseOpt = 0, quiet: QuietOpt = False) -> None:
-    """Run the FILD++ detector alone; write loops.csv, summary.json and a PR curve."""
+    """Run the FILD++ detector alone; write loops.csv, summary.json and a PR curve.
+
+    psi (the non-search window) is in seconds: keyframes or a camera slower than 10 Hz need
+    their times (`--times`, a folder's times.txt) or `--fps`, or no query is searched."""
     _setup_logging(verbose, quiet)
     from slam.datasets.base import DatasetError
     from slam.loops import run_loops
@@ -210,7 +217,9 @@ def loops_command(kind: KindArg, path: PathArg, out: OutOpt,
         summary = run_loops(kind, path, sequence=sequence, gt=gt,
                             config=None if config is None else str(config), out=out,
                             max_frames=max_frames, stride=stride, threads=threads,
-                            overwrite=overwrite, progress=not quiet)
+                            overwrite=overwrite, progress=not quiet,
+                            dataset={k: v for k, v in {"fps": fps, "times": times}.items()
+                                     if v is not None})
     except (DatasetError, RunFolderError, ValueError, FileNotFoundError) as exc:
         _fail(exc)
     if quiet:

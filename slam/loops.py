@@ -55,6 +55,32 @@ def open_sequence(kind: str, path: Path, sequence: str, **options):
     return load_sequence(kind, path, **options)
 
 
+def searchable_queries(n_queries: int, window_frames: int) -> int:
+    """Queries that find a searchable frame when the FIFO holds `window_frames` frames: query
+    k searches once k >= max(window, 1) frames came before it (loopclosure.database.due)."""
+    return max(0, int(n_queries) - max(int(window_frames), 1))
+
+
+def check_search_window(seq: Sequence, config: DetectorConfig, n_queries: int,
+                        stride: int = 1, rate_given: bool = False) -> int:
+    """Searchable queries of a run, with a warning when the non-search window (psi seconds at
+    the sequence's frame rate) leaves none, or, with frame times invented at a rate nobody
+    gave (`rate_given`: --fps), fewer than half: keyframes or a slow camera taken for 10 Hz
+    would silently find no loop."""
+    fps = seq.fps / stride
+    window = config.window_frames(fps)
+    n = searchable_queries(n_queries, window)
+    invented = getattr(seq, "timestamps_invented", False) and not rate_given
+    if n == 0 or (invented and n < n_queries / 2):
+        advice = (f"the frame times are invented at {seq.fps:g} Hz (no timestamps): for "
+                  "keyframes or another rate give --times FILE (or times.txt) or --fps"
+                  if invented else "the run is shorter than psi")
+        log.warning("only %d of %d queries can be searched: the non-search window (psi %g s "
+                    "x %g Hz = %d frames) covers the rest; %s, or set detector.psi_s",
+                    n, n_queries, config.psi_s, fps, window, advice)
+    return n
+
+
 def find_loop_truth(path: Path, sequence: str, gt: str | Path | None, n_frames: int):
     """Loop GT matrix and its file: `gt` if given, else PATH/loops/SEQUENCE.npy if present."""
     if gt is not None:
@@ -203,9 +229,11 @@ def run_loops(
     gt_tolerance_frames: int = 0,
     threads: int | None = None,
     overwrite: bool = False,
+    dataset: dict | None = None,
 ) -> dict:
     """Run the detector over a sequence; write loops.csv, pr.png and, last, summary.json
     (atomically); return summary. `out` holding another run is refused unless `overwrite`.
+    dataset: loader options (folder: fps, times, ...; as `fildslam run`'s).
 
     stride > 1 processes every stride-th frame (the detector then runs at fps / stride, so
     psi stays in seconds); a detection (i, j) is true when gt[i, j +- gt_tolerance_frames].
@@ -213,19 +241,25 @@ def run_loops(
     """
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
+    from slam.run import check_loader_options
     from slam.threads import apply_thread_budget
+
+    dataset = dict(dataset or {})
+    check_loader_options(kind, dataset)
 
     t_start = time.perf_counter()
     out = prepare_run_folder(out, overwrite)
     budget = apply_thread_budget(threads)  # before the detector compiles its CNN
     cfg = _resolve_config(config)
-    seq = open_sequence(kind, Path(path), sequence)
+    seq = open_sequence(kind, Path(path), sequence, **dataset)
     gt_matrix, gt_path = find_loop_truth(Path(path), sequence, gt, len(seq))
+    n_frames = len(seq) if max_frames is None else min(len(seq), int(max_frames))
+    searchable = check_search_window(seq, cfg, len(range(0, n_frames, stride)), stride,
+                                     rate_given="fps" in dataset)
     detector = LoopDetector(cfg, fps=seq.fps / stride, image_provider=lambda i: seq[i].left)
     results = run_detector(seq, detector, max_frames, progress, stride)
     rows = detector_rows(results, seq.timestamps, gt_matrix, gt_tolerance_frames)
     write_loops_csv(out / "loops.csv", rows)
-    n_frames = len(seq) if max_frames is None else min(len(seq), int(max_frames))
     name = dataset_title(kind, Path(path), seq)
     inputs = input_paths(path=path, config=config if isinstance(config, str | Path)
                          and Path(config).is_file() else None, gt_loops=gt_path)
@@ -237,6 +271,7 @@ def run_loops(
         "sequence": sequence,
         "fps": float(seq.fps),
         "stride": stride,
+        "searchable_queries": searchable,
         "ground_truth": None if gt_path is None else str(gt_path),
         "gt_tolerance_frames": gt_tolerance_frames,
         **evaluate_results(results, gt_matrix, cfg, gt_tolerance_frames,

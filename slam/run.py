@@ -68,6 +68,7 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     that session map (slam/maps/multisession.py; `save_map` then writes the merged map).
     `odometry_poses`: a trajectory file as the odometry (`poses`, slam/odometry_sources.py)."""
     from slam.loops import (
+        check_search_window,
         covisibility_check,
         dataset_title,
         evaluate_results,
@@ -144,6 +145,10 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         check_identity(manifest, identity, ckpt_folder)
         prepare_run_folder(out, overwrite=True)  # outputs of the killed run go; checkpoint stays
     gt_loops, gt_file = find_loop_truth(Path(path), sequence, gt_loops_path, len(seq))
+    if config.run.detect_loops:
+        check_search_window(seq, config.detector, len(seq) if config.run.max_frames is None
+                            else min(len(seq), config.run.max_frames),
+                            rate_given=options.get("fps") is not None)
     # before the detector compiles its CNN; half the cores each when the halves overlap,
     # the fast CNN runtime all of them (slam/threads.py)
     budget = apply_thread_budget(pipeline_threads(config.run.threads, config.run.overlap),

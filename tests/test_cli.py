@@ -308,3 +308,29 @@ def test_folder_mono_without_poses_and_with_times(tmp_path):
     stamps_out, poses = read_tum_poses(out / "poses_odometry_tum.txt")
     np.testing.assert_array_equal(stamps_out, stamps[:6])
     assert np.linalg.norm(poses[1, :3, 3]) == pytest.approx(1.0, abs=1e-9)  # the unit step
+
+
+def test_loops_warns_when_the_non_search_window_covers_every_query(tmp_path):
+    """Keyframes in a folder without times: taken for 10 Hz, psi (40 s) covers all 12 frames
+    and no query is searched, which the run says, naming the cure; --fps or --times with
+    the keyframes' real rate make 2 of 12 searchable (window 10 frames) without a warning."""
+    _src, folder, _K, _b = _snippet_folder(tmp_path)
+    left = folder / "image_l"
+    base = ["loops", "folder", str(left), "--max-frames", "12"]
+    res = runner.invoke(app, [*base, "--out", str(tmp_path / "a")])
+    assert res.exit_code == 0, res.output
+    assert "only 0 of 12 queries can be searched" in res.output and "--times" in res.output
+    assert json.loads((tmp_path / "a" / "summary.json").read_text())["searchable_queries"] == 0
+    times = tmp_path / "times.txt"
+    times.write_text("".join(f"{4.0 * i:.1f}\n" for i in range(51)))
+    for name, extra in (("b", ["--fps", "0.25"]), ("c", ["--times", str(times)])):
+        res = runner.invoke(app, [*base, *extra, "--out", str(tmp_path / name)])
+        assert res.exit_code == 0, res.output
+        assert "can be searched" not in res.output, name
+        summary = json.loads((tmp_path / name / "summary.json").read_text())
+        assert summary["searchable_queries"] == 2 and summary["fps"] == 0.25, name
+        rows = (tmp_path / name / "loops.csv").read_text().splitlines()[1:]
+        assert sum("database empty" not in r for r in rows) == 2, name  # what the FIFO did
+    res = runner.invoke(app, ["loops", "kitti", str(_src), "--times", str(times), "--out",
+                              str(tmp_path / "d")])
+    assert res.exit_code != 0 and "does not take dataset.times (--times)" in res.output
