@@ -145,10 +145,9 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         check_identity(manifest, identity, ckpt_folder)
         prepare_run_folder(out, overwrite=True)  # outputs of the killed run go; checkpoint stays
     gt_loops, gt_file = find_loop_truth(Path(path), sequence, gt_loops_path, len(seq))
-    if config.run.detect_loops:
-        check_search_window(seq, config.detector, len(seq) if config.run.max_frames is None
-                            else min(len(seq), config.run.max_frames),
-                            rate_given=options.get("fps") is not None)
+    searchable = None if not config.run.detect_loops else check_search_window(
+        seq, config.detector, len(seq) if config.run.max_frames is None
+        else min(len(seq), config.run.max_frames), rate_given=options.get("fps") is not None)
     # before the detector compiles its CNN; half the cores each when the halves overlap,
     # the fast CNN runtime all of them (slam/threads.py)
     budget = apply_thread_budget(pipeline_threads(config.run.threads, config.run.overlap),
@@ -174,10 +173,11 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         watcher.on_finish(result)
     if gt_loops is not None and pipeline.detector is not None:
         n = len(result.odometry_poses)
-        extra = evaluate_results(result.detector_results, gt_loops[:n, :n], config.detector,
-                                 covisible=covisibility_check(kind, Path(path), sequence,
-                                                              gt_file))
-        extra = {k: v for k, v in extra.items() if k not in ("n_queries",)}
+        scores = evaluate_results(result.detector_results, gt_loops[:n, :n], config.detector,
+                                  covisible=covisibility_check(kind, Path(path), sequence,
+                                                               gt_file))
+        extra.update({k: v for k, v in scores.items() if k != "n_queries"})  # beside the session's
+    extra["searchable_queries"] = searchable
     extra["thread_budget"] = budget
     scale = getattr(pipeline.odometry, "scale", None)
     if scale is not None:

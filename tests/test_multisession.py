@@ -81,6 +81,9 @@ def two_sessions(synthetic_small, tmp_path_factory, cnn_memo):
     run_sequence("kitti", synthetic_small, out / "first", config=_config(),
                  odometry="gt-noisy", max_frames=split, save_map=out / "map")
     part = link_kitti_slice(Path(synthetic_small), out / "part2", split, 360)
+    (part / "loops").mkdir()  # the session's own loop truth: scored beside the session block
+    gt = np.load(Path(synthetic_small) / "loops" / "00.npy")
+    np.save(part / "loops" / "00.npy", gt[split:360, split:360])
     second = run_sequence("kitti", part, out / "second", config=_config(), odometry="gt-noisy",
                           map_dir=out / "map", save_map=out / "merged")
     return out, single, second, split
@@ -89,7 +92,8 @@ def two_sessions(synthetic_small, tmp_path_factory, cnn_memo):
 @pytest.mark.slow
 def test_second_session_is_placed_on_the_map(two_sessions, synthetic_small):
     out, single, second, split = two_sessions
-    ms = second["multisession"]
+    ms = second["multisession"]  # kept beside the loop scores (once overwritten by them)
+    assert second["n_gt_queries"] >= 0 and "recall_at_100_precision" in second
     print(json.dumps({k: v for k, v in ms.items() if k != "T_map_session"}))
     assert ms["linked"] and ms["poses_frame"] == "map"
     assert ms["cross_loops_accepted"] >= 3 and ms["cross_loops_rejected"] == 0
