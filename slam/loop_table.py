@@ -129,7 +129,10 @@ def _parse(name: str, text: str, where: str) -> object:
             if text not in ("0", "1"):
                 raise ValueError(text)
             return text == "1"
-        return float(text)
+        value = float(text)
+        if not math.isfinite(value):  # the writer leaves unknown values blank
+            raise ValueError(text)
+        return value
     except ValueError:
         raise ValueError(f"{where}: column {name!r} has {text!r}") from None
 
@@ -151,11 +154,18 @@ def read_loops_csv(path: str | Path) -> list[LoopRow]:
                 raise ValueError(f"{path}:{lineno}: {len(cells)} cells, expected {len(header)}")
             values = {n: _parse(n, t, f"{path}:{lineno}") for n, t in zip(header, cells,
                                                                            strict=True)}
+            if values["query"] is None:
+                raise ValueError(f"{path}:{lineno}: column 'query' is empty")
             T = [values.pop(c) for c in T_COLUMNS]
             s = [values.pop(c) for c in SIGMA_COLUMNS]
-            if all(v is not None for v in T):
+            for name, cells_of in (("T_mq", T), ("sigma", s)):
+                given = sum(v is not None for v in cells_of)
+                if 0 < given < len(cells_of):
+                    raise ValueError(f"{path}:{lineno}: {given} of the {len(cells_of)} "
+                                     f"{name}_* cells are filled: all or none")
+            if T[0] is not None:
                 values["T_match_query"] = np.vstack([np.reshape(T, (3, 4)), [0, 0, 0, 1.0]])
-            if all(v is not None for v in s):
+            if s[0] is not None:
                 values["sigmas"] = np.asarray(s, np.float64)
             rows.append(LoopRow(**values))
     return rows

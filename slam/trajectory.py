@@ -103,6 +103,7 @@ def read_tum_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
             f"line {rows[k][0]}: quaternion norm {norms[k]:.6g} is not 1 "
             f"(tolerance {QUAT_NORM_TOL:g}), so it is no rotation",
         )
+    check_increasing(path, data[:, 0], [lineno for lineno, _ in rows], strict=True)
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     poses[:, :3, :3] = Rotation.from_quat(quats / norms[:, None]).as_matrix()
     poses[:, :3, 3] = data[:, 1:4]
@@ -192,16 +193,18 @@ def read_timestamps(path: str | Path) -> np.ndarray:
 
 
 def check_increasing(path: str | Path, stamps: np.ndarray,
-                     linenos: list[int] | None = None) -> None:
-    """DatasetError naming the file and line (or data row) of the first timestamp that is
-    earlier than the one before it; equal neighbours are allowed."""
+                     linenos: list[int] | None = None, strict: bool = False) -> None:
+    """DatasetError naming the file and line (or data row) of the first timestamp earlier
+    than the one before it; `strict` (pose files) refuses a repeat too, which would pair
+    two poses with one pose of the other trajectory."""
     stamps = np.asarray(stamps, dtype=np.float64)
-    bad = np.flatnonzero(np.diff(stamps) < 0)
+    bad = np.flatnonzero(np.diff(stamps) <= 0 if strict else np.diff(stamps) < 0)
     if bad.size:
         k = int(bad[0]) + 1
         where = f"line {linenos[k]}" if linenos is not None else f"row {k + 1}"
+        what = "repeats" if stamps[k] == stamps[k - 1] else "is earlier than"
         raise DatasetError(
-            path, f"{where}: timestamp {stamps[k]!r} is earlier than the one before it "
+            path, f"{where}: timestamp {stamps[k]!r} {what} the one before it "
             f"({stamps[k - 1]!r}); timestamps must increase")
 
 

@@ -18,6 +18,7 @@ from slam.datasets.images import read_grey
 from slam.datasets.kitti import read_kitti_calib
 from slam.datasets.loop_truth import load_loop_matrix
 from slam.datasets.scans import read_kitti_bin, read_pcd, read_scan
+from slam.trajectory import read_poses
 
 
 @contextmanager
@@ -273,10 +274,14 @@ def test_decreasing_times_names_file_and_line(tmp_path):
         load_sequence("folder", seq / "image_0", times=times)
     tum = tmp_path / "p.tum"
     tum.write_text("0.0 0 0 0 0 0 0 1\n0.2 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 0 1\n")
-    with raises_for(tum, "row 3", "earlier"):
+    with raises_for(tum, "line 3", "earlier"):
         load_sequence("folder", seq / "image_0", poses=tum)
-    times.write_text("0.0\n0.1\n0.1\n")  # a repeated time is allowed
+    times.write_text("0.0\n0.1\n0.1\n")  # a repeated frame time is allowed
     assert load_sequence("kitti", tmp_path).timestamps.tolist() == [0.0, 0.1, 0.1]
+    # a pose file's is not: nearest-stamp association would give both poses one partner
+    tum.write_text("0.0 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 0 1\n0.1 1 0 0 0 0 0 1\n")
+    with raises_for(tum, "line 3", "repeats"):
+        read_poses(tum)
 
 
 def test_poses_txt_that_is_a_folder(tmp_path):
@@ -345,3 +350,108 @@ def test_bad_camera_yaml_names_file_and_key(tmp_path):
         load_sequence("folder", seq / "image_0", camera_file=cam)
     with raises_for(tmp_path / "none.yaml", "camera yaml not found"):
         load_sequence("folder", seq / "image_0", camera_file=tmp_path / "none.yaml")
+
+
+# ------------------------------------------------- silent wrong answers found in review
+
+
+def test_truncated_jpeg_is_refused_not_greyed(tmp_path):
+    """OpenCV decodes a JPEG cut short and greys the missing rows; the loaders refuse it."""
+    from slam.datasets.ros_messages import MessageError, decode_compressed
+
+    image = (np.arange(120 * 160) % 251).astype(np.uint8).reshape(120, 160)
+    _ok, data = cv2.imencode(".jpg", image)
+    whole = tmp_path / "whole.jpg"
+    whole.write_bytes(data.tobytes())
+    assert read_grey(whole).shape == (120, 160)
+    cut = tmp_path / "cut.jpg"
+    cut.write_bytes(data.tobytes()[: data.size // 3])
+    assert cv2.imread(str(cut), cv2.IMREAD_GRAYSCALE) is not None  # what OpenCV alone does
+    with raises_for(cut, "truncated JPEG"):
+        read_grey(cut)
+
+    class Msg:
+        format = "mono8; jpeg compressed"
+        data = np.frombuffer(cut.read_bytes(), np.uint8)  # as rosbags gives it
+
+    with pytest.raises(MessageError, match="truncated JPEG"):
+        decode_compressed(Msg())
+
+
+def test_scans_with_a_missing_unnumbered_scan_are_refused(tmp_path):
+    """Rows follow the sorted scans when their names are not frame numbers: one scan missing
+    would shift every later pose, so the row count must match."""
+    scans = tmp_path / "Scans"
+    scans.mkdir()
+    for k in (0, 1, 2, 4):
+        np.zeros((5, 4), np.float32).tofile(scans / f"kf_{k:06d}.bin")
+    eye = fmt_row(np.eye(4)[:3].ravel())
+    (tmp_path / "poses.txt").write_text("\n".join([eye] * 5) + "\n")
+    with raises_for(tmp_path / "poses.txt", "5 pose rows for 4 scans", "not frame numbers"):
+        load_sequence("scans", tmp_path)
+    (tmp_path / "poses.txt").write_text("\n".join([eye] * 4) + "\n")
+    assert len(load_sequence("scans", tmp_path)) == 4
+
+
+def test_camera_files_with_mirroring_or_malformed_values(tmp_path):
+    src = shared_path("euroc_loop_pairs")
+    left = src.joinpath("sensorLeft.yaml").read_text()
+    for name, text, words in (
+        ("neg.yaml", left.replace("intrinsics: [", "intrinsics: [-"), ("positive focal",)),
+        ("res.yaml", re.sub(r"resolution: \[[^\]]*\]", "resolution: [752]", left),
+         ("resolution", "[width, height]")),
+        ("dist.yaml", re.sub(r"distortion_coefficients: \[[^,]*,",
+                             "distortion_coefficients: [abc,", left),
+         ("distortion_coefficients",)),
+    ):
+        bad = tmp_path / name
+        bad.write_text(text)
+        with raises_for(bad, *words):
+            read_sensor_yaml(bad)
+    for name in ("left_img_0.png", "right_img_0.png"):
+        shutil.copy(src / name, tmp_path / name)
+    (tmp_path / "sensorLeft.yaml").write_text(src.joinpath("sensorRight.yaml").read_text())
+    (tmp_path / "sensorRight.yaml").write_text(left)  # swapped: the baseline turns negative
+    with raises_for(tmp_path, "baseline", "not positive", "swapped"):
+        load_sequence("euroc", tmp_path)
+    seq = _seq(tmp_path / "k")
+    cam = tmp_path / "orb.yaml"
+    cam.write_text("Camera.fx: .nan\nCamera.fy: 700\nCamera.cx: 20\nCamera.cy: 12\n")
+    with raises_for(cam, "finite with positive focal lengths"):
+        load_sequence("folder", seq / "image_0", camera_file=cam)
+    cam.write_text("cam0:\n  intrinsics: [700, 700, 20, 12]\n  resolution: [40]\n")
+    with raises_for(cam, "cam0.resolution"):
+        load_sequence("folder", seq / "image_0", camera_file=cam)
+
+
+def test_euroc_ground_truth_out_of_order_names_the_row(tmp_path):
+    from slam.datasets.euroc import interpolate_ground_truth
+
+    gt = tmp_path / "data.csv"
+    gt.write_text("#timestamp,px,py,pz,qw,qx,qy,qz\n"
+                  "100,0,0,0,1,0,0,0\n300,1,0,0,1,0,0,0\n200,2,0,0,1,0,0,0\n")
+    with raises_for(gt, "data row 3", "not later"):
+        interpolate_ground_truth(gt, np.array([150], np.int64))
+
+
+def test_damaged_loops_csv_rows_are_refused(tmp_path):
+    from slam.loop_table import LoopRow, read_loops_csv, write_loops_csv
+
+    T = np.eye(4)
+    T[:3, 3] = (1.0, 2.0, 3.0)
+    path = tmp_path / "loops.csv"
+    write_loops_csv(path, [LoopRow(query=5, match=1, similarity=0.8, inliers=40,
+                                   T_match_query=T, sigmas=np.full(6, 0.01))])
+    back = read_loops_csv(path)[0]
+    np.testing.assert_array_equal(back.T_match_query, T)
+    header, row = path.read_text().splitlines()
+    cols = header.split(",")
+    for column, value, words in (("T_mq_03", "", "11 of the 12 T_mq_*"),
+                                 ("sigma_tx", "nan", "'sigma_tx' has 'nan'"),
+                                 ("similarity", "inf", "'similarity'"),
+                                 ("query", "", "'query' is empty")):
+        cells = row.split(",")
+        cells[cols.index(column)] = value
+        path.write_text(header + "\n" + ",".join(cells) + "\n")
+        with pytest.raises(ValueError, match=re.escape(words)):
+            read_loops_csv(path)

@@ -109,8 +109,8 @@ def test_sequence_is_lazy(tmp_path, monkeypatch):
     for i in range(300):
         cv2.imwrite(str(tmp_path / f"{i:05d}.png"), np.full((4, 6), i % 256, np.uint8))
     calls = []
-    real = cv2.imread
-    monkeypatch.setattr(cv2, "imread", lambda *a: calls.append(a) or real(*a))
+    real = cv2.imdecode
+    monkeypatch.setattr(cv2, "imdecode", lambda *a: calls.append(a) or real(*a))
     s = load_sequence("folder", tmp_path)
     assert len(s) == 300 and len(calls) == 1  # one image read for the size
     assert s[299].left[0, 0] == 299 % 256 and len(calls) == 2

@@ -138,6 +138,27 @@ def yaml_matrix(path: Path, value, rows: int, cols: int, key: str) -> np.ndarray
     return arr
 
 
+def yaml_resolution(path: Path, value, key: str) -> tuple[int, int]:
+    """(width, height) from a YAML [w, h]; DatasetError naming the file and key otherwise."""
+    try:
+        w, h = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise DatasetError(path, f"{key} is not [width, height], got {value!r}") from None
+    if not (w.is_integer() and h.is_integer() and w > 0 and h > 0):
+        raise DatasetError(path, f"{key} must be two positive whole numbers, got {value!r}")
+    return int(w), int(h)
+
+
+def check_focal(path: Path, K: np.ndarray) -> np.ndarray:
+    """K itself when it is finite with positive focal lengths (a negative one mirrors the
+    image on rectification); DatasetError naming the file otherwise."""
+    K = np.asarray(K, dtype=np.float64)
+    if not np.isfinite(K).all() or not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise DatasetError(path, f"intrinsics must be finite with positive focal lengths, got "
+                           f"fx={K[0, 0]}, fy={K[1, 1]}, cx={K[0, 2]}, cy={K[1, 2]}")
+    return K
+
+
 class _TolerantLoader(yaml.SafeLoader):
     """SafeLoader that reads OpenCV / Kalibr tags (e.g. `!!opencv-matrix`) as plain data."""
 

@@ -28,7 +28,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from slam.datasets.base import DatasetError, read_opencv_yaml, yaml_matrix
+from slam.datasets.base import (
+    DatasetError,
+    check_focal,
+    read_opencv_yaml,
+    yaml_matrix,
+    yaml_resolution,
+)
 
 RADTAN = ("radtan", "radial-tangential", "plumb_bob")
 
@@ -83,9 +89,9 @@ def _no_distortion(path: Path, coeffs, key: str) -> None:
                            "folder loader undistorts)")
 
 
-def _size(data: dict, wkey: str, hkey: str) -> tuple[int, int] | None:
+def _size(path: Path, data: dict, wkey: str, hkey: str) -> tuple[int, int] | None:
     if wkey in data and hkey in data:
-        return int(data[wkey]), int(data[hkey])
+        return yaml_resolution(path, (data[wkey], data[hkey]), f"{wkey}/{hkey}")
     return None
 
 
@@ -118,7 +124,8 @@ def _kalibr_camera(path: Path, cam: dict, key: str):
         raise DatasetError(path, f"{key}.distortion_model {dmodel!r} is not supported "
                            "(radtan only): undistort the images first")
     res = cam.get("resolution")
-    return _K(fu, fv, pu, pv), None if res is None else (int(res[0]), int(res[1])), dist
+    size = None if res is None else yaml_resolution(path, res, f"{key}.resolution")
+    return _K(fu, fv, pu, pv), size, dist
 
 
 def _raw_size(path: Path, size, what: str) -> tuple[int, int]:
@@ -168,7 +175,7 @@ def _kalibr(path: Path, data: dict) -> CameraFile:
 
 
 def _opencv(path: Path, data: dict) -> CameraFile:
-    size = _size(data, "image_width", "image_height")
+    size = _size(path, data, "image_width", "image_height")
     for pk in ("P1", "projection_matrix", "P"):
         if pk in data:
             P = yaml_matrix(path, data[pk], 3, 4, pk)
@@ -203,12 +210,15 @@ def _orbslam(path: Path, data: dict, prefix: str) -> CameraFile:
     _no_distortion(path, [data.get(f"{prefix}.{k}", 0.0) for k in ("k1", "k2", "p1", "p2")],
                    f"{prefix}.k1/k2/p1/p2")
     baseline = None
-    if f"{prefix}.bf" in data:
-        baseline = float(data[f"{prefix}.bf"]) / fx
-    elif "Stereo.b" in data:
-        baseline = float(data["Stereo.b"])
-    size = _size(data, f"{prefix}.width", f"{prefix}.height") or _size(
-        data, "Camera.width", "Camera.height")
+    try:
+        if f"{prefix}.bf" in data:
+            baseline = float(data[f"{prefix}.bf"]) / fx
+        elif "Stereo.b" in data:
+            baseline = float(data["Stereo.b"])
+    except (TypeError, ValueError):
+        raise DatasetError(path, f"{prefix}.bf / Stereo.b must be a number") from None
+    size = _size(path, data, f"{prefix}.width", f"{prefix}.height") or _size(
+        path, data, "Camera.width", "Camera.height")
     return CameraFile(_K(fx, fy, cx, cy), baseline, size, "orb-slam")
 
 
@@ -231,10 +241,7 @@ def read_camera_yaml(path: str | Path) -> CameraFile:
         raise DatasetError(path, "no camera found: expected a Kalibr (cam0 / intrinsics), "
                            "OpenCV (camera_matrix / projection_matrix) or ORB-SLAM (Camera.fx) "
                            "camera yaml")
-    K = cam.K
-    if K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise DatasetError(path, f"focal lengths must be positive, got fx={K[0, 0]}, "
-                           f"fy={K[1, 1]}")
+    check_focal(path, cam.K)
     if cam.baseline_m is not None and not (np.isfinite(cam.baseline_m) and cam.baseline_m > 0):
         raise DatasetError(path, f"stereo baseline {cam.baseline_m} m is not positive (is the "
                            "right camera's offset of the wrong sign, left and right swapped?)")

@@ -27,7 +27,14 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from slam.datasets.base import Calibration, DatasetError, read_opencv_yaml, yaml_matrix
+from slam.datasets.base import (
+    Calibration,
+    DatasetError,
+    check_focal,
+    read_opencv_yaml,
+    yaml_matrix,
+    yaml_resolution,
+)
 from slam.datasets.folder import FileSequence
 from slam.datasets.images import natural_key
 
@@ -59,15 +66,18 @@ def read_sensor_yaml(path: str | Path) -> CameraModel:
     if camera_model != "pinhole":
         raise DatasetError(path, f"unsupported camera_model {camera_model!r} (pinhole only)")
     fu, fv, cu, cv = yaml_matrix(path, data["intrinsics"], 1, 4, "intrinsics")[0]
-    dist = np.asarray(data["distortion_coefficients"], dtype=np.float64).ravel()
+    try:
+        dist = np.asarray(data["distortion_coefficients"], dtype=np.float64).ravel()
+    except (TypeError, ValueError):
+        dist = np.array([np.nan])
     if dist.size not in (4, 5) or not np.isfinite(dist).all():
         raise DatasetError(path, "distortion_coefficients must be 4 or 5 finite numbers")
     T_BS = yaml_matrix(path, data["T_BS"], 4, 4, "T_BS")
     R = T_BS[:3, :3]
     if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
         raise DatasetError(path, "T_BS rotation is not orthonormal")
-    w, h = (int(v) for v in data["resolution"])
-    K = np.array([[fu, 0.0, cu], [0.0, fv, cv], [0.0, 0.0, 1.0]])
+    w, h = yaml_resolution(path, data["resolution"], "resolution")
+    K = check_focal(path, np.array([[fu, 0.0, cu], [0.0, fv, cv], [0.0, 0.0, 1.0]]))
     return CameraModel(K, dist, T_BS, (w, h), float(data.get("rate_hz", 20.0)))
 
 
@@ -211,6 +221,10 @@ def interpolate_ground_truth(path: Path, stamps_ns: np.ndarray) -> np.ndarray:
         raise DatasetError(path, "expected >= 2 rows of 'timestamp, px, py, pz, qw, qx, qy, qz'")
     if not np.isfinite(table).all():
         raise DatasetError(path, "NaN or infinite ground-truth value")
+    late = np.flatnonzero(np.diff(table[:, 0]) <= 0)
+    if late.size:
+        raise DatasetError(path, f"data row {late[0] + 2}: timestamp {table[late[0] + 1, 0]:.0f} "
+                           "is not later than the one before it; timestamps must increase")
     t0 = table[0, 0]
     t_gt = (table[:, 0] - t0) * 1e-9
     t = (stamps_ns.astype(np.float64) - t0) * 1e-9
@@ -267,6 +281,9 @@ def load_euroc(
     if cam_l.resolution != cam_r.resolution:
         raise DatasetError(path, "left and right cameras have different resolutions")
     rect = StereoRectifier.from_cameras(cam_l, cam_r)
+    if not (np.isfinite(rect.baseline_m) and rect.baseline_m > 0):
+        raise DatasetError(path, f"stereo baseline {rect.baseline_m:.4g} m is not positive "
+                           "from the two cameras' T_BS (left and right swapped?)")
     poses = None if body is None else body @ cam_l.T_BS @ rect.T_left_rect()
     calib = Calibration(K=rect.K, baseline_m=rect.baseline_m, image_size=rect.size)
     return FileSequence(

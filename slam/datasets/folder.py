@@ -15,7 +15,7 @@ import numpy as np
 from slam.datasets.base import Calibration, DatasetError, Frame, Sequence
 from slam.datasets.images import image_size, list_images, read_grey
 from slam.datasets.scans import read_scan
-from slam.trajectory import check_increasing, read_poses, read_timestamps
+from slam.trajectory import read_poses, read_timestamps
 
 log = logging.getLogger(__name__)
 
@@ -253,8 +253,6 @@ def load_folder(
             raise DatasetError(
                 pose_path, f"{len(pose_array)} poses but {len(left_files)} images in {path}"
             )
-        if stamps is not None:
-            check_increasing(pose_path, stamps)
         if cam is not None and cam.T_raw_rect is not None:  # the raw camera's poses
             pose_array = pose_array @ cam.T_raw_rect
     if times is not None:

@@ -18,12 +18,25 @@ from slam.datasets.base import DatasetError
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp", ".tif", ".tiff")
 
 
+JPEG_TAIL_BYTES = 4096  # how far before the end the end-of-image marker may lie (padding)
+
+
+def truncated_jpeg(data: bytes | np.ndarray) -> bool:
+    """Whether `data` is a JPEG cut short: OpenCV decodes one anyway, greying the missing
+    rows, and only libjpeg's stderr says so. A JPEG ends with the EOI marker FF D9."""
+    data = bytes(data[:2]) + bytes(data[-JPEG_TAIL_BYTES:])
+    return data[:2] == b"\xff\xd8" and b"\xff\xd9" not in data[2:]
+
+
 def read_grey(path: str | Path) -> np.ndarray:
     """Read an image file as a grey uint8 H x W array (colour is converted, 16-bit scaled)."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(path, "image file not found")
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    data = np.fromfile(path, dtype=np.uint8)
+    if truncated_jpeg(data):
+        raise DatasetError(path, "truncated JPEG (no end-of-image marker): the file is cut short")
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if image is None or image.size == 0:
         raise DatasetError(path, "unreadable or corrupt image (OpenCV could not decode it)")
     if image.ndim == 3:

@@ -11,6 +11,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from slam.datasets.images import truncated_jpeg
+
 #: Raw image encodings read, with their channel count and numpy dtype.
 RAW_ENCODINGS = {
     "mono8": (1, np.uint8), "8uc1": (1, np.uint8), "mono16": (1, np.uint16),
@@ -77,6 +79,9 @@ def decode_compressed(msg: object) -> np.ndarray:
     if "compresseddepth" in fmt.lower():
         raise MessageError(f"compressedDepth images are not supported (format {fmt!r})")
     data = np.asarray(msg.data, dtype=np.uint8)
+    if truncated_jpeg(data):
+        raise MessageError(f"truncated JPEG: the {data.size}-byte image has no end-of-image "
+                           "marker")
     image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if image is None or image.size == 0:
         raise MessageError(f"OpenCV could not decode the {data.size}-byte image "

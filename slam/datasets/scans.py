@@ -200,14 +200,23 @@ def list_scans(folder: str | Path) -> list[Path]:
     return sorted(files, key=natural_key)
 
 
-def scan_rows(files: list[Path]) -> np.ndarray:
-    """Row of each scan in per-keyframe text files: its numeric stem, else its position."""
+def scan_rows(files: list[Path]) -> tuple[np.ndarray, bool]:
+    """Row of each scan in per-keyframe text files: its numeric stem, else its position;
+    and whether the rows came from the names."""
     if all(p.stem.isdigit() for p in files):
-        return np.array([int(p.stem) for p in files])
-    return np.arange(len(files))
+        return np.array([int(p.stem) for p in files]), True
+    return np.arange(len(files)), False
 
 
-def _rows_of(path: Path, table: np.ndarray, rows: np.ndarray, what: str) -> np.ndarray:
+def _rows_of(path: Path, table: np.ndarray, rows: np.ndarray, what: str,
+             by_name: bool) -> np.ndarray:
+    if not by_name and len(table) != len(rows):
+        raise DatasetError(
+            path,
+            f"{len(table)} {what} rows for {len(rows)} scans whose names are not frame "
+            "numbers: rows follow the sorted scans, so one row per scan is needed (a missing "
+            "scan would shift every later row)",
+        )
     if rows.max() >= len(table):
         raise DatasetError(
             path,
@@ -252,17 +261,19 @@ def load_scans(
     if not path.is_dir():
         raise DatasetError(path, "scan sequence folder not found")
     files = list_scans(_scan_folder(path) if scans is None else path / scans)
-    rows = scan_rows(files)
+    rows, by_name = scan_rows(files)
     pose_path = (
         Path(poses) if poses else _first_existing(path, ("optimized_poses.txt", "poses.txt"))
     )
     pose_array = None
     if pose_path is not None:
-        pose_array = _rows_of(pose_path, read_kitti_poses(pose_path), rows, "pose")
+        pose_array = _rows_of(pose_path, read_kitti_poses(pose_path), rows, "pose",
+                              by_name)
     time_path = Path(times) if times else _first_existing(path, ("times.txt",))
     stamps = None
     if time_path is not None:
-        stamps = _rows_of(time_path, read_timestamps(time_path), rows, "timestamp")
+        stamps = _rows_of(time_path, read_timestamps(time_path), rows, "timestamp",
+                          by_name)
     if fps is None:
         steps = np.diff(stamps) if stamps is not None and len(stamps) > 1 else np.array([])
         fps = 1.0 / float(np.median(steps)) if steps.size and np.median(steps) > 0 else 10.0
