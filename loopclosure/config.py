@@ -262,12 +262,9 @@ class DetectorConfig(_Strict):
             raise ValueError(f"frame rate must be positive, got {fps}")
         return round(self.psi_s * fps)
 
-    @classmethod
-    def from_yaml(cls, path: str | Path) -> DetectorConfig:
-        """Load a YAML file; unknown keys are an error naming the file.
-
-        A whole-run file (from `fildslam dump-config`) is read through its `detector` section.
-        """
+    @staticmethod
+    def read_yaml_mapping(path: str | Path) -> dict:
+        """The top-level mapping of a YAML config file; ValueError naming the file."""
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"{path}: detector config file not found")
@@ -277,6 +274,15 @@ class DetectorConfig(_Strict):
             raise ValueError(f"{path}: not valid YAML ({exc})") from exc
         if not isinstance(data, dict):
             raise ValueError(f"{path}: expected a mapping at the top level")  # noqa: TRY004
+        return data
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> DetectorConfig:
+        """Load a YAML file; unknown keys are an error naming the file.
+
+        A whole-run file (from `fildslam dump-config`) is read through its `detector` section.
+        """
+        data = cls.read_yaml_mapping(path)
         if isinstance(data.get("detector"), dict) and "features" not in data:
             data = data["detector"]
         try:

@@ -35,16 +35,27 @@ from slam.summary import input_paths, run_info, write_summary
 log = logging.getLogger(__name__)
 
 
-def _resolve_config(config: str | Path | DetectorConfig | None) -> DetectorConfig:
+def _resolve_config(config: str | Path | DetectorConfig | None
+                    ) -> tuple[DetectorConfig, dict, dict]:
+    """The detector config; from a whole-run file (`fildslam dump-config`, one with a
+    `dataset:` or `run:` section) also its loader options and run.max_frames / threads, so
+    `loops -c run.yaml` reads the frames as `run -c run.yaml` does."""
     if config is None:
-        return DetectorConfig()
+        return DetectorConfig(), {}, {}
     if isinstance(config, DetectorConfig):
-        return config
+        return config, {}, {}
     from loopclosure.presets import PRESETS, get_preset
 
     if isinstance(config, str) and config in PRESETS:
-        return get_preset(config)
-    return DetectorConfig.from_yaml(config)
+        return get_preset(config), {}, {}
+    data = DetectorConfig.read_yaml_mapping(config)
+    if "dataset" in data or "run" in data:
+        from slam.config import SlamConfig
+
+        whole = SlamConfig.from_yaml(config)
+        run = {"max_frames": whole.run.max_frames, "threads": whole.run.threads}
+        return whole.detector, whole.dataset.loader_options(), run
+    return DetectorConfig.from_yaml(config), {}, {}
 
 
 def open_sequence(kind: str, path: Path, sequence: str, **options):
@@ -244,13 +255,15 @@ def run_loops(
     from slam.run import check_loader_options
     from slam.threads import apply_thread_budget
 
-    dataset = dict(dataset or {})
+    cfg, file_dataset, file_run = _resolve_config(config)
+    dataset = {**file_dataset, **(dataset or {})}  # the command line wins
+    max_frames = file_run.get("max_frames") if max_frames is None else max_frames
+    threads = file_run.get("threads") if threads is None else threads
     check_loader_options(kind, dataset)
 
     t_start = time.perf_counter()
     out = prepare_run_folder(out, overwrite)
     budget = apply_thread_budget(threads)  # before the detector compiles its CNN
-    cfg = _resolve_config(config)
     seq = open_sequence(kind, Path(path), sequence, **dataset)
     gt_matrix, gt_path = find_loop_truth(Path(path), sequence, gt, len(seq))
     n_frames = len(seq) if max_frames is None else min(len(seq), int(max_frames))

@@ -132,9 +132,12 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     if sections:
         # re-check the changed fields (model_copy does not validate)
         config = SlamConfig.model_validate(config.model_copy(update=sections).model_dump())
+    if save_map is not None and not config.run.detect_loops:  # before the run, not after it
+        raise ValueError("--save-map needs loop detection on (run.detect_loops; not --no-loops)")
     options = config.dataset.loader_options()
     check_loader_options(kind, options)
-    seq = open_sequence(kind, Path(path), sequence, **{**options, **loader_options})
+    options = {**options, **loader_options}  # what opened the dataset: a map records it
+    seq = open_sequence(kind, Path(path), sequence, **options)
     if seq.timestamps_invented:
         log.warning("%s: no timestamps (no times.txt, --times or TUM poses): the TUM pose files "
                     "get invented times index / %g Hz (set --fps or --times)", path, seq.fps)
@@ -145,9 +148,11 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         check_identity(manifest, identity, ckpt_folder)
         prepare_run_folder(out, overwrite=True)  # outputs of the killed run go; checkpoint stays
     gt_loops, gt_file = find_loop_truth(Path(path), sequence, gt_loops_path, len(seq))
-    searchable = None if not config.run.detect_loops else check_search_window(
-        seq, config.detector, len(seq) if config.run.max_frames is None
-        else min(len(seq), config.run.max_frames), rate_given=options.get("fps") is not None)
+    n_run = len(seq) if config.run.max_frames is None else min(len(seq), config.run.max_frames)
+    searchable = (None if not config.run.detect_loops
+                  else n_run if session is not None  # the map is searchable from frame 0
+                  else check_search_window(seq, config.detector, n_run,
+                                           rate_given=options.get("fps") is not None))
     # before the detector compiles its CNN; half the cores each when the halves overlap,
     # the fast CNN runtime all of them (slam/threads.py)
     budget = apply_thread_budget(pipeline_threads(config.run.threads, config.run.overlap),
@@ -173,10 +178,11 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         watcher.on_finish(result)
     if gt_loops is not None and pipeline.detector is not None:
         n = len(result.odometry_poses)
-        scores = evaluate_results(result.detector_results, gt_loops[:n, :n], config.detector,
+        scores = evaluate_results(result.detector_results, gt_loops[:n, :n],
+                                  pipeline.detector.config,  # with --map: the map's
                                   covisible=covisibility_check(kind, Path(path), sequence,
                                                                gt_file))
-        extra.update({k: v for k, v in scores.items() if k != "n_queries"})  # beside the session's
+        extra.update({k: v for k, v in scores.items() if k != "n_queries"})
     extra["searchable_queries"] = searchable
     extra["thread_budget"] = budget
     scale = getattr(pipeline.odometry, "scale", None)
@@ -187,17 +193,17 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     if resume:
         extra["resumed_from_frame"] = int(manifest["frame"])
     if save_map is not None:
-        if pipeline.detector is None or pipeline.detector.database is None:
-            raise ValueError("--save-map needs loop detection on (run.detect_loops)")
         from slam.maps.session import save_session_map
 
         if session is None:
             save_session_map(save_map, pipeline.detector, result.corrected_poses,
-                             pipeline.graph.edges(), kind, path, sequence, seq.calibration)
+                             pipeline.graph.edges(), kind, path, sequence, seq.calibration,
+                             options=options)
         else:
             from slam.maps.multisession import save_merged_map
 
-            merged = save_merged_map(save_map, pipeline, result, kind, path, sequence)
+            merged = save_merged_map(save_map, pipeline, result, kind, path, sequence,
+                                     options)
             extra["multisession"]["merged_map_has_new_session"] = merged
         extra["session_map"] = str(save_map)
     extra.update(summary_extra or {})

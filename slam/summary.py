@@ -56,6 +56,12 @@ def json_default(obj: object) -> object:
     raise TypeError(f"not JSON serialisable: {type(obj)}")
 
 
+def json_plain(value: object) -> object:
+    """`value` as plain JSON values (numpy scalars and arrays, paths, nested containers;
+    floats exactly, as json writes repr); TypeError for what JSON cannot hold."""
+    return json.loads(json.dumps(value, default=json_default))
+
+
 def write_summary(out: str | Path, summary: dict) -> Path:
     """out/summary.json, atomically (written last: its presence marks a complete run)."""
     return atomic_write_text(Path(out) / "summary.json",

@@ -272,3 +272,63 @@ def test_vo_state_keeps_the_rig_offset_probe():
     a.window.offset_decision = 1
     b.load_state_dict(a.state_dict())
     assert b.window.offset_status == "estimating"
+
+
+def _answers():
+    """Real detector answers, one with every stored field off its default (numpy scalars
+    too), the temporal check's earlier query and one without any candidate."""
+    from loopclosure.types import Candidate, LoopResult
+
+    cands = [Candidate(np.int64(3), np.float32(0.8125), 41, 33),
+             Candidate(7, 0.5 + 1e-12, 12, 0, "ransac skipped: below tau")]
+    hit = LoopResult(
+        query_index=np.int64(150), accepted=True, match_index=np.int64(3),
+        similarity=np.float32(0.8125), n_inliers=33, candidates=cands, reason="",
+        timings_ms={"global": 1.25, "ransac": np.float64(0.1 + 0.2)}, local_computed=False,
+        deferred=[np.int64(3), 7], z_max=2.75, reference_inliers=61, tau=np.int64(24),
+        n_inlier_cells=np.int64(9))
+    before = LoopResult(query_index=149, accepted=False, match_index=2, similarity=0.75,
+                        n_inliers=30, candidates=[Candidate(2, 0.75, 35, 30)],
+                        reason="temporal check pending", n_inlier_cells=6)
+    miss = LoopResult(query_index=151, accepted=False, match_index=None,
+                      reason="no candidates", tau=30)
+    return [before, hit, miss]
+
+
+def test_detector_answers_round_trip_through_the_checkpoint_records():
+    """records.json keeps what evaluate_results, candidate_pairs and the session split read
+    of each answer (version 1 lost candidates, n_inlier_cells, tau, ...)."""
+    from dataclasses import fields
+
+    from loopclosure.config import DetectorConfig
+    from slam.loop_table import candidate_pairs
+    from slam.loops import evaluate_results
+    from slam.maps.checkpoint import _LIVE_ONLY, _detection_from_json, _detection_json
+
+    answers = _answers()
+    text = json.dumps([_detection_json(r) for r in answers])  # plain JSON, as saved
+    back = [_detection_from_json(d) for d in json.loads(text)]
+    for a, b in zip(answers, back, strict=True):
+        for f in fields(a):
+            if f.name not in _LIVE_ONLY:
+                assert getattr(b, f.name) == getattr(a, f.name), f.name
+        assert b.n_inlier_cells == a.n_inlier_cells and b.tau == a.tau
+        assert [vars(c) for c in b.candidates] == [vars(c) for c in a.candidates]
+    for x, y in zip(candidate_pairs(answers), candidate_pairs(back), strict=True):
+        np.testing.assert_array_equal(x, y)
+    gt = np.zeros((152, 152), bool)
+    gt[149, 2] = gt[2, 149] = gt[150, 3] = gt[3, 150] = True
+    cfg = DetectorConfig(acceptance={"rule": "coverage", "min_inliers": 20, "min_cells": 4})
+    scores = evaluate_results(back, gt, cfg)  # coverage: scored by n_inlier_cells
+    assert scores == evaluate_results(answers, gt, cfg)
+    assert scores["recall_at_100_precision"] == 0.5 and scores["tau_at_100_precision"] == 6
+
+
+def test_older_checkpoint_version_is_refused_naming_it(tmp_path):
+    folder = tmp_path / FOLDER
+    folder.mkdir()
+    (folder / "manifest.json").write_text(json.dumps(
+        {"format": "fildslam-checkpoint", "version": 1, "frame": 7, "files": {}}))
+    with pytest.raises(CheckpointError, match="checkpoint version 1, this fildslam reads "
+                                              "version 2.*start the run again"):
+        read_checkpoint(tmp_path)

@@ -308,6 +308,12 @@ def test_folder_mono_without_poses_and_with_times(tmp_path):
     stamps_out, poses = read_tum_poses(out / "poses_odometry_tum.txt")
     np.testing.assert_array_equal(stamps_out, stamps[:6])
     assert np.linalg.norm(poses[1, :3, 3]) == pytest.approx(1.0, abs=1e-9)  # the unit step
+    # --save-map without loops is refused before the run, not after its last frame
+    res = runner.invoke(app, ["run", "folder", str(mine / "image_l"), "--odometry", "mono",
+                              *_intrinsics(K), "--no-loops", "--save-map", str(tmp_path / "m"),
+                              "--max-frames", "6", "--out", str(tmp_path / "o2")])
+    assert res.exit_code != 0 and "--save-map needs loop detection on" in res.output
+    assert not (tmp_path / "o2" / "poses_odometry.txt").exists() and not (tmp_path / "m").exists()
 
 
 def test_loops_warns_when_the_non_search_window_covers_every_query(tmp_path):
@@ -334,3 +340,11 @@ def test_loops_warns_when_the_non_search_window_covers_every_query(tmp_path):
     res = runner.invoke(app, ["loops", "kitti", str(_src), "--times", str(times), "--out",
                               str(tmp_path / "d")])
     assert res.exit_code != 0 and "does not take dataset.times (--times)" in res.output
+    # a whole-run config is read as `run -c` reads it: its dataset section and run.max_frames
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text("dataset:\n  fps: 0.25\nrun:\n  max_frames: 12\n")
+    res = runner.invoke(app, ["loops", "folder", str(left), "-c", str(cfg), "--out",
+                              str(tmp_path / "e")])
+    assert res.exit_code == 0, res.output
+    summary = json.loads((tmp_path / "e" / "summary.json").read_text())
+    assert (summary["fps"], summary["n_frames"], summary["searchable_queries"]) == (0.25, 12, 2)

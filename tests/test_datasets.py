@@ -130,6 +130,8 @@ def test_vpr_corridor_folder():
     given = load_sequence("folder", path, fx=100.0, fy=101.0, cx=79.5, cy=59.5, fps=5.0)
     np.testing.assert_allclose(given.calibration.K, [[100, 0, 79.5], [0, 101, 59.5], [0, 0, 1]])
     assert given[10].timestamp == pytest.approx(2.0)
+    one = load_sequence("folder", path, fx=150.0)  # one focal length: square pixels
+    np.testing.assert_allclose(one.calibration.K, [[150, 0, 80], [0, 150, 60], [0, 0, 1]])
 
 
 def test_folder_with_right_and_pose_files(tmp_path):

@@ -239,10 +239,13 @@ def load_folder(
             log.info("%s: %s; images undistorted / rectified on read", camera_file, cam.style)
         if baseline_m is None:
             baseline_m = cam.baseline_m
+    if cam is None and (fx is None) != (fy is None):  # square pixels, not a guess for one
+        fx = fy = fx if fy is None else fy
+        log.info("%s: one focal length given; fx = fy = %g px (square pixels)", path, fx)
     for (r, c), value in {(0, 0): fx, (1, 1): fy, (0, 2): cx, (1, 2): cy}.items():
         if value is not None:
             K[r, c] = float(value)
-    if cam is None and (fx is None or fy is None):
+    if cam is None and fx is None:
         log.warning("%s: no focal length given (--fx/--fy or --camera), guessing fx=fy=%.1f px"
                     " (1.2 x the larger image side)", path, K[0, 0])
     stamps = pose_array = None

@@ -14,7 +14,13 @@ checkpoint intact:
                     local-BA points and rig offset, motion prior; mono likewise)
     run.npz         per frame: chained odometry poses, timestamps, stage timings, and the
                     pose graph's inputs: odometry steps and covariances, loop measurements
-    records.json    detector answers, loop events (with verdicts), failed frames, loop sources
+    records.json    detector answers (every field but the RANSAC inlier keypoints and F,
+                    which only the live frame uses), loop events (with verdicts), failed
+                    frames, loop sources
+
+Version 2 keeps each detector answer's candidates, n_inlier_cells, tau, reference_inliers,
+z_max, deferred, local_computed and timings (version 1 kept only its verdict, so resumed
+PR curves, coverage scores and similarity.png were wrong); a version-1 checkpoint is refused.
 
 No pickle anywhere (JSON + `np.load(allow_pickle=False)`). The pose graph is not stored as
 an iSAM2 state: its estimate depends on its whole update history, so `--resume` replays the
@@ -39,17 +45,18 @@ import json
 import os
 import shutil
 import time
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import numpy as np
 
 from loopclosure.files import atomic_folder, file_sha256, read_json_header
-from loopclosure.types import LoopResult
+from loopclosure.types import Candidate, LoopResult
 from slam.pipeline import STAGES, GraphLoopInput, LoopEvent, Pipeline, RunState
+from slam.summary import json_plain
 
 CHECKPOINT_FORMAT = "fildslam-checkpoint"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: full detector answers (candidates, n_inlier_cells, ...)
 FOLDER = "checkpoint"
 DELAY_ENV = "FILDSLAM_CHECKPOINT_TEST_DELAY_S"  # tests only: widen the writing window
 _UNCHECKED = ("run.progress", "run.max_frames")  # may change between the runs
@@ -182,12 +189,20 @@ def _event_json(e: LoopEvent) -> dict:
 _EVENT_ARRAYS = ("T_match_query", "covariance")
 
 
+#: LoopResult fields not stored: the RANSAC inlier pairs and F, read only while the frame
+#: itself is processed (loop pose, viewer), never from `detector_results`; large per query.
+_LIVE_ONLY = ("query_keypoints", "match_keypoints", "F")
+
+
 def _detection_json(r: LoopResult) -> dict:
-    """What the outputs use of a detector answer (keypoints and candidates are not kept)."""
-    return {"query_index": r.query_index, "accepted": r.accepted,
-            "match_index": None if r.match_index is None else int(r.match_index),
-            "similarity": float(r.similarity), "n_inliers": int(r.n_inliers),
-            "reason": r.reason}
+    """A detector answer as plain JSON: every field but `_LIVE_ONLY`, candidates as dicts,
+    so evaluate_results (n_inlier_cells, the rule's score), candidate_pairs (similarity.png)
+    and the session split (candidates, deferred) see after --resume what the run saw."""
+    d = {f.name: json_plain(getattr(r, f.name)) for f in fields(r)
+         if f.name not in (*_LIVE_ONLY, "candidates")}
+    d["candidates"] = [{f.name: json_plain(getattr(c, f.name)) for f in fields(c)}
+                       for c in r.candidates]
+    return d
 
 
 # ----- reading ------------------------------------------------------------------------------
@@ -228,8 +243,7 @@ def read_checkpoint(out: str | Path) -> tuple[Path, dict]:
     if folder is None:
         raise CheckpointError(f"--resume: {out} holds no checkpoint (run with "
                               "--checkpoint-every N first)")
-    manifest = read_json_header(folder / "manifest.json", CHECKPOINT_FORMAT, CHECKPOINT_VERSION,
-                                "checkpoint", CheckpointError)
+    manifest = _read_manifest(folder / "manifest.json")
     files = manifest.get("files")
     if not isinstance(files, dict) or "run.npz" not in files:
         raise CheckpointError(f"{folder / 'manifest.json'}: no file list")
@@ -241,6 +255,19 @@ def read_checkpoint(out: str | Path) -> tuple[Path, dict]:
             raise CheckpointError(f"{f}: size or checksum differs from the manifest "
                                   "(truncated, modified or from another checkpoint)")
     return folder, manifest
+
+
+def _read_manifest(path: Path) -> dict:
+    """The manifest, checked for format and version; a checkpoint of another version (an
+    older one lacks the full detector answers) is refused saying how to go on."""
+    try:
+        return read_json_header(path, CHECKPOINT_FORMAT, CHECKPOINT_VERSION, "checkpoint",
+                                CheckpointError)
+    except CheckpointError as exc:
+        if "checkpoint version" not in str(exc):
+            raise
+        raise CheckpointError(f"{exc}; it cannot be resumed by this fildslam: start the run "
+                              "again (--overwrite)") from exc
 
 
 def check_identity(manifest: dict, identity: dict, folder: Path) -> None:
@@ -288,13 +315,18 @@ def restore(pipeline: Pipeline, folder: Path, manifest: dict) -> RunState:
                                         else np.array(e[k], np.float64)
                                         for k in _EVENT_ARRAYS}})
                    for e in records["loops"]]
-    state.detections = [LoopResult(**d) for d in records["detections"]]
+    state.detections = [_detection_from_json(d) for d in records["detections"]]
     state.graph_loops = [
         GraphLoopInput(int(p), int(q), int(m), T, S, src) for p, q, m, T, S, src in zip(
             run["loop_position"], run["loop_query"], run["loop_match"], run["loop_T"],
             run["loop_cov"], records["loop_sources"], strict=True)]
     replay_graph(pipeline.graph, state)
     return state
+
+
+def _detection_from_json(d: dict) -> LoopResult:
+    """The detector answer `_detection_json` wrote (the `_LIVE_ONLY` fields at defaults)."""
+    return LoopResult(**{**d, "candidates": [Candidate(**c) for c in d["candidates"]]})
 
 
 def _load_detector(pipeline: Pipeline, folder: Path) -> None:

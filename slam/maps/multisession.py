@@ -5,8 +5,9 @@
   map's places as well as the session's own (`LoopDetector.new_session` makes the map's
   last frames searchable and clears the temporal history).
 - A loop whose match is a map frame gets its metric pose from the same loop-pose stage,
-  with the match frame read from the map's own dataset (slam/maps/session.py: a missing
-  dataset is named before the first frame) and that dataset's camera.
+  with the match frame read from the map's own dataset, reopened with its recorded loader
+  options (slam/maps/session.py: a missing dataset, or one whose camera is no longer the
+  one the map recorded, is named before the first frame) and that dataset's camera.
 - The graph is a `slam.backend.sessions.SessionGraph`: the map in the map frame (a chain
   tied to its saved trajectory, or fixed), the new chain in its own frame, linked by the
   accepted group of cross-session loops.
@@ -169,8 +170,10 @@ def finish_session(result: PipelineResult, pipeline: SessionPipeline, out: str |
 
 
 def save_merged_map(folder: str | Path, pipeline: SessionPipeline, local: PipelineResult,
-                    kind: str, path: str | Path, sequence: str) -> bool:
-    """Write the merged map (module doc); returns whether the new session is in it."""
+                    kind: str, path: str | Path, sequence: str,
+                    options: dict | None = None) -> bool:
+    """Write the merged map (module doc); returns whether the new session is in it.
+    `options`: the new session's loader options (recorded with its source)."""
     session, graph = pipeline.session, pipeline.graph
     offset, n = pipeline.index_offset, len(local.corrected_poses)
     detector = pipeline.detector
@@ -183,7 +186,7 @@ def save_merged_map(folder: str | Path, pipeline: SessionPipeline, local: Pipeli
         save_session_map(folder, detector, session.poses, graph.map_edges,
                          sources=session.sources)
         return False
-    new = source_of(kind, path, sequence, offset, n, pipeline.sequence.calibration)
+    new = source_of(kind, path, sequence, offset, n, pipeline.sequence.calibration, options)
     poses = np.concatenate([graph.map_poses_estimate(), local.corrected_poses])
     save_session_map(folder, detector, poses, graph.edges(), sources=[*session.sources, new])
     return True

@@ -3,8 +3,10 @@
 Layout of a session-map folder (format "fildslam-session-map", version SESSION_VERSION = 3):
 
     session.json    format, version, n_frames and `sources`: per session whose frames the
-                    map holds, its dataset (kind, path, sequence), its first map index and
-                    frame count, and its camera (K, baseline, image size); `graph`: the
+                    map holds, its dataset (kind, path, sequence and the loader `options`
+                    it was opened with: --fx, --baseline, --right ..., paths absolute), its
+                    first map index and frame count, and its camera (K, baseline, image
+                    size); `graph`: the
                     edge count, byte size and SHA-256 of graph.npz
     poses_map.txt   KITTI-format poses of all frames in the map frame (the first session's
                     corrected trajectory: its frame 0 at the origin; a merged map adds the
@@ -23,7 +25,10 @@ later session ties their poses by `slam.backend.sessions.chain_edges`) are still
 Relocalisation and cross-session loops need the match frames' stereo pairs for a metric
 pose, so the map refers to its datasets by path rather than copying the images: a moved or
 deleted dataset is named when a frame is needed (`SessionMap.check_sources` checks them up
-front). The folder is written beside its target and renamed into place.
+front). A dataset is reopened with its recorded loader options (a map without them, saved
+before they were recorded, reopens with none) and must give the camera the map recorded
+(K, baseline, image size): one that differs is refused, naming the map, rather than used
+with a wrong camera. The folder is written beside its target and renamed into place.
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ from slam.backend.graph_types import (
     check_covariance,
     check_pose,
 )
+from slam.summary import json_plain
 from slam.trajectory import read_kitti_poses, write_kitti_poses
 
 SESSION_FORMAT = "fildslam-session-map"
@@ -63,28 +69,75 @@ class MapSource:
     K: np.ndarray
     baseline_m: float | None
     image_size: tuple[int, int] | None = None
+    options: dict = field(default_factory=dict)  # loader keywords (JSON values)
 
     def to_json(self) -> dict:
         return {"kind": self.kind, "path": str(self.path), "sequence": self.sequence,
                 "first": self.first, "n_frames": self.n_frames,
                 "K": np.asarray(self.K).tolist(), "baseline_m": self.baseline_m,
-                "image_size": None if self.image_size is None else list(self.image_size)}
+                "image_size": None if self.image_size is None else list(self.image_size),
+                "options": dict(self.options)}
 
     @classmethod
     def from_json(cls, d: dict) -> MapSource:
         size = d.get("image_size")
+        options = d.get("options") or {}  # none recorded before the field existed
+        if not isinstance(options, dict):
+            raise TypeError(f"`options` must be an object, got {options!r}")
         return cls(kind=d["kind"], path=Path(d["path"]), sequence=d["sequence"],
                    first=int(d.get("first", 0)), n_frames=int(d["n_frames"]),
                    K=np.asarray(d["K"], np.float64), baseline_m=d["baseline_m"],
-                   image_size=None if size is None else (int(size[0]), int(size[1])))
+                   image_size=None if size is None else (int(size[0]), int(size[1])),
+                   options=dict(options))
+
+
+# `folder` loader keywords that name files (relative: as given if that exists, else next to
+# the image folder, as slam/datasets/folder.py resolves them)
+_FOLDER_PATHS = ("right", "poses", "times", "camera_file")
+
+
+def json_options(kind: str, path: str | Path, options: dict | None) -> dict:
+    """The loader options of a dataset as JSON values: unset (None) ones left out, files
+    as absolute paths (so the map reopens the same files from any working directory),
+    arrays as lists; a value JSON cannot hold is a ValueError naming it."""
+    out = {}
+    for key, value in (options or {}).items():
+        if value is None:
+            continue
+        if isinstance(value, Path) or (kind == "folder" and key in _FOLDER_PATHS
+                                       and isinstance(value, str)):
+            out[key] = _absolute(kind, Path(path), Path(value))
+        else:
+            out[key] = _json_value(key, value)
+    return out
+
+
+def _absolute(kind: str, dataset: Path, value: Path) -> str:
+    if value.is_absolute():
+        return str(value)
+    if value.exists():
+        return str(value.resolve())
+    if kind == "folder":
+        return str((dataset.parent / value).resolve())
+    return str(value)  # the loader resolves it against its (absolute) dataset path
+
+
+def _json_value(key: str, value: object) -> object:
+    try:
+        return json_plain(value)
+    except TypeError:
+        raise ValueError(f"dataset option {key}={value!r}: a session map records loader "
+                         "options as JSON (numbers, text, paths, lists)") from None
 
 
 def source_of(kind: str, path: str | Path, sequence: str, first: int, n_frames: int,
-              calibration) -> MapSource:
-    """The MapSource of a dataset run with `calibration` (slam.datasets.base.Calibration)."""
+              calibration, options: dict | None = None) -> MapSource:
+    """The MapSource of a dataset opened with loader `options` (as `open_sequence` takes
+    them) and run with `calibration` (slam.datasets.base.Calibration)."""
     return MapSource(kind=kind, path=Path(path).resolve(), sequence=sequence, first=first,
                      n_frames=n_frames, K=np.asarray(calibration.K, np.float64),
-                     baseline_m=calibration.baseline_m, image_size=calibration.image_size)
+                     baseline_m=calibration.baseline_m, image_size=calibration.image_size,
+                     options=json_options(kind, path, options))
 
 
 @dataclass
@@ -140,12 +193,14 @@ class SessionMap:
                 raise MapError(f"{where}, which is missing; a map needs its datasets' images "
                                "for metric loop poses (move the data back or rebuild the map)")
             try:
-                seq = open_sequence(source.kind, source.path, source.sequence)
+                seq = open_sequence(source.kind, source.path, source.sequence,
+                                    **source.options)
             except (DatasetError, FileNotFoundError, ValueError) as exc:
                 raise MapError(f"{where}, which cannot be read: {exc}") from exc
             if len(seq) < source.n_frames:
                 raise MapError(f"{where}, which now has {len(seq)} frames, not "
                                f"{source.n_frames}")
+            _check_camera(where, source, seq.calibration)
             self._open[key] = seq
         return self._open[key]
 
@@ -160,16 +215,42 @@ class SessionMap:
             self.dataset(s)
 
 
+def _check_camera(where: str, source: MapSource, calibration) -> None:
+    """MapError when the reopened dataset's camera is not the one the map recorded: its
+    loop poses would use a wrong K or lose the stereo baseline."""
+    K = np.asarray(calibration.K, np.float64)
+    b_map, b_now = source.baseline_m, calibration.baseline_m
+    size_now = calibration.image_size
+    same = (K.shape == source.K.shape and np.allclose(K, source.K, rtol=1e-4, atol=1e-6)
+            and (b_map is None) == (b_now is None)
+            and (b_map is None or abs(b_now - b_map) <= 1e-4 * abs(b_map) + 1e-9)
+            and (source.image_size is None or size_now is None
+                 or tuple(size_now) == tuple(source.image_size)))
+    if same:
+        return
+    hint = ("the map records no loader options (saved before they were recorded), so a "
+            "dataset opened with --fx/--baseline/--right/--camera ... cannot be reopened as it "
+            "was: rebuild the map" if not source.options else
+            f"it was reopened with the recorded loader options {source.options}: the dataset "
+            "or its calibration files changed since (move them back or rebuild the map)")
+    raise MapError(f"{where}, which now opens with camera K {np.round(K, 4).tolist()}, "
+                   f"baseline {b_now}, size {size_now}, but the map was saved with K "
+                   f"{np.round(source.K, 4).tolist()}, baseline {b_map}, size "
+                   f"{source.image_size}; {hint}")
+
+
 def save_session_map(folder: str | Path, detector, poses: np.ndarray, edges: list[GraphEdge],
                      kind: str | None = None, path: str | Path | None = None,
                      sequence: str | None = None, calibration=None,
-                     sources: list[MapSource] | None = None) -> Path:
+                     sources: list[MapSource] | None = None,
+                     options: dict | None = None) -> Path:
     """Write a session map; returns the folder. `edges`: the map's pose graph in map
     indices (`PoseGraph.edges()`). One session: its dataset (kind, path, sequence,
-    calibration); a merged map: `sources` instead."""
+    calibration, and the loader `options` it was opened with, as `open_sequence` takes
+    them: the map reopens it with them); a merged map: `sources` instead."""
     folder = Path(folder)
     if sources is None:
-        sources = [source_of(kind, path, sequence, 0, len(poses), calibration)]
+        sources = [source_of(kind, path, sequence, 0, len(poses), calibration, options)]
     if sum(s.n_frames for s in sources) != len(poses):
         raise ValueError(f"{len(poses)} poses for sources of "
                          f"{sum(s.n_frames for s in sources)} frames")
