@@ -265,9 +265,9 @@ def stereo_pnp_covariance(T_match_query: np.ndarray, X: np.ndarray, kq: np.ndarr
     P[:, 0, 0], P[:, 0, 2] = fx / z, -fx * x / z**2
     P[:, 1, 1], P[:, 1, 2] = fy / z, -fy * y / z**2
     dY = np.zeros((n, 3, 6))  # dY / dxi for T_match_query @ Exp(xi): [Y]x, -I
-    dY[:, 0, 1], dY[:, 0, 2] = z, -y
-    dY[:, 1, 0], dY[:, 1, 2] = -z, x
-    dY[:, 2, 0], dY[:, 2, 1] = y, -x
+    dY[:, 0, 1], dY[:, 0, 2] = -z, y  # Y' = Exp(-xi) Y = Y + [Y]x w - v (odometry/pnp.py)
+    dY[:, 1, 0], dY[:, 1, 2] = z, -x
+    dY[:, 2, 0], dY[:, 2, 1] = -y, x
     dY[:, 0, 3] = dY[:, 1, 4] = dY[:, 2, 5] = -1.0
     B = P @ dY  # (n, 2, 6)
     Z = X[:, 2]

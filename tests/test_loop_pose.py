@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from odometry.geometry import se3_exp, se3_inverse, so3_log
+from odometry.geometry import se3_exp, se3_inverse, se3_log, so3_log
 from odometry.loop_config import LoopPoseConfig
 from odometry.loop_matching import epipolar_distance, orb_fundamental_matches, pose_fundamental
-from odometry.loop_pose import estimate_loop_pose, refine_with_icp
+from odometry.loop_pose import estimate_loop_pose, refine_with_icp, stereo_pnp_covariance
+from odometry.pnp import pnp_ransac_refine
 from odometry.types import LoopPose
 
 
@@ -322,3 +323,42 @@ def test_right_offset_must_be_two_or_three_finite_numbers(euroc):
             estimate_loop_pose(0, 1, kq, kq, euroc.calibration.K,
                                baseline_m=euroc.calibration.baseline_m, match_left=f1.left,
                                match_right=f1.right, right_offset_px=bad)
+
+
+def test_stereo_loop_covariance_matches_a_monte_carlo_of_the_pnp_pose():
+    """The stereo loop pose's covariance against the spread of PnP poses re-solved from
+    noisy stereo points (match: pixel and disparity noise) and noisy query pixels, at
+    KITTI-like intrinsics and loop depths. The rotation-translation correlation is large
+    here (ry-tx about -0.8); with the rotation Jacobian's sign flipped (a bug until
+    2026-12-24) the cross terms had the wrong sign and the true errors' mean chi2 was 47
+    instead of about 6, so PCM and the gate over-penalised true loops."""
+    rng = np.random.default_rng(0)
+    K = np.array([[718.0, 0, 607], [0, 718.0, 185], [0, 0, 1]])
+    baseline, sigma = 0.54, 0.5
+    T = se3_exp(np.r_[0.02, 0.15, 0.01, 1.0, 0.1, -4.0])  # T_match_query
+    Xm = np.c_[rng.uniform(-12, 12, 120), rng.uniform(-3, 2, 120), rng.uniform(6, 35, 120)]
+    Xq = (se3_inverse(T) @ np.c_[Xm, np.ones(len(Xm))].T).T[:, :3]
+    keep = Xq[:, 2] > 2
+    Xm, Xq = Xm[keep], Xq[keep]
+
+    def project(P):
+        return (K @ (P / P[:, 2:]).T).T[:, :2]
+
+    um, uq, dm = project(Xm), project(Xq), K[0, 0] * baseline / Xm[:, 2]
+    errors = []
+    for trial in range(150):
+        u = um + rng.normal(0, sigma, um.shape)
+        Z = K[0, 0] * baseline / (dm + rng.normal(0, np.sqrt(2) * sigma, len(dm)))
+        X = np.c_[(u[:, 0] - K[0, 2]) * Z / K[0, 0], (u[:, 1] - K[1, 2]) * Z / K[1, 1], Z]
+        q = uq + rng.normal(0, sigma, uq.shape)
+        res = pnp_ransac_refine(X, q, K, reproj_threshold_px=3.0, ransac_iterations=200,
+                                min_inliers=10, seed=trial)
+        errors.append(se3_log(se3_inverse(T) @ res.T))
+    errors = np.array(errors)
+    C = stereo_pnp_covariance(T, Xm, uq, K, baseline, sigma, np.sqrt(2) * sigma)
+    chi2 = np.einsum("ni,ij,nj->n", errors, np.linalg.inv(C), errors)
+    assert 4.0 < chi2.mean() < 9.0, chi2.mean()  # 6 for a calibrated 6-dof covariance
+    emp = np.cov(errors.T)
+    corr = emp[1, 3] / np.sqrt(emp[1, 1] * emp[3, 3])
+    pred = C[1, 3] / np.sqrt(C[1, 1] * C[3, 3])
+    assert corr < -0.6 and abs(pred - corr) < 0.2, (corr, pred)
