@@ -43,7 +43,11 @@ def drift_summary(result: PipelineResult) -> dict:
             out[f"ate_{name}_m"] = ate(poses, gt, align="none").rmse
             out["ate_alignment"] = "none"
         if path_distances(gt)[-1] >= 100.0:
-            seg = kitti_segment_errors(poses, gt)
+            try:
+                seg = kitti_segment_errors(poses, gt)
+            except ValueError as exc:  # a path of 100 m to the centimetre holds no segment
+                log.warning("no KITTI segment errors: %s", exc)
+                continue
             out[f"t_rel_{name}_percent"] = seg.t_rel_percent
             out[f"r_rel_{name}_deg_per_100m"] = seg.r_rel_deg_per_100m
     return out

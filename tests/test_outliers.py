@@ -166,6 +166,18 @@ def test_gnc_recheck_removes_a_wrong_loop_admitted_without_defence():
     assert err_before > 5.0 and err_after < 0.02, (err_before, err_after)
 
 
+def test_gnc_recheck_sees_a_loop_still_queued():
+    """A wrong loop added after the last update waits in the loop batch; the re-check
+    flushes it first (it used to check the graph without it, and the loop went in after)."""
+    graph, _ = gnc_scene(with_wrong=False)
+    wrong = make_loop(compose_steps(circle_steps(330, radius=50.0)), 330, 16,
+                      np.random.default_rng(4))
+    graph.add_loop(200, 50, wrong, LOOP_COV)  # no update(): queued
+    wrong_id = next(r.loop_id for r in graph.loops() if r.query_index == 200)
+    assert graph.recheck_gnc() == [wrong_id]
+    assert graph.loops()[wrong_id].status == "rejected"
+
+
 @pytest.mark.parametrize("bad", [np.full((6, 6), np.nan), -np.eye(6), np.eye(5)])
 def test_bad_loop_covariance_is_rejected_with_a_clear_error(bad):
     graph = PoseGraph()

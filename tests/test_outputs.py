@@ -225,3 +225,20 @@ def test_demo_quiet_prints_nothing_and_still_writes(synthetic_small, tmp_path, m
     assert json.loads((out / "summary.json").read_text())["n_frames"] == 30
     res = CliRunner().invoke(app, ["demo", "--out", str(out), "--overwrite"])
     assert res.exit_code == 0 and "ATE corrected" in res.output
+
+
+def test_drift_summary_on_a_path_of_exactly_100_m():
+    """KITTI segments need more than 100 m of path: at 100.0 m there is none, and the run's
+    outputs used to stop on the ValueError before summary.json was written."""
+    from types import SimpleNamespace
+
+    from odometry.geometry import se3_exp
+    from slam.outputs import drift_summary
+
+    poses = [np.eye(4)]
+    for k in range(100):  # 50 x 1 m along x, then 50 x 1 m along z: 100.0 m
+        poses.append(poses[-1] @ se3_exp([0, 0, 0, 1.0, 0, 0] if k < 50 else [0, 0, 0, 0, 0, 1.0]))
+    gt = np.stack(poses)
+    out = drift_summary(SimpleNamespace(gt_poses=gt, odometry_poses=gt, corrected_poses=gt))
+    assert out["ate_odometry_m"] == pytest.approx(0.0, abs=1e-9)
+    assert "t_rel_odometry_percent" not in out

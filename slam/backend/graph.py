@@ -170,6 +170,8 @@ class PoseGraph:
             if not (self._loop_queue or self._remove):
                 break
             self._push(with_loops=True)
+        else:  # the third round's push is converged too, not left one step short
+            self._converge()
 
     def iterate(self, n: int, force: bool = True) -> None:
         """n extra iSAM2 iterations (no new factors); force: relinearize despite the skip."""
@@ -238,6 +240,7 @@ class PoseGraph:
     def optimize(self, max_iterations: int = 100) -> tuple[gtsam.Values, float]:
         """Batch Levenberg-Marquardt over the active factors from the iSAM2 estimate;
         returns (values, final cost). The online iSAM2 state is left as it is."""
+        self.update(force=True)  # queued loops into the factors first
         graph = self.factor_graph()
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(max_iterations)
@@ -249,6 +252,7 @@ class PoseGraph:
     def recheck_gnc(self) -> list[int]:
         """GNC re-check over the batch graph (base noise models); removes accepted loops whose
         weight drops below the threshold and returns their ids."""
+        self.update(force=True)  # queued loops are checked too, against a current estimate
         graph, slots, ids = gtsam.NonlinearFactorGraph(), [], []
         for fi, (_, base) in enumerate(self._factors):
             if fi in self._removed:
