@@ -166,8 +166,9 @@ class TemporalConfig(_Strict):
 
     beta: int = Field(2, ge=1, description="queries in the chain, this one included")
     tolerance_frames: int = Field(
-        5, ge=0, description="|match_k - match_(k-1)| allowed between consecutive queries "
-        "(chosen on select; preset `angled-revisits`: 20, for revisits seen at an angle, "
+        5, ge=0, description="map frames allowed between consecutive queries' matches (the "
+        "matches' ranks in id order, so keyframe ids need not be consecutive; "
+        "chosen on select; preset `angled-revisits`: 20, for revisits seen at an angle, "
         "loopclosure/splits.py SELECTIONS)"
     )
 

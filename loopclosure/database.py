@@ -17,6 +17,7 @@ whose local pass was deferred.
 
 from __future__ import annotations
 
+import bisect
 import copy
 import json
 import logging
@@ -70,6 +71,7 @@ class PlaceDatabase:
         self._configure_index()
         self._fifo: deque[tuple[int, np.ndarray, float | None]] = deque()
         self._labels: set[int] = set()  # live frames in the graph
+        self._order: list[int] = []  # every frame's id, sorted (`rank`)
         self.store = LocalStore(config.store, local_dim)
         self._reservoir = np.zeros((config.lazy.reservoir, self.dim), np.float32)
         self._seen = 0  # frames offered to the reservoir (algorithm R, seeded)
@@ -110,6 +112,12 @@ class PlaceDatabase:
         if local is not None:
             self.store.put(int(index), local)
         self._fifo.append((int(index), vec, None if timestamp is None else float(timestamp)))
+        bisect.insort(self._order, int(index))
+
+    def rank(self, index: int) -> int:
+        """Frames of the database with a smaller id: the frame count the temporal check's
+        tolerance is in, so keyframe ids 0, 10, 20 ... are adjacent places as 0, 1, 2 are."""
+        return bisect.bisect_left(self._order, int(index))
 
     def has_local(self, index: int) -> bool:
         return int(index) in self.store
@@ -222,6 +230,7 @@ class PlaceDatabase:
             self._labels.discard(index)
         self._fifo = deque(e for e in self._fifo if e[0] != index)
         self.store.remove(index)
+        del self._order[bisect.bisect_left(self._order, index)]
 
     def local(self, index: int) -> LocalFeatures:
         return self.store.get(index)
@@ -275,6 +284,7 @@ class PlaceDatabase:
         )
         db._labels = ({int(i) for i in arrays["labels"]} if "labels" in arrays
                       else {int(i) for i in db._index.get_ids_list()})
+        db._order = sorted(db._labels | {i for i, _, _ in db._fifo})
         db.store.from_arrays(arrays)
         if "reservoir" in arrays and arrays["reservoir"].shape == db._reservoir.shape:
             db._reservoir = arrays["reservoir"].astype(np.float32)

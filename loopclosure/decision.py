@@ -9,6 +9,8 @@ beta - 1 queries just before it were all verified and each match lies within
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from loopclosure.acceptance import keypoint_extent, log10_nfa, pair_inlier_cells
@@ -76,10 +78,13 @@ def rule_threshold(config: DetectorConfig) -> float:
 
 def decide(config: DetectorConfig, history: list[tuple[int, int]], index, hits, candidates,
            best, ver, match_kp, local, temporal: bool = True, image_size=None,
-           tau: int | None = None) -> tuple[LoopResult, tuple[int, int]]:
+           tau: int | None = None, rank: Callable[[int], int] | None = None,
+           ) -> tuple[LoopResult, tuple[int, int]]:
     """(LoopResult, (index, match or -1)) of one query; image_size (W, H) of the query image
     for the nfa rule (default: its keypoints' extent); tau: the query's own threshold (the
-    relative rule), default the configured one."""
+    relative rule), default the configured one; rank: a frame id's position among the map's
+    frames (`PlaceDatabase.rank`), which the temporal tolerance counts (default: the id)."""
+    rank = rank or int
     tau = config.inlier_floor() if tau is None else tau
     beta = config.temporal.beta if temporal else 1
     tol = config.temporal.tolerance_frames
@@ -109,6 +114,7 @@ def decide(config: DetectorConfig, history: list[tuple[int, int]], index, hits, 
     result.match_index, result.similarity = best.index, best.similarity
     result.n_inliers = best.n_inliers
     result.n_inlier_cells = cells
+    result.match_rank = rank(best.index)
     _fill_geometry(result, ver, match_kp, local)
     if not verified:
         result.reason = why_not
@@ -117,7 +123,7 @@ def decide(config: DetectorConfig, history: list[tuple[int, int]], index, hits, 
         result.reason = f"temporal check pending (needs {beta} consecutive verified queries)"
         return result, entry
     matches = [m for _, m in chain] + [best.index]
-    if np.any(np.abs(np.diff(matches)) > tol):
+    if np.any(np.abs(np.diff([rank(m) for m in matches])) > tol):
         result.reason = f"temporally inconsistent (matches {matches}, tolerance {tol})"
         return result, entry
     result.accepted = True

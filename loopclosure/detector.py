@@ -157,7 +157,10 @@ class LoopDetector:
         return self._db
 
     def _check_new_frame(self, index: int, timestamp: float | None) -> float | None:
-        """Validate a frame to insert: unused index, timestamps all-or-none, non-decreasing."""
+        """Validate a frame to insert: an unused id in 0..2^63-1 (hnswlib labels are
+        unsigned), timestamps all-or-none, non-decreasing."""
+        if not 0 <= index < 2**63:
+            raise ValueError(f"frame id {index} is outside 0..2^63-1")
         if (self._db is not None and index in self._db) or index in self._pending:
             raise ValueError(f"frame {index} is already in the detector's map")
         if self._timed is not None and self._timed != (timestamp is not None):
@@ -242,7 +245,7 @@ class LoopDetector:
                          exclude=exclude)
         self._deferred_now = set()
         candidates, best, ver, match_kp = self._verify(db, local, hits, timings)
-        result, _ = self._decide(-1, hits, candidates, best, ver, match_kp, local,
+        result, _ = self._decide(db, -1, hits, candidates, best, ver, match_kp, local,
                                  temporal=False, image_size=image_size)
         timings["total"] = (time.perf_counter() - t_start) * 1e3
         result.timings_ms = timings
@@ -350,8 +353,8 @@ class LoopDetector:
                    if self.config.acceptance.rule == "relative" else None)
             candidates, best, ver, match_kp = self._verify(db, local, hits, timings, tau)
             size = None if image is None else (int(image.shape[1]), int(image.shape[0]))
-            result, entry = self._decide(index, hits, candidates, best, ver, match_kp, local,
-                                         image_size=size, tau=tau)
+            result, entry = self._decide(db, index, hits, candidates, best, ver, match_kp,
+                                         local, image_size=size, tau=tau)
             result.reference_inliers, result.tau = k_ref, tau
             result.deferred = sorted(self._deferred_now)
             t3 = time.perf_counter()
@@ -466,9 +469,10 @@ class LoopDetector:
             timings["match"] += (time.perf_counter() - t) * 1e3  # reading the store counts
         return verification_walk(self.config, local, stored, timings, tau)
 
-    def _decide(self, index, hits, candidates, best, ver, match_kp, local,
+    def _decide(self, db: PlaceDatabase, index, hits, candidates, best, ver, match_kp, local,
                 temporal: bool = True, image_size=None,
                 tau: int | None = None) -> tuple[LoopResult, tuple[int, int]]:
-        """Acceptance rule and temporal check (`loopclosure.decision`)."""
+        """Acceptance rule and temporal check (`loopclosure.decision`; its tolerance counts
+        the map's frames, `db.rank`, not id differences)."""
         return decide(self.config, list(self._history), index, hits, candidates, best, ver,
-                      match_kp, local, temporal, image_size, tau)
+                      match_kp, local, temporal, image_size, tau, rank=db.rank)

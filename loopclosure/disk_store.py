@@ -6,6 +6,7 @@ Files in the folder:
   float16 (N,)), never rewritten;
 - `local.index`: one 24-byte entry per put or remove: frame id int64, data offset int64,
   count int32 (-1: removed), CRC-32 of the record's bytes uint32;
+- `local.lock`: held (flock) while a store has the folder open: one store per folder;
 - `local.commit`: two 32-byte slots (sequence, index entries, data bytes, CRC-32), written in
   turn. A put writes its data and index entry first, then (after fsync when `fsync`) the
   other slot; a reader takes the valid slot with the higher sequence, so a crash at any
@@ -18,6 +19,7 @@ RAM: about 100 B per frame (the id -> entry map and the entry arrays).
 
 from __future__ import annotations
 
+import fcntl
 import mmap
 import os
 import struct
@@ -34,6 +36,21 @@ class StoreCorrupt(ValueError):
     """A record's bytes do not match the CRC its index entry recorded."""
 
 
+def _lock_folder(folder: Path) -> int:
+    """An exclusive lock on `folder/local.lock` (its descriptor): a second store on the
+    folder, e.g. a map loaded while the detector that saved it still runs, would truncate
+    the files under the first one's memory map (wrong records, or SIGBUS)."""
+    fd = os.open(folder / "local.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise ValueError(f"{folder}: this local-feature store is open in another detector (this "
+                         "process or another); give the second one its own store.folder, or "
+                         "close the first") from None
+    return fd
+
+
 class DiskStore:
     """Encoded (kp_q, desc_q, scores) records by frame id, on disk; see the module doc."""
 
@@ -42,6 +59,7 @@ class DiskStore:
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.dim, self.desc_dtype, self.fsync = int(dim), np.dtype(desc_dtype), bool(fsync)
+        self._lock = _lock_folder(self.folder)  # before anything is truncated
         paths = [self.folder / n for n in ("local.data", "local.index", "local.commit")]
         flags = os.O_RDWR | os.O_CREAT | (0 if reopen else os.O_TRUNC)
         self._data, self._index, self._commit = (os.open(p, flags, 0o644) for p in paths)
@@ -146,9 +164,9 @@ class DiskStore:
         if self._map is not None:
             self._map.close()
             self._map = None
-        for fd in (self._data, self._index, self._commit):
-            os.close(fd)
-        self._data = self._index = self._commit = -1
+        for fd in (self._data, self._index, self._commit, self._lock):
+            os.close(fd)  # the lock goes with its descriptor
+        self._data = self._index = self._commit = self._lock = -1
 
     def __del__(self) -> None:
         if getattr(self, "_commit", -1) >= 0:

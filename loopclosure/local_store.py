@@ -21,6 +21,7 @@ from loopclosure.types import LocalFeatures
 
 _KP_SCALE = 2.0
 _KP_MAX = 65535 / _KP_SCALE
+UNIT_NORM_TOL = 1e-3  # |norm - 1| allowed of a stored local descriptor (float32 rounding)
 
 
 
@@ -68,6 +69,12 @@ class LocalStore:
             raise ValueError("local features contain NaN/inf values")
         if n and (kp.min() < -1.0 or kp.max() > _KP_MAX):
             raise ValueError(f"keypoints outside -1..{_KP_MAX} px cannot be stored")
+        norms = np.linalg.norm(desc, axis=1)
+        off = np.flatnonzero(np.abs(norms - 1.0) > UNIT_NORM_TOL)
+        if off.size:  # raw (e.g. SIFT) values would saturate the int8 codes: no match, no error
+            raise ValueError(f"local descriptors must be L2-normalised: row {off[0]} has norm "
+                             f"{norms[off[0]]:.4g} ({off.size} of {n} rows off by more than "
+                             f"{UNIT_NORM_TOL:g})")
         return kp, desc, scores
 
     def encode(self, local: LocalFeatures) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

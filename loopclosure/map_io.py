@@ -107,6 +107,12 @@ def load_detector(folder: str | Path, extractor=None, image_provider=None):
         for i, e, n in zip(state["cache_ids"], ends, state["cache_sizes"], strict=True):
             detector.image_cache.restore(int(i), raw[e - n:e])
     # with an image_provider the deferred frames come from it (checked by their CRCs)
+    missing = sorted(i for i in detector._pending
+                     if detector.image_cache is not None and i not in detector.image_cache)
+    if missing:
+        raise MapError(f"{folder}: {len(missing)} deferred frames (e.g. {missing[0]}) have "
+                       "no cached image: the map was saved with an image_provider, so load it "
+                       "with one (LoopDetector.load(..., image_provider=...))")
     timed = int(state["timed"])
     detector._timed = None if timed < 0 else bool(timed)
     last = float(state["last_time"])

@@ -57,7 +57,9 @@ class LoopResult:
     reference_inliers / tau: the relative acceptance rule's same-place reference and the
     threshold the query was held to (None under the other rules);
     n_inlier_cells: grid cells holding one of the match's inliers, the smaller count of the
-    two images (the coverage rule's score, loopclosure/acceptance.py; 0 without a match).
+    two images (the coverage rule's score, loopclosure/acceptance.py; 0 without a match);
+    match_rank: the match's position among the map's frames in id order when it was decided
+    (what the temporal tolerance counts: keyframe ids need not be consecutive), or None.
     """
 
     query_index: int
@@ -77,6 +79,7 @@ class LoopResult:
     reference_inliers: int | None = None
     tau: int | None = None
     n_inlier_cells: int = 0
+    match_rank: int | None = None
 
 
 @dataclass

@@ -185,6 +185,10 @@ def evaluate_results(
     """
     q = np.array([r.query_index for r in results], np.int64)
     m = np.array([-1 if r.match_index is None else r.match_index for r in results], np.int64)
+    # the temporal rule on the matches' ranks among the map's frames, as the detector ran it
+    m_rank = np.array([-1 if r.match_index is None else
+                       r.match_index if r.match_rank is None else r.match_rank
+                       for r in results], np.int64)
     inl = np.array([r.n_inliers for r in results], np.float64)
     acc = np.array([r.accepted for r in results], bool)
     out = {"n_queries": int(q.size), "n_detections": int(acc.sum())}
@@ -192,7 +196,7 @@ def evaluate_results(
         return out
     tol = gt_tolerance_frames
     cells = np.array([r.n_inlier_cells for r in results], np.float64)
-    scores = temporal_scores(q, m, rule_score(config, inl, cells), config.temporal.beta,
+    scores = temporal_scores(q, m_rank, rule_score(config, inl, cells), config.temporal.beta,
                              config.temporal.tolerance_frames)
     keep = np.isfinite(scores)
     curve = precision_recall_curve(q[keep], m[keep], scores[keep], gt, tol, processed=q)

@@ -127,6 +127,46 @@ def test_add_only_and_remove(frames):
         det.remove(50)
 
 
+def test_keyframe_ids_need_not_be_consecutive(frames, straight):
+    """A SLAM system's keyframe ids 1000, 1010, ...: the temporal check counts map frames,
+    not id differences, so every decision equals the run with ids 0, 1, 2 (the tolerance of
+    5 used to read as half a keyframe, and no loop was ever accepted); ids outside 0..2^63-1
+    (hnswlib's labels are unsigned) are refused before anything changes."""
+    det = _detector(frames)
+    spaced = [det.process(_image(i), 1000 + 10 * i) for i in range(len(frames))]
+    mapped = [(r.query_index, None if r.match_index is None else 1000 + 10 * r.match_index,
+               r.n_inliers, r.accepted) for r in straight_results(frames)]
+    assert [(r.query_index, r.match_index, r.n_inliers, r.accepted) for r in spaced] == [
+        (1000 + 10 * q, m, n, a) for q, m, n, a in mapped]
+    assert sum(r.accepted for r in spaced) >= 30
+    assert all(r.match_rank == (r.match_index - 1000) // 10 for r in spaced if r.accepted)
+    for bad in (-4, 2**63):
+        with pytest.raises(ValueError, match="outside 0..2"):
+            det.add_features(*frames[0], bad)
+    assert len(det.database) + len(det.database.fifo_ids) == len(frames)
+
+
+def straight_results(frames):
+    det = _detector(frames)
+    return [det.process(_image(i), i) for i in range(len(frames))]
+
+
+def test_unnormalised_local_descriptors_are_refused(frames):
+    """Raw descriptor values (e.g. SIFT's 0..255) would saturate the int8 store and match
+    nothing without an error."""
+    from loopclosure.types import LocalFeatures
+
+    det = _detector(frames)
+    g, local = frames[0]
+    raw = LocalFeatures(keypoints=local.keypoints, descriptors=local.descriptors * 200,
+                        scores=local.scores)
+    with pytest.raises(ValueError, match="L2-normalised"):
+        det.add_features(g, raw, 0)
+    det.add_features(g, local, 0)
+    with pytest.raises(ValueError, match="L2-normalised"):
+        det.query_features(g, raw)
+
+
 def test_window_in_seconds_from_timestamps(frames):
     """Irregular times (10 Hz, then 2 Hz, then 10 Hz): a candidate is always >= psi = 6 s
     older than its query by the frames' own times, and older frames do become candidates."""

@@ -131,3 +131,20 @@ def test_a_killed_writer_leaves_every_committed_frame_readable(tmp_path):
     for i in ids:
         store.get(i)  # every committed record passes its CRC
     store.close()
+
+
+def test_one_store_per_folder(tmp_path):
+    """A second store on an open folder (e.g. a map loaded while the detector that saved it
+    still runs) is refused before it truncates the first one's files under its memory map
+    (which read wrong records, or died of SIGBUS); once the first closes, it opens."""
+    folder = tmp_path / "s"
+    first = LocalStore(StoreConfig(folder=folder))
+    first.put(0, _local(0))
+    with pytest.raises(ValueError, match="open in another detector"):
+        LocalStore(StoreConfig(folder=folder))
+    assert _same(first.get(0), LocalStore(StoreConfig()).decode(
+        *LocalStore(StoreConfig()).encode(_local(0))))  # untouched
+    first.close()
+    again = LocalStore(StoreConfig(folder=folder), reopen=True)
+    assert again.ids() == [0]
+    again.close()

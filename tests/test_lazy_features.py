@@ -261,3 +261,21 @@ def test_lazy_equals_eager_on_kitti_snippets(cnn):
           f"lazy {calls_l} ({counts_l})")
     assert acc_l == acc_e and ver_l == ver_e and len(ver_e) >= 2
     assert calls_l == counts_l.passes <= calls_e
+
+
+def test_lazy_map_saved_with_a_provider_needs_one_to_load(corridor_frames, tmp_path):
+    """Its deferred frames' pixels come from the provider, not the map: loaded without one,
+    the first query needing them used to fail with a bare KeyError."""
+    from loopclosure.map_io import MapError
+
+    det = LoopDetector(DetectorConfig.model_validate({"psi_s": 6.0, "local_features": "lazy"}),
+                       fps=10.0, extractor=Lookup(corridor_frames), image_provider=_image)
+    for i in range(40):
+        det.process(_image(i), i)
+    assert det.counts.pending > 0  # not vacuous: frames wait for their local pass
+    det.save(tmp_path / "map")
+    with pytest.raises(MapError, match="load it with one"):
+        LoopDetector.load(tmp_path / "map", extractor=Lookup(corridor_frames))
+    again = LoopDetector.load(tmp_path / "map", extractor=Lookup(corridor_frames),
+                              image_provider=_image)
+    assert again.counts.pending == det.counts.pending
