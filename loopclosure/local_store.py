@@ -24,7 +24,6 @@ _KP_MAX = 65535 / _KP_SCALE
 UNIT_NORM_TOL = 1e-3  # |norm - 1| allowed of a stored local descriptor (float32 rounding)
 
 
-
 class LocalStore:
     """Compact local features of past frames, in memory or in an append-only file on disk."""
 
