@@ -110,9 +110,12 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     w = so3_log(R)
     th = np.linalg.norm(w, axis=1)
     W = skew(w)
-    small = th < 1e-6
-    ths = np.where(small, 1.0, th)
-    c = np.where(small, 1.0 / 12.0, (1 - ths * np.sin(ths) / (2 * (1 - np.cos(ths)))) / ths**2)
+    # c = (1 - (th/2) cot(th/2)) / th^2; its series below 1e-3 rad, where the closed form
+    # cancels (with 1 - cos th it lost mm over 17 m at th = 1e-6)
+    small = th < 1e-3
+    half = np.where(small, 1.0, th) / 2
+    c = np.where(small, 1.0 / 12.0 + th**2 / 720.0,
+                 (1 - half * np.cos(half) / np.sin(half)) / (2 * half) ** 2)
     Vinv = np.eye(3) - 0.5 * W + c[:, None, None] * (W @ W)
     rho = (Vinv @ t[:, :, None])[:, :, 0]
     return np.concatenate([w, rho], axis=1).reshape(shape + (6,))

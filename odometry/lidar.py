@@ -257,6 +257,8 @@ class LidarOdometry:
         self._lidar_poses: list[np.ndarray] = []
         self._prev_scan: np.ndarray | None = None
         self._prev_frame: np.ndarray | None = None
+        self._scan_pose = np.eye(4)  # kiss-icp pose of _prev_scan / _prev_frame (a dropped
+        # scan's fallback moves last_pose on, not them)
 
     @property
     def poses(self) -> np.ndarray:
@@ -314,6 +316,7 @@ class LidarOdometry:
         self._lidar_poses.append(pose)
         # Covariance target: the scan at map resolution (kiss-icp's voxel_size / 2 grid).
         prev_scan, self._prev_scan = self._prev_scan, np.asarray(self._kiss.voxelize(frame)[1])
+        scan_pose, self._scan_pose = self._scan_pose, pose
         self._prev_frame = frame
         timings = {"register": 1e3 * (t_reg - t0)}
         if first or prev_scan is None:
@@ -323,7 +326,8 @@ class LidarOdometry:
         T_l = np.linalg.inv(prev_pose) @ pose
         gate = 3.0 * self._kiss.adaptive_threshold.get_threshold()
         c = self.config
-        ic = icp_covariance(np.asarray(source), prev_scan, T_l, gate, c.min_residual_sigma,
+        ic = icp_covariance(np.asarray(source), prev_scan, np.linalg.inv(scan_pose) @ pose,
+                            gate, c.min_residual_sigma,
                             c.covariance_inflation,
                             prior_sigma=(c.fallback_sigma_rot, c.fallback_sigma_trans))
         n_corr = ic.n_correspondences
@@ -371,10 +375,12 @@ class LidarOdometry:
         frame = kiss.preprocessor.preprocess(xyz, stamps, kiss.last_delta)
         source, frame_downsample = kiss.voxelize(frame)
         voxel = 0.5 * kiss.config.mapping.voxel_size
-        fit = align_scans(frame, self._prev_frame, kiss.last_delta, voxel=voxel,
-                          max_distance=self.config.initial_threshold)
         guess = kiss.last_pose @ kiss.last_delta
-        new_pose = kiss.last_pose @ fit.T
+        # against the previous scan from the pose it was taken at (after a dropped scan,
+        # last_pose is a guess one step further on)
+        fit = align_scans(frame, self._prev_frame, np.linalg.inv(self._scan_pose) @ guess,
+                          voxel=voxel, max_distance=self.config.initial_threshold)
+        new_pose = self._scan_pose @ fit.T
         # kiss-icp's own update step (KissICP.register_frame) with the bootstrap pose.
         kiss.adaptive_threshold.update_model_deviation(np.linalg.inv(guess) @ new_pose)
         kiss.local_map.update(frame_downsample, new_pose)

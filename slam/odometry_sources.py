@@ -136,6 +136,9 @@ class LidarSource:
     kind = "lidar"
 
     def __init__(self, sequence: Sequence, config=None):
+        if getattr(sequence, "lidar_files", ()) is None:  # a file layout without any scan
+            raise ValueError(f"{sequence.name}: --odometry lidar needs LiDAR scans and the "
+                             "dataset has none (KITTI: SEQ/velodyne/NNNNNN.bin)")
         self._sequence, self._config = sequence, config
         self._lo = self._fresh()
         self._n, self._last = 0, np.eye(4)
@@ -166,9 +169,10 @@ class LidarSource:
                              f"{np.abs(self._last - last).max():.2e}); the scans changed?")
 
     def step(self, frame: Frame) -> OdometryStep:
-        if frame.lidar is None:
-            raise ValueError(f"frame {frame.index}: LiDAR odometry needs a scan")
-        out = self._lo.step(frame.lidar, frame.index)
+        if frame.lidar is None:  # a missing scan (the loaders allow it): the empty-scan
+            log.warning("frame %d: no LiDAR scan", frame.index)  # fallback, ok=False
+        scan = np.zeros((0, 3)) if frame.lidar is None else frame.lidar
+        out = self._lo.step(scan, frame.index)
         self._n, self._last = frame.index + 1, np.asarray(out.T_prev_curr, np.float64)
         return out
 

@@ -102,3 +102,20 @@ def test_shape_errors_name_the_function():
         se3_exp(np.zeros(5))
     with pytest.raises(ValueError, match="skew"):
         skew(np.zeros((4, 2)))
+
+
+def test_se3_log_is_accurate_at_small_rotations():
+    """Against the matrix exponential: at 1e-6 rad and 17 m the closed form with 1 - cos
+    lost 2.9 mm; the series below 1e-3 rad keeps it to 1e-12."""
+    from scipy.linalg import expm
+
+    from odometry.geometry import se3_log, skew
+
+    rng = np.random.default_rng(1)
+    for th in (1e-7, 1e-6, 3e-5, 9e-4, 1.1e-3, 0.3, 3.0):
+        for _ in range(20):
+            axis = rng.normal(size=3)
+            xi = np.r_[axis / np.linalg.norm(axis) * th, rng.normal(size=3) * 10]
+            M = np.zeros((4, 4))
+            M[:3, :3], M[:3, 3] = skew(xi[:3]), xi[3:]
+            np.testing.assert_allclose(se3_log(expm(M)), xi, atol=1e-10, rtol=0)

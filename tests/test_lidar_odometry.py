@@ -226,3 +226,51 @@ def test_voxel_centroids_equal_the_rowwise_unique_exactly():
     wide = np.vstack([cloud[:1000], cloud[:10] + [2.0**22, 0, 0]])
     assert np.array_equal(voxel_centroids(wide, 0.5), _voxel_centroids_rowwise(wide, 0.5))
     assert voxel_centroids(np.zeros((0, 3)), 0.5).shape == (0, 3)
+
+
+def test_a_dropped_scan_early_on_costs_no_drift(kaist03):
+    """Scan 2 empty (constant-velocity fallback): the next, bootstrap, step registers against
+    scan 1 from the pose scan 1 was taken at. It used to start from the fallback's guess and
+    add that guess on top, a whole extra step (2.38 m for 1.21 m, ok=True, sigma 4 cm), and
+    the position error went from 0.1 to 0.9 m for good. Scan 5 empty: step 6's covariance
+    uses the motion from scan 4, not from the guess (its sigma was 3-4x too large)."""
+    scans, gt = kaist03
+    G = se3_inverse(gt[0]) @ gt[:9]
+
+    def run(drop):
+        odo = LidarOdometry(CFG)
+        steps = [odo.step(s[:0] if i == drop else s, i) for i, s in enumerate(scans[:9])]
+        err = np.linalg.norm(np.stack(odo.poses)[:, :3, 3] - G[:, :3, 3], axis=1)
+        return steps, err
+
+    clean, err_clean = run(None)
+    steps, err = run(2)
+    assert not steps[2].ok and steps[3].ok
+    assert np.all(err[3:] < err_clean[3:] + 0.05), (err, err_clean)
+    steps, _ = run(5)
+    sigma = [np.sqrt(np.diag(s.covariance)[3:]) for s in (clean[6], steps[6])]
+    assert np.all(sigma[1] < 1.5 * sigma[0]), sigma
+
+
+def test_a_missing_scan_is_a_flagged_frame_and_no_scans_at_all_an_error(tmp_path):
+    """The KITTI loader allows frames without a scan (lidar=None): LiDAR odometry takes its
+    empty-scan fallback there (ok=False) instead of stopping the run; a dataset without any
+    scan is refused when the source is built, naming it."""
+    import shutil
+
+    from dataset_builders import write_kitti_tree
+
+    from slam.datasets import load_sequence
+    from slam.odometry_sources import LidarSource
+
+    write_kitti_tree(tmp_path / "a", n=3)
+    (tmp_path / "a" / "sequences" / "00" / "velodyne" / "000002.bin").unlink()
+    seq = load_sequence("kitti", tmp_path / "a")
+    assert seq[2].lidar is None
+    source = LidarSource(seq)
+    steps = [source.step(seq[i]) for i in range(3)]
+    assert not steps[2].ok and "empty scan" in steps[2].reason
+    write_kitti_tree(tmp_path / "b", n=3)
+    shutil.rmtree(tmp_path / "b" / "sequences" / "00" / "velodyne")
+    with pytest.raises(ValueError, match="needs LiDAR scans and the dataset has none"):
+        LidarSource(load_sequence("kitti", tmp_path / "b"))
