@@ -39,6 +39,7 @@ from odometry.stereo import check_image, detect_corners, track_klt
 from odometry.types import OdometryStep
 
 log = logging.getLogger(__name__)
+NO_PARALLAX = "no parallax"  # the failure a stopped camera gives (see _fail)
 
 
 def _fundamental(T_prev_curr: np.ndarray, Kinv: np.ndarray) -> np.ndarray:
@@ -219,7 +220,7 @@ class MonoOdometry:
                       retry[1])
         if isinstance(result, OdometryStep):
             return result
-        step = self._fail(index, result[0], t0, s_step)
+        step = self._fail(index, result[0], t0, s_step, still=result[0].startswith(NO_PARALLAX))
         if result[1]:
             self._spare = (img.copy(), index)
         return step
@@ -239,7 +240,7 @@ class MonoOdometry:
             return f"too few tracks: {len(p0)} < {cfg.min_inliers}", True
         flow = float(np.median(np.linalg.norm(p1 - p0, axis=1)))
         if flow < cfg.min_parallax_px:
-            return f"no parallax (median flow {flow:.2f} px)", False
+            return f"{NO_PARALLAX} (median flow {flow:.2f} px)", False
         t1 = time.perf_counter()
         cv2.setRNGSeed(tc.seed + index)
         E, mask = cv2.findEssentialMat(p0, p1, self.K, method=cv2.RANSAC,
@@ -316,8 +317,11 @@ class MonoOdometry:
         self._gap = 0
 
     def _fail(self, index: int, reason: str, t0: float, s_step: float,
-              keep_state: bool = False) -> OdometryStep:
-        """Flagged step: constant-velocity guess (rescaled) with the fallback covariance."""
+              keep_state: bool = False, still: bool = False) -> OdometryStep:
+        """Flagged step: constant-velocity guess (rescaled) with the fallback covariance.
+        `still`: the tracks hardly moved (no parallax), which bounds the rotation to about
+        the flow over f: no rotation, and under free scale no translation (a stopped camera
+        no longer goes on at its last speed and turn rate)."""
         cfg = self.config
         log.warning("mono VO frame %d: %s", index, reason)
         guess = np.eye(4)
@@ -326,10 +330,15 @@ class MonoOdometry:
             n = np.linalg.norm(guess[:3, 3])
             if n > 1e-9 and cfg.scale_source != "unit":
                 guess[:3, 3] *= s_step / n
+            if still:
+                guess[:3, :3] = np.eye(3)
+                if cfg.scale_source == "free":
+                    guess[:3, 3] = 0.0
             if not keep_state:
                 self._T_ref_last = self._T_ref_last @ guess
                 self._gap_scale += s_step
-                self._gap += 1
+                if not still:  # a still camera keeps its reference: nothing moved off it
+                    self._gap += 1
                 if self._gap >= cfg.max_gap_frames:
                     self._prev = None
         sig = np.r_[np.full(3, cfg.fallback_rot_sigma_rad), np.full(3, cfg.fallback_trans_sigma_m)]

@@ -239,3 +239,32 @@ def test_mono_lost_reference_reinitialises_on_the_failed_frame():
     again = resumed.step(lefts[11], 11, float(np.linalg.norm(gt[11][:3, 3] - gt[10][:3, 3])))
     assert again.reason == steps[11].reason
     np.testing.assert_array_equal(again.T_prev_curr, steps[11].T_prev_curr)
+
+
+@pytest.mark.parametrize("source", ["free", "gt_speed"])
+def test_mono_stopped_camera_stays_put(source):
+    """KITTI seq1 frames 0-10, then the camera stops: frame 10 twenty times more with sensor
+    noise. No parallax, so each step is flagged; the guess used to go on at the last speed
+    and turn rate (free scale: 20 units and 2.8 deg over the stop) and, after 5 such
+    frames, dropped the reference. Now it stays put and keeps the reference, and tracking
+    goes on when the camera moves again (frame 11)."""
+    K, _, gt, lefts, _ = load_kitti_snippet("seq1")
+    rng = np.random.default_rng(0)
+    stop = [np.clip(lefts[10] + rng.normal(0, 1, lefts[10].shape), 0, 255).astype(np.uint8)
+            for _ in range(20)]
+    frames = [*lefts[:11], *stop, lefts[11]]
+    vo = MonoOdometry(K, MonoVOConfig(scale_source=source))
+    poses = [np.eye(4)]
+    steps = []
+    for i, img in enumerate(frames):
+        k = min(i, 10) if i < 31 else 11  # the true frame shown
+        speed = None if i == 0 else (0.0 if 10 < i < 31 else
+                                     float(np.linalg.norm(gt[k, :3, 3] - gt[k - 1, :3, 3])))
+        steps.append(vo.step(img, i, scale=speed))
+        if i:
+            poses.append(poses[-1] @ steps[-1].T_prev_curr)
+    assert not any(s.ok for s in steps[11:31]) and steps[31].ok
+    moved = se3_inverse(poses[10]) @ poses[30]
+    assert np.linalg.norm(moved[:3, 3]) < 1e-9
+    assert np.degrees(np.linalg.norm(so3_log(moved[:3, :3]))) < 1e-9
+    assert "recovered" not in steps[31].reason  # the reference was kept through the stop
