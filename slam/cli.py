@@ -65,6 +65,8 @@ def _observer(viz: bool, viz_save: Path | None):
     """The rerun live-view factory for run_sequence, or None when neither option is set."""
     if not (viz or viz_save):
         return None
+    if viz_save is not None and viz_save.is_dir():  # before the run, not at its first frame
+        _fail(ValueError(f"--viz-save {viz_save} is a folder; give a file name (.rrd)"))
     from slam.viewer import rerun_observer
 
     try:
@@ -257,7 +259,10 @@ def relocalise(map_dir: Annotated[Path, typer.Argument(help="a session map (run 
     if json_out is not None:
         from slam.run_folder import atomic_write_text
 
-        atomic_write_text(json_out, json.dumps([a.to_dict() for a in answers], indent=2))
+        try:
+            atomic_write_text(json_out, json.dumps([a.to_dict() for a in answers], indent=2))
+        except OSError as exc:  # e.g. --json names a folder
+            _fail(exc)
 
 
 @app.command()
@@ -271,14 +276,24 @@ def synth(out: Annotated[Path, typer.Argument(help="output root (KITTI layout)")
           revisit_shift: Annotated[float, typer.Option(
               help="drive the same-direction revisit this many metres to the left of the "
               "first lap's lane (another lane)")] = 0.0,
+          overwrite: OverwriteOpt = False,
           quiet: QuietOpt = False) -> None:
     """Render the synthetic revisit town in the KITTI odometry layout (+ loops/00.npy)."""
+    import shutil
+
     from pydantic import ValidationError
 
+    from slam.datasets.base import DatasetError
     from slam.datasets.synthetic import SyntheticConfig, synth_command
 
     if out.exists() and not out.is_dir():
         _fail(ValueError(f"OUT {out} is a file, not a folder"))
+    seq_dir = out / "sequences" / "00"
+    if seq_dir.is_dir() and any(seq_dir.iterdir()):  # a world's frames would mix with these
+        if not overwrite:
+            _fail(ValueError(f"{seq_dir} already holds a sequence; give another OUT or "
+                             "--overwrite (which deletes it first)"))
+        shutil.rmtree(seq_dir)
     options = {"frames": "n_frames", "width": "width", "height": "height", "seed": "seed",
                "revisit-shift": "revisit_shift_m"}
     try:
@@ -289,8 +304,11 @@ def synth(out: Annotated[Path, typer.Argument(help="output root (KITTI layout)")
         _fail(ValueError("; ".join(
             (f"--{names.get(str(e['loc'][0]), e['loc'][0])} {e['input']!r}: " if e["loc"]
              else "") + e["msg"] for e in exc.errors())))
-    synth_command(out, frames=frames, seed=seed, width=width, height=height, lidar=lidar,
-                  photo_dir=photo_dir, progress=not quiet, revisit_shift_m=revisit_shift)
+    try:
+        synth_command(out, frames=frames, seed=seed, width=width, height=height, lidar=lidar,
+                      photo_dir=photo_dir, progress=not quiet, revisit_shift_m=revisit_shift)
+    except (DatasetError, OSError) as exc:  # e.g. a missing --photo-dir
+        _fail(exc)
 
 
 @app.command("eval")
@@ -304,11 +322,16 @@ def eval_command(
         est: Annotated[Path | None, typer.Option(
             "--est", help="estimated poses (instead of the second argument)")] = None,
         align: Annotated[str, typer.Option(help="se3 | sim3 | none")] = "se3",
+        ref_times: Annotated[Path | None, typer.Option(
+            "--ref-times", help="timestamps of a KITTI-format REF, one per line")] = None,
+        est_times: Annotated[Path | None, typer.Option(
+            "--est-times", help="timestamps of a KITTI-format EST, one per line")] = None,
         json_out: Annotated[Path | None, typer.Option(
             "--json", help="also write the figures as JSON (folders are created)")] = None,
         quiet: QuietOpt = False) -> None:
     """ATE (SE3/Sim3), RPE and KITTI segment errors of EST against REF (evo's order:
-    `fildslam eval REF EST`, or `--ref REF --est EST`)."""
+    `fildslam eval REF EST`, or `--ref REF --est EST`). A KITTI file and a TUM file, or
+    two files of different lengths, are paired by time: give the KITTI file's times."""
     from slam.datasets.base import DatasetError
     from slam.evaluate import evaluate_trajectory, format_table
 
@@ -326,7 +349,8 @@ def eval_command(
     if json_out is not None and json_out.is_dir():
         _fail(ValueError(f"--json {json_out} is a folder; give a file name"))
     try:
-        result = evaluate_trajectory(est, ref, align=align)
+        result = evaluate_trajectory(est, ref, align=align, est_times=est_times,
+                                     gt_times=ref_times)
     except (DatasetError, ValueError) as exc:
         _fail(exc)
     if not quiet:

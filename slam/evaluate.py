@@ -59,8 +59,8 @@ def associate(
         raise DatasetError(
             est_path,
             f"{p_est.shape[0]} poses but the ground truth {gt_path} has {p_gt.shape[0]}, and "
-            "without timestamps for both they cannot be associated (use TUM files or pass "
-            "timestamp files)",
+            "without timestamps for both they cannot be associated (use TUM files, or give "
+            "a KITTI file its times: `fildslam eval --ref-times` / `--est-times`)",
         )
     return p_est, p_gt, "index"
 
@@ -76,6 +76,13 @@ def evaluate_poses(est: np.ndarray, gt: np.ndarray, align: str = "se3") -> dict:
         res = ate(est, gt, align=mode)
         out["ate"][mode] = {**res.summary(), "scale": res.s}
     out["ate_rmse_m"] = out["ate"][align]["rmse"]
+    # sim3: the relative metrics too are of the estimate at the aligned scale (as evo's
+    # --correct_scale), or a monocular estimate's RPE and t_rel would measure its scale
+    scale = out["ate"]["sim3"]["scale"] if align == "sim3" else 1.0
+    out["relative_metrics_scale"] = scale
+    if scale != 1.0:
+        est = est.copy()
+        est[:, :3, 3] *= scale
     out["rpe"] = {}
     for key, delta, unit, kind in RPE_SETTINGS:
         try:
@@ -148,6 +155,9 @@ def format_table(result: dict) -> str:
     }
     for key, stats in result["rpe"].items():
         lines.append(row(names.get(key, key), stats))
+    if result.get("relative_metrics_scale", 1.0) != 1.0:
+        lines.append(f"(RPE and KITTI of the estimate scaled by s = "
+                     f"{result['relative_metrics_scale']:.4f}, the sim3 alignment's)")
     lines.append("")
     kitti = result["kitti"]
     if "skipped" in kitti:

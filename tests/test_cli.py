@@ -152,6 +152,15 @@ def test_synth_shows_progress(tmp_path):
     res = runner.invoke(app, ["synth", str(tmp_path / "q"), "--frames", "4", "--width", "64",
                               "--height", "32", "--no-lidar", "--quiet"])
     assert res.exit_code == 0 and "render" not in res.output
+    # a second world into the same OUT used to mix its frames with the first one's
+    small = ["--frames", "3", "--width", "64", "--height", "32", "--no-lidar", "-q"]
+    _fails_cleanly(runner.invoke(app, ["synth", str(tmp_path / "w"), *small]),
+                   "already holds a sequence", "--overwrite")
+    res = runner.invoke(app, ["synth", str(tmp_path / "w"), *small, "--overwrite"])
+    assert res.exit_code == 0, res.output
+    assert len(list((tmp_path / "w" / "sequences" / "00" / "image_0").iterdir())) == 3
+    _fails_cleanly(runner.invoke(app, ["synth", str(tmp_path / "p"), *small, "--photo-dir",
+                                       str(tmp_path / "none")]), str(tmp_path / "none"))
 
 
 @pytest.fixture()
@@ -348,3 +357,12 @@ def test_loops_warns_when_the_non_search_window_covers_every_query(tmp_path):
     assert res.exit_code == 0, res.output
     summary = json.loads((tmp_path / "e" / "summary.json").read_text())
     assert (summary["fps"], summary["n_frames"], summary["searchable_queries"]) == (0.25, 12, 2)
+
+
+def test_output_paths_that_are_folders_fail_before_the_work(tmp_path):
+    """--viz-save naming a folder used to fail in rerun after the models had loaded."""
+    src = shared_path("kitti_stereo_snippets", "seq1")
+    _fails_cleanly(runner.invoke(app, ["run", "kitti", str(src), "--out", str(tmp_path / "o"),
+                                       "--viz-save", str(tmp_path), "--max-frames", "2"]),
+                   "--viz-save", "is a folder")
+    assert not (tmp_path / "o" / "poses_odometry.txt").exists()

@@ -55,7 +55,7 @@ def test_eval_batch_matches_direct_metric_calls(tmp_path):
         + "broken,a1.txt,gt_b.txt\n")  # 400 poses against 250 without usable times
     res = runner.invoke(app, ["eval-batch", "--pairs", str(pairs), "--csv",
                               str(tmp_path / "t.csv"), "--json", str(tmp_path / "t.json")])
-    assert res.exit_code == 0, res.output
+    assert res.exit_code == 1, res.output  # one failed pair: the tables, and a failing exit
     rows = {r["name"]: r for r in json.loads((tmp_path / "t.json").read_text())["rows"]}
     with (tmp_path / "t.csv").open(newline="") as fh:
         table = {r["name"]: r for r in csv.DictReader(fh)}
@@ -100,3 +100,34 @@ def test_eval_batch_one_ground_truth_for_many_estimates(tmp_path):
     assert res.exit_code == 2 and "2 estimates but 3 --gt" in res.output
     res = runner.invoke(app, ["eval-batch"])
     assert res.exit_code == 2 and "nothing to evaluate" in res.output
+    # `--gt A B` reads B as an estimate; it used to be scored against A (ATE 0, exit 0)
+    gt = str(tmp_path / "gt.txt")
+    res = runner.invoke(app, ["eval-batch", str(files[0]), "--gt", gt, gt])
+    assert res.exit_code == 2 and "as an estimate and as --gt" in res.output
+    res = runner.invoke(app, ["eval-batch", str(files[0]), "--gt", gt, "--csv", str(tmp_path)])
+    assert res.exit_code == 2 and str(tmp_path) in res.output and "Traceback" not in res.output
+    pairs = tmp_path / "pairs.csv"
+    pairs.write_text(f"estimate,ground_truth\n{files[0]},\n")
+    res = runner.invoke(app, ["eval-batch", "--pairs", str(pairs)])
+    assert res.exit_code == 2 and "pairs.csv:2" in res.output
+
+
+def test_eval_pairs_a_kitti_reference_with_a_tum_estimate_by_the_reference_times(tmp_path):
+    """A TUM estimate of every other frame against a KITTI ground truth: only the times of
+    the KITTI file pair them (`--ref-times`, e.g. KITTI's times.txt)."""
+    gt = _drive(120, 3)
+    stamps = 0.5 + 0.1 * np.arange(len(gt))
+    write_kitti_poses(tmp_path / "gt.txt", gt)
+    (tmp_path / "times.txt").write_text("".join(f"{t:.6f}\n" for t in stamps))
+    keep = np.arange(0, len(gt), 2)
+    est = _drifted(gt, 4, 0.02)
+    write_tum_poses(tmp_path / "est.tum", stamps[keep], est[keep])
+    res = runner.invoke(app, ["eval", str(tmp_path / "gt.txt"), str(tmp_path / "est.tum")])
+    assert res.exit_code == 2 and "--ref-times" in res.output
+    res = runner.invoke(app, ["eval", str(tmp_path / "gt.txt"), str(tmp_path / "est.tum"),
+                              "--ref-times", str(tmp_path / "times.txt"), "--json",
+                              str(tmp_path / "r.json")])
+    assert res.exit_code == 0, res.output
+    out = json.loads((tmp_path / "r.json").read_text())
+    assert out["num_poses"] == keep.size
+    assert np.isclose(out["ate_rmse_m"], ate(est[keep], gt[keep], align="se3").rmse, rtol=1e-9)

@@ -309,9 +309,37 @@ def test_evaluate_associates_tum_by_timestamp(tmp_path):
     assert res["ate_rmse_m"] == pytest.approx(direct.rmse, rel=1e-9)
     # The 182 m ground-truth path holds 100 m segments only.
     assert [p["length_m"] for p in res["kitti"]["per_length"]] == [100.0]
-    direct_k = kitti_segment_errors(est[keep], gt[keep])
+    scaled = est[keep].copy()
+    scaled[:, :3, 3] *= direct.s  # sim3: the relative metrics at the aligned scale (evo -s)
+    assert res["relative_metrics_scale"] == pytest.approx(direct.s, rel=1e-12)
+    direct_k = kitti_segment_errors(scaled, gt[keep])
     assert res["kitti"]["t_rel_percent"] == pytest.approx(direct_k.t_rel_percent, rel=1e-12)
     assert res["rpe"]["trans_100m_m"]["pairs"] == 1
+
+
+def test_sim3_evaluation_scales_the_relative_metrics_too(tmp_path):
+    """A monocular estimate at half scale: under --align sim3 its RPE and KITTI t_rel are
+    those of the full-scale estimate (they were of the half-scale one: 31 % t_rel for
+    ORB-SLAM2's KITTI 00 halved), under se3 they show the scale error."""
+    rng = np.random.default_rng(5)
+    gt = wavy_path(300)
+    est = gt @ se3(Rotation.from_rotvec(rng.normal(scale=0.01, size=3)).as_matrix(), [0.1, 0, 0])
+    half = est.copy()
+    half[:, :3, 3] *= 0.5
+    write_kitti_poses(tmp_path / "gt.txt", gt)
+    write_kitti_poses(tmp_path / "est.txt", est)
+    write_kitti_poses(tmp_path / "half.txt", half)
+    full = evaluate_trajectory(tmp_path / "est.txt", tmp_path / "gt.txt", align="sim3")
+    res = evaluate_trajectory(tmp_path / "half.txt", tmp_path / "gt.txt", align="sim3")
+    assert res["relative_metrics_scale"] == pytest.approx(
+        2.0 * full["relative_metrics_scale"], rel=1e-9)
+    assert res["kitti"]["t_rel_percent"] == pytest.approx(full["kitti"]["t_rel_percent"],
+                                                          rel=1e-9)
+    assert res["rpe"]["trans_100m_m"]["rmse"] == pytest.approx(
+        full["rpe"]["trans_100m_m"]["rmse"], rel=1e-9)
+    se3_half = evaluate_trajectory(tmp_path / "half.txt", tmp_path / "gt.txt", align="se3")
+    assert se3_half["relative_metrics_scale"] == 1.0
+    assert se3_half["kitti"]["t_rel_percent"] > 10 * full["kitti"]["t_rel_percent"]
 
 
 def test_evaluate_rejects_unassociable_files(tmp_path):

@@ -198,6 +198,11 @@ def test_a_failing_cell_is_reported_and_the_others_finish(ray_local, short_world
     assert set(table) == set(rows) and table["bad__world"]["status"] == "failed"
     assert "greater than 0" in table["bad__world"]["error"]
     assert len((out / "results.csv").read_text().splitlines()) == 1 + 4  # one line a cell
+    # another grid into the same --out used to replace its table beside the old cells
+    other = _write_grid(tmp_path / "other.yaml", _run_grid(short_world, [0.02]))
+    res = runner.invoke(app, ["sweep", str(other), "--out", str(out)])
+    assert res.exit_code == 2 and "holds the sweep of another grid" in res.output
+    assert set(_table(out)) == set(rows)  # untouched
 
 
 def test_grid_errors_name_the_file_and_the_field(tmp_path):

@@ -347,6 +347,8 @@ def load_session_map(folder: str | Path, extractor=None) -> SessionMap:
                    else [MapSource.from_json({**meta, "first": 0})])
     except (KeyError, TypeError, ValueError) as exc:
         raise MapError(f"{folder / 'session.json'}: bad source entry ({exc!r})") from exc
+    if not isinstance(meta.get("n_frames"), int):
+        raise MapError(f"{folder / 'session.json'}: no frame count (n_frames)")
     poses = read_kitti_poses(folder / "poses_map.txt")
     if len(poses) != meta["n_frames"] or sum(s.n_frames for s in sources) != len(poses):
         raise MapError(f"{folder / 'poses_map.txt'}: {len(poses)} poses, session.json says "

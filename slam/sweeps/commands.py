@@ -70,8 +70,11 @@ def eval_batch(estimates: Annotated[list[Path] | None, typer.Argument(
     except ValueError as exc:
         _fail(exc)
     typer.echo(format_rows(rows))
-    write_rows(rows, csv_out, json_out)
-    if all(r["status"] != "ok" for r in rows):
+    try:
+        write_rows(rows, csv_out, json_out)
+    except OSError as exc:  # e.g. --csv names a folder
+        _fail(exc)
+    if any(r["status"] != "ok" for r in rows):  # the table says which; the exit code too
         raise typer.Exit(code=1)
 
 

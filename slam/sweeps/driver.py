@@ -116,6 +116,10 @@ def run_sweep(grid_path: str | Path, out: str | Path, *, address: str | None = N
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise SweepError(f"--out {out} is a file, not a folder")
+    previous = out / "grid.yaml"
+    if previous.is_file() and previous.read_text() != grid.path.read_text():
+        raise SweepError(f"--out {out} holds the sweep of another grid ({previous} differs "
+                         f"from {grid.path}): give another --out, or the same grid to resume")
     cells_dir = out / "cells"
     cells_dir.mkdir(parents=True, exist_ok=True)
     with _locked(out):
@@ -200,5 +204,7 @@ def _write(out: Path, grid: Grid, rows: list[dict | None], report: dict,
             log.warning("no sweep plot: %s", exc)
             plot = None
         report["plot"] = None if plot is None else str(plot)
+        if plot is None:
+            (out / "sweep.png").unlink(missing_ok=True)  # an earlier run's plot
         write_table(out, grid, done, report)
     return report

@@ -42,6 +42,11 @@ def pairs_from_args(estimates: list[Path], gts: list[Path]) -> list[Pair]:
     if len(gts) not in (1, len(estimates)):
         raise ValueError(f"{len(estimates)} estimates but {len(gts)} --gt files: give one "
                          "ground truth for all, or one per estimate")
+    given = {Path(g).resolve() for g in gts}
+    both = [str(e) for e in estimates if Path(e).resolve() in given]
+    if both:  # `--gt A B` reads B as an estimate: each ground truth needs its own --gt
+        raise ValueError(f"{', '.join(both)} is given as an estimate and as --gt: repeat "
+                         "--gt for each ground truth (--gt A --gt B)")
     gts = gts * len(estimates) if len(gts) == 1 else gts
     return [Pair(str(e), Path(e), Path(g)) for e, g in zip(estimates, gts, strict=True)]
 
@@ -62,6 +67,10 @@ def pairs_from_file(path: Path) -> list[Pair]:
     def resolve(p: str) -> Path:
         return Path(p) if Path(p).is_absolute() else path.parent / p
 
+    for lineno, r in enumerate(rows, start=2):
+        if not r.get("estimate") or not r.get("ground_truth"):
+            raise ValueError(f"{path}:{lineno}: a row needs both an estimate and a "
+                             "ground_truth")
     return [Pair(r.get("name") or r["estimate"], resolve(r["estimate"]),
                  resolve(r["ground_truth"])) for r in rows]
 
