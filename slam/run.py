@@ -77,6 +77,7 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     )
     from slam.maps.checkpoint import (
         Checkpointer,
+        CheckpointError,
         check_identity,
         read_checkpoint,
         refuse_stale_checkpoint,
@@ -143,12 +144,16 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
                     "get invented times index / %g Hz (set --fps or --times)", path, seq.fps)
     identity = run_identity(config.model_dump(mode="json"), kind, path, seq) \
         if resume or checkpoint_every is not None else {}
+    n_run = len(seq) if config.run.max_frames is None else min(len(seq), config.run.max_frames)
     if resume:  # checked before anything in --out is touched
         ckpt_folder, manifest = read_checkpoint(out)
         check_identity(manifest, identity, ckpt_folder)
+        if int(manifest["frame"]) > n_run:
+            raise CheckpointError(f"{ckpt_folder}: the checkpoint is at frame "
+                                  f"{manifest['frame']}, past this run's {n_run} frames "
+                                  "(--max-frames); the run's outputs are left as they are")
         prepare_run_folder(out, overwrite=True)  # outputs of the killed run go; checkpoint stays
     gt_loops, gt_file = find_loop_truth(Path(path), sequence, gt_loops_path, len(seq))
-    n_run = len(seq) if config.run.max_frames is None else min(len(seq), config.run.max_frames)
     searchable = (None if not config.run.detect_loops
                   else n_run if session is not None  # the map is searchable from frame 0
                   else check_search_window(seq, config.detector, n_run,

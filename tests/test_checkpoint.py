@@ -143,6 +143,13 @@ def test_resume_without_a_kill_and_bad_checkpoints_are_named(world, tmp_path):
     again = _quick(world, out, checkpoint_every=7, resume=True)
     assert again["resumed_from_frame"] == 28
     np.testing.assert_array_equal(_poses(out, "poses_corrected.txt"), ref)
+    # fewer frames than the checkpoint holds: refused before the outputs are cleared
+    cfg = SlamConfig()
+    cfg.run.progress, cfg.run.detect_loops = False, False
+    with pytest.raises(CheckpointError, match="past this run's 20 frames"):
+        run_sequence("kitti", world, out, config=cfg, odometry="gt-noisy", max_frames=20,
+                     resume=True)
+    np.testing.assert_array_equal(_poses(out, "poses_corrected.txt"), ref)  # still there
 
     # another config: refused, naming the difference
     other = SlamConfig()
