@@ -151,6 +151,8 @@ def icp_covariance(
         return bad
     normals, planar = plane_normals(target_prev[idx[sel]], tree, k_normals)
     sel, normals = sel[planar], normals[planar]
+    if len(sel) < 6:  # no planar neighbourhoods (scattered points)
+        return bad
     r = np.einsum("ni,ni->n", normals, moved[sel] - target_prev[idx[sel]])
     keep = np.abs(r) <= 3.0 * 1.4826 * np.median(np.abs(r)) + 1e-9
     sel, normals, r = sel[keep], normals[keep], r[keep]
