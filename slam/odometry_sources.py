@@ -229,9 +229,9 @@ class PosesOdometryConfig(BaseModel):
 class PosesSource:
     """Steps from a trajectory file, frame by frame (KITTI rows by frame number from
     `first_frame`, TUM rows by timestamp). A frame with no pose (outside the file, or no TUM
-    row near its time) gets the constant-velocity guess with the `missing_*` sigmas
-    and `ok=False` (their count logged once); the next frame with a pose steps from that guess to the file's
-    pose, so the chain keeps the file's trajectory after the gap."""
+    row near its time) gets the constant-velocity guess with the `missing_*` sigmas and
+    `ok=False` (their count logged once); the next frame with a pose steps from that guess
+    to the file's pose, so the chain keeps the file's trajectory after the gap."""
 
     kind = "poses"
 

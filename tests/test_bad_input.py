@@ -430,7 +430,7 @@ def test_euroc_ground_truth_out_of_order_names_the_row(tmp_path):
     gt = tmp_path / "data.csv"
     gt.write_text("#timestamp,px,py,pz,qw,qx,qy,qz\n"
                   "100,0,0,0,1,0,0,0\n300,1,0,0,1,0,0,0\n200,2,0,0,1,0,0,0\n")
-    with raises_for(gt, "data row 3", "not later"):
+    with raises_for(gt, "row 3", "earlier than the one before it"):
         interpolate_ground_truth(gt, np.array([150], np.int64))
 
 

@@ -37,6 +37,7 @@ from slam.datasets.base import (
 )
 from slam.datasets.folder import FileSequence
 from slam.datasets.images import natural_key
+from slam.trajectory import check_increasing
 
 log = logging.getLogger(__name__)
 
@@ -221,10 +222,7 @@ def interpolate_ground_truth(path: Path, stamps_ns: np.ndarray) -> np.ndarray:
         raise DatasetError(path, "expected >= 2 rows of 'timestamp, px, py, pz, qw, qx, qy, qz'")
     if not np.isfinite(table).all():
         raise DatasetError(path, "NaN or infinite ground-truth value")
-    late = np.flatnonzero(np.diff(table[:, 0]) <= 0)
-    if late.size:
-        raise DatasetError(path, f"data row {late[0] + 2}: timestamp {table[late[0] + 1, 0]:.0f} "
-                           "is not later than the one before it; timestamps must increase")
+    check_increasing(path, table[:, 0], strict=True)  # Slerp needs strictly increasing times
     t0 = table[0, 0]
     t_gt = (table[:, 0] - t0) * 1e-9
     t = (stamps_ns.astype(np.float64) - t0) * 1e-9
