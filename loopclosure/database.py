@@ -43,13 +43,19 @@ def _check_global(vec: np.ndarray, dim: int, what: str) -> np.ndarray:
     return vec
 
 
-def _offer(reservoir: np.ndarray, seen: int, rng: np.random.Generator, vec: np.ndarray) -> int:
-    """Algorithm R: offer one descriptor to the reservoir; returns the new count seen."""
+def _offer(reservoir: np.ndarray, ids: np.ndarray, seen: int, rng: np.random.Generator,
+           index: int, vec: np.ndarray) -> int:
+    """Algorithm R: offer one frame's descriptor to the reservoir (its id beside it); returns
+    the new count seen."""
     k = len(reservoir)
     slot = seen if seen < k else int(rng.integers(0, seen + 1))
     if slot < k:
         reservoir[slot] = vec / np.linalg.norm(vec)
+        ids[slot] = index
     return seen + 1
+
+
+_EMPTY, _UNKNOWN = -1, -2  # reservoir slot never filled or emptied by remove; id not saved
 
 
 class PlaceDatabase:
@@ -74,6 +80,7 @@ class PlaceDatabase:
         self._order: list[int] = []  # every frame's id, sorted (`rank`)
         self.store = LocalStore(config.store, local_dim)
         self._reservoir = np.zeros((config.lazy.reservoir, self.dim), np.float32)
+        self._reservoir_ids = np.full(config.lazy.reservoir, _EMPTY, np.int64)
         self._seen = 0  # frames offered to the reservoir (algorithm R, seeded)
         self._reservoir_rng = np.random.default_rng([config.seed, 7])
 
@@ -93,6 +100,12 @@ class PlaceDatabase:
     @property
     def ef(self) -> int:
         return int(self._index.ef)
+
+    @property
+    def max_id(self) -> int | None:
+        """The largest frame id the database has held (None when empty): a map's frames must
+        cover every id it can answer with."""
+        return self._order[-1] if self._order else None
 
     @property
     def fifo_ids(self) -> list[int]:
@@ -140,17 +153,21 @@ class PlaceDatabase:
                     replaced[slot] = v
                 seen += 1
         n = min(seen, k)
-        if n < 2:
+        live = self._reservoir_ids[:n] != _EMPTY  # a removed frame's slot stays out
+        live[list(replaced)] = True
+        if live.sum() < 2:
             return None
         vec = _check_global(global_desc, self.dim, "query")
         unit = vec / np.linalg.norm(vec)
         sims = self._reservoir[:n] @ unit
         for slot, v in replaced.items():
             sims[slot] = (v / np.linalg.norm(v)) @ unit
+        sims = sims[live]
         return float(sims.mean()), float(sims.std())
 
-    def _offer_reservoir(self, vec: np.ndarray) -> None:
-        self._seen = _offer(self._reservoir, self._seen, self._reservoir_rng, vec)
+    def _offer_reservoir(self, index: int, vec: np.ndarray) -> None:
+        self._seen = _offer(self._reservoir, self._reservoir_ids, self._seen,
+                            self._reservoir_rng, index, vec)
 
     def due(self, query_time: float | None = None) -> int:
         """How many FIFO frames leave the non-search window before the next query: those
@@ -181,7 +198,7 @@ class PlaceDatabase:
             self._index.resize_index(2 * cap)
         self._index.add_items(vec[None, :], np.asarray([index], dtype=np.int64))
         self._labels.add(int(index))
-        self._offer_reservoir(vec)
+        self._offer_reservoir(int(index), vec)
 
     def search(self, global_desc: np.ndarray, k: int,
                extra: list[tuple[int, np.ndarray]] | None = None,
@@ -231,6 +248,7 @@ class PlaceDatabase:
         self._fifo = deque(e for e in self._fifo if e[0] != index)
         self.store.remove(index)
         del self._order[bisect.bisect_left(self._order, index)]
+        self._reservoir_ids[self._reservoir_ids == index] = _EMPTY  # out of the z statistics
 
     def local(self, index: int) -> LocalFeatures:
         return self.store.get(index)
@@ -253,6 +271,7 @@ class PlaceDatabase:
                                   np.float64),
             labels=np.asarray(sorted(self._labels), dtype=np.int64),
             reservoir=self._reservoir,
+            reservoir_ids=self._reservoir_ids,
             reservoir_seen=np.asarray(self._seen),
             reservoir_rng=np.asarray(json.dumps(self._reservoir_rng.bit_generator.state)),
             **self.store.to_arrays(),
@@ -289,5 +308,9 @@ class PlaceDatabase:
         if "reservoir" in arrays and arrays["reservoir"].shape == db._reservoir.shape:
             db._reservoir = arrays["reservoir"].astype(np.float32)
             db._seen = int(arrays["reservoir_seen"])
+            filled = np.arange(len(db._reservoir)) < db._seen  # maps saved without the ids
+            db._reservoir_ids = (arrays["reservoir_ids"].astype(np.int64)
+                                 if "reservoir_ids" in arrays
+                                 else np.where(filled, _UNKNOWN, _EMPTY).astype(np.int64))
             db._reservoir_rng.bit_generator.state = json.loads(str(arrays["reservoir_rng"]))
         return db

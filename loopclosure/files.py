@@ -50,7 +50,7 @@ def read_json_header(path: Path, fmt: str, version: int, what: str, error=ValueE
         raise error(f"{path}: not valid JSON ({exc})") from exc
     if not isinstance(data, dict) or data.get("format") != fmt:
         raise error(f"{path}: not a {fmt} file")
-    if data.get("version") != version:
+    if isinstance(data.get("version"), bool) or data.get("version") != version:  # True == 1
         raise error(f"{path}: {what} version {data.get('version')}, this fildslam reads "
                     f"version {version}")
     return data

@@ -16,7 +16,9 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 KindArg = Annotated[str, typer.Argument(help="dataset kind: kitti, folder, euroc, scans, rosbag")]
 PathArg = Annotated[Path, typer.Argument(help="dataset root")]
 OutOpt = Annotated[Path, typer.Option("--out", "-o", help="output folder")]
-ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="YAML config")]
+ConfigOpt = Annotated[Path | None, typer.Option(
+    "--config", "-c", help="YAML config file, or a detector preset's name (xfeat, coverage, "
+    "...: `fildslam dump-config --preset NAME` shows it)")]
 ThreadsOpt = Annotated[int | None, typer.Option(
     min=1, help="threads of every library (torch, OpenVINO, OpenCV, BLAS); default: all cores")]
 OverwriteOpt = Annotated[bool, typer.Option(
@@ -366,8 +368,11 @@ def eval_command(
 
 @app.command("dump-config")
 def dump_config(preset: Annotated[str | None, typer.Option(
-        help="detector preset name (see loopclosure.presets)")] = None) -> None:
-    """Print the full default configuration as YAML (edit it and pass it with --config)."""
+        help="detector preset name: default, paper, relative, coverage, distinct, "
+        "angled-revisits, magsac, fast, realtime, large-map, sift, xfeat "
+        "(loopclosure/presets.py)")] = None) -> None:
+    """Print the full configuration as YAML: the defaults, or with --preset the preset's
+    detector section (edit it and pass it with --config)."""
     from slam.config import SlamConfig
 
     cfg = SlamConfig()

@@ -1,8 +1,8 @@
 """`fildslam eval REF EST`: all trajectory metrics of one estimate as a JSON-ready dict.
 
-Reads KITTI or TUM files (auto-detected), pairs the poses (by index when both have the same
-length, else by nearest timestamp when both have timestamps), and computes ATE (SE(3) and
-Sim(3) Umeyama alignment), RPE (1 frame and 100 m, translation and rotation) and the KITTI
+Reads KITTI or TUM files (auto-detected), pairs the poses (by nearest timestamp when both
+have timestamps, else by index when both have the same length), and computes ATE (SE(3) and
+Sim(3) Umeyama alignment, and none), RPE (1 frame and 100 m, translation and rotation) and the KITTI
 devkit segment errors. `format_table` renders the dict for the terminal.
 """
 
@@ -28,7 +28,7 @@ def _load(path: Path, times_path: str | Path | None) -> tuple[np.ndarray | None,
     stamps, poses = read_poses(path)
     if times_path is not None:
         times_path = Path(times_path)
-        stamps = read_timestamps(times_path)
+        stamps = read_timestamps(times_path, strict=True)  # a repeat pairs two poses with one
         if stamps.shape[0] != poses.shape[0]:
             raise DatasetError(
                 times_path, f"{stamps.shape[0]} timestamps for {poses.shape[0]} poses in {path}"
@@ -73,7 +73,14 @@ def evaluate_poses(est: np.ndarray, gt: np.ndarray, align: str = "se3") -> dict:
     out["path_length_m"] = float(path_distances(gt)[-1])
     out["ate"] = {}
     for mode in dict.fromkeys(("se3", "sim3", align)):
-        res = ate(est, gt, align=mode)
+        try:
+            res = ate(est, gt, align=mode)
+        except ValueError as exc:  # e.g. a straight path: no alignment is determined
+            if mode == align:
+                hint = "" if align == "none" else " (--align none evaluates it unaligned)"
+                raise ValueError(f"ATE with {align} alignment: {exc}{hint}") from exc
+            out["ate"][mode] = {"skipped": str(exc)}
+            continue
         out["ate"][mode] = {**res.summary(), "scale": res.s}
     out["ate_rmse_m"] = out["ate"][align]["rmse"]
     # sim3: the relative metrics too are of the estimate at the aligned scale (as evo's
@@ -145,7 +152,7 @@ def format_table(result: dict) -> str:
         return f"{name:<24}{vals}"
 
     for mode, stats in result["ate"].items():
-        scale = f" (s={stats['scale']:.4f})" if mode == "sim3" else ""
+        scale = f" (s={stats['scale']:.4f})" if mode == "sim3" and "scale" in stats else ""
         lines.append(row(f"ATE {mode} [m]{scale}", stats))
     names = {
         "trans_1frame_m": "RPE 1 frame [m]",

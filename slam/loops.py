@@ -46,7 +46,7 @@ def _resolve_config(config: str | Path | DetectorConfig | None
         return config, {}, {}
     from loopclosure.presets import PRESETS, get_preset
 
-    if isinstance(config, str) and config in PRESETS:
+    if isinstance(config, str) and config in PRESETS and not Path(config).is_file():
         return get_preset(config), {}, {}
     data = DetectorConfig.read_yaml_mapping(config)
     if "dataset" in data or "run" in data:

@@ -40,6 +40,43 @@ def build_pipeline(sequence: Sequence, config: SlamConfig) -> Pipeline:
                     progress=config.run.progress, overlap=config.run.overlap)
 
 
+def whole_run_config(config_path: str | Path | None) -> SlamConfig:
+    """The run's config: defaults, a YAML file, or a detector preset's name (`--config
+    xfeat`: the preset's detector, every other section at its default), as `loops` takes."""
+    if not config_path:
+        return SlamConfig()
+    from loopclosure.presets import PRESETS, get_preset
+
+    name = str(config_path)
+    if name in PRESETS and not Path(name).is_file():
+        return SlamConfig(detector=get_preset(name))
+    return SlamConfig.from_yaml(config_path)
+
+
+def check_save_map_target(save_map: Path, out: Path, dataset: Path, overwrite: bool) -> None:
+    """Refuse a --save-map folder the map would wrongly replace (it is written as a whole):
+    a file; a folder holding anything but a session map; a session map without
+    `overwrite`; --out itself or a folder above it (the run's outputs would go), or the
+    dataset or a folder above it."""
+    from slam.maps.session import is_session_map
+
+    if save_map.exists() and not save_map.is_dir():
+        raise ValueError(f"--save-map {save_map} is a file, not a folder")
+    target = save_map.resolve()
+    for what, other in (("--out", out), ("the dataset", dataset)):
+        other = other.resolve()
+        if target == other or target in other.parents:
+            raise ValueError(f"--save-map {save_map} is {what} ({other}) or a folder above it; "
+                             "the map replaces its folder as a whole: give a folder of its own")
+    if save_map.is_dir() and any(save_map.iterdir()):
+        if not is_session_map(save_map):
+            raise ValueError(f"--save-map {save_map} holds files that are not a session map; "
+                             "give a new or empty folder")
+        if not overwrite:
+            raise ValueError(f"--save-map {save_map} holds a session map; pass --overwrite to "
+                             "replace it, or give another folder")
+
+
 def run_sequence(kind: str, path: str | Path, out: str | Path, *,
                  config: SlamConfig | None = None, config_path: str | Path | None = None,
                  sequence: str = "00", odometry: str | None = None,
@@ -78,6 +115,7 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     from slam.maps.checkpoint import (
         Checkpointer,
         CheckpointError,
+        before_resume,
         check_identity,
         read_checkpoint,
         refuse_stale_checkpoint,
@@ -103,14 +141,9 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         from slam.maps.multisession import open_map
 
         session = open_map(map_dir)  # its datasets checked before any work
-    if not resume:
-        refuse_stale_checkpoint(out, overwrite)
-        prepare_run_folder(out, overwrite)
-    if save_map is not None and Path(save_map).exists() and not Path(save_map).is_dir():
-        raise ValueError(f"--save-map {save_map} is a file, not a folder")
 
     if config is None:
-        config = SlamConfig.from_yaml(config_path) if config_path else SlamConfig()
+        config = whole_run_config(config_path)
     updates = {}
     if odometry is not None:
         updates["odometry"] = odometry
@@ -133,8 +166,14 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     if sections:
         # re-check the changed fields (model_copy does not validate)
         config = SlamConfig.model_validate(config.model_copy(update=sections).model_dump())
+    # every refusal before --out is touched: a refused run leaves the earlier outputs
     if save_map is not None and not config.run.detect_loops:  # before the run, not after it
         raise ValueError("--save-map needs loop detection on (run.detect_loops; not --no-loops)")
+    if session is not None and not config.run.detect_loops:
+        raise ValueError("--map needs loop detection on (run.detect_loops): the sessions are "
+                         "linked by the loops between them")
+    if save_map is not None:
+        check_save_map_target(Path(save_map), Path(out), Path(path), overwrite)
     options = config.dataset.loader_options()
     check_loader_options(kind, options)
     options = {**options, **loader_options}  # what opened the dataset: a map records it
@@ -142,6 +181,13 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     if seq.timestamps_invented:
         log.warning("%s: no timestamps (no times.txt, --times or TUM poses): the TUM pose files "
                     "get invented times index / %g Hz (set --fps or --times)", path, seq.fps)
+    if session is not None:
+        from slam.maps.multisession import check_session_camera
+
+        check_session_camera(session, seq)
+    if not resume:
+        refuse_stale_checkpoint(out, overwrite)
+        prepare_run_folder(out, overwrite)
     identity = run_identity(config.model_dump(mode="json"), kind, path, seq) \
         if resume or checkpoint_every is not None else {}
     n_run = len(seq) if config.run.max_frames is None else min(len(seq), config.run.max_frames)
@@ -171,7 +217,8 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
     state = restore(pipeline, ckpt_folder, manifest) if resume else None
     checkpointer = None
     if checkpoint_every is not None:
-        checkpointer = Checkpointer(out, pipeline, identity, checkpoint_every)
+        checkpointer = Checkpointer(out, pipeline, identity, checkpoint_every, t_start,
+                                    manifest if resume else None)
     watcher = None if observer is None else observer(pipeline)
     if watcher is not None:
         pipeline.callbacks.append(watcher.on_frame)
@@ -197,6 +244,9 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         extra["checkpoints"] = checkpointer.summary()
     if resume:
         extra["resumed_from_frame"] = int(manifest["frame"])
+        # wall_time_s is this process's; the processes before it took this long up to the
+        # checkpoint resumed from (their frames after it were redone here)
+        extra["wall_time_before_resume_s"] = before_resume(manifest)["elapsed_s"]
     if save_map is not None:
         from slam.maps.session import save_session_map
 

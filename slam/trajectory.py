@@ -182,13 +182,14 @@ def read_poses(path: str | Path, fmt: str = "auto") -> tuple[np.ndarray | None, 
     return read_tum_poses(path)
 
 
-def read_timestamps(path: str | Path) -> np.ndarray:
-    """Read a timestamp file (one number per line, e.g. KITTI `times.txt`) into (N,) seconds."""
+def read_timestamps(path: str | Path, strict: bool = False) -> np.ndarray:
+    """Read a timestamp file (one number per line, e.g. KITTI `times.txt`) into (N,) seconds;
+    `strict` refuses a repeated stamp too (times that pair poses: check_increasing)."""
     path = Path(path)
     rows = _numeric_rows(path)
     _check_columns(path, rows, 1, "timestamp")
     stamps = np.array([values[0] for _, values in rows])
-    check_increasing(path, stamps, [lineno for lineno, _ in rows])
+    check_increasing(path, stamps, [lineno for lineno, _ in rows], strict=strict)
     return stamps
 
 

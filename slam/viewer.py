@@ -13,6 +13,7 @@ a viewer is made. Entities (camera frame of the first camera: x right, y down, z
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 import numpy as np
@@ -48,9 +49,10 @@ class RerunViewer:
         self.max_points = int(max_points)
         self.save = None if save is None else Path(save)
         self.rec = rr.RecordingStream(app_id)
-        if self.save is not None:
+        if self.save is not None:  # written beside it, renamed at the end of the run
             self.save.parent.mkdir(parents=True, exist_ok=True)
-            self.rec.save(str(self.save))
+            self._partial = self.save.with_name(f".{self.save.name}.{os.getpid()}.partial")
+            self.rec.save(str(self._partial))
         elif spawn:
             self.rec.spawn()
         calib = pipeline.sequence.calibration
@@ -133,6 +135,7 @@ class RerunViewer:
         self.rec.flush()
         if self.save is not None:
             self.rec.disconnect()
+            os.replace(self._partial, self.save)  # a failed run leaves the old recording
             log.info("rerun recording written to %s", self.save)
 
 

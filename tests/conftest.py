@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -82,9 +83,30 @@ def _write_synthetic(tmp_path_factory, name: str, options: dict) -> Path:
             import shutil
             shutil.rmtree(out)
         out.mkdir()
-        write_kitti_layout(make_sequence(**options), out, workers=2)
+        with _all_cores():
+            write_kitti_layout(make_sequence(**options), out, workers=2)
         done.write_text(json.dumps(options))
     return out
+
+
+@contextmanager
+def _all_cores():
+    """Lift this worker's one-core pin (pytest_configure) while it renders a world: the two
+    render processes can then use both cores, and the other worker, when it waits for the
+    same world, lends its core instead of idling. Rendering is plain numpy, one thread per
+    process, so it does not oversubscribe the cores as two multi-threaded libraries would."""
+    pinned = os.sched_getaffinity(0) if hasattr(os, "sched_setaffinity") else None
+    if pinned is None:
+        yield
+        return
+    try:
+        os.sched_setaffinity(0, _ALL_CORES)
+        yield
+    finally:
+        os.sched_setaffinity(0, pinned)
+
+
+_ALL_CORES = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
 
 
 def pytest_configure(config) -> None:

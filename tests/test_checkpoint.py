@@ -142,6 +142,12 @@ def test_resume_without_a_kill_and_bad_checkpoints_are_named(world, tmp_path):
     ref = _poses(out, "poses_corrected.txt")
     again = _quick(world, out, checkpoint_every=7, resume=True)
     assert again["resumed_from_frame"] == 28
+    # the whole run's time and checkpoints: the first process's up to frame 28, then this one
+    assert again["checkpoints"]["n_written_before_resume"] == 4
+    assert again["checkpoints"]["n_written"] == 0  # frame 35 is past the 30 frames
+    assert 0 < again["wall_time_before_resume_s"] <= first["wall_time_s"]
+    assert first["checkpoints"]["n_written_before_resume"] == 0
+    assert "wall_time_before_resume_s" not in first
     np.testing.assert_array_equal(_poses(out, "poses_corrected.txt"), ref)
     # fewer frames than the checkpoint holds: refused before the outputs are cleared
     cfg = SlamConfig()

@@ -124,6 +124,24 @@ def test_cuda_device_on_cpu_torch_is_a_clear_error(tmp_path):
     assert not (tmp_path / "o" / "summary.json").exists()
 
 
+def test_run_config_takes_a_preset_name_as_loops_does(tmp_path, monkeypatch):
+    """`run --config xfeat` (the README's advice for another camera) is the preset's detector
+    with every other section at its default; a YAML file of that name wins over the preset."""
+    from loopclosure.presets import PRESETS, get_preset
+    from slam.config import SlamConfig
+    from slam.run import whole_run_config
+
+    for name in PRESETS:
+        cfg = whole_run_config(name)
+        assert cfg.detector == get_preset(name)
+        assert cfg.model_copy(update={"detector": SlamConfig().detector}) == SlamConfig()
+    help_text = " ".join(runner.invoke(app, ["dump-config", "--help"]).output.split())
+    assert all(name in help_text for name in PRESETS), help_text
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "xfeat").write_text("detector:\n  min_inliers: 77\n")
+    assert whole_run_config("xfeat").detector.min_inliers == 77
+
+
 def test_dump_config_unknown_preset():
     _fails_cleanly(runner.invoke(app, ["dump-config", "--preset", "nosuch"]),
                    "--preset", "'nosuch'", "realtime")

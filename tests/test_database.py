@@ -136,7 +136,7 @@ def test_load_missing_files_names_them(tmp_path):
 # --------------------------------------------------------------------- lazy-mode storage
 
 
-def test_similarity_stats_match_brute_force_and_sample_when_full():
+def test_similarity_stats_match_brute_force_and_sample_when_full(tmp_path):
     rng = np.random.default_rng(6)
     cfg = DetectorConfig(psi_s=0.0, lazy={"reservoir": 16})
     db = PlaceDatabase(8, cfg, fps=10.0)
@@ -161,6 +161,15 @@ def test_similarity_stats_match_brute_force_and_sample_when_full():
         db2.push(i, vecs[i], None)
         db2.release()
     assert db2.similarity_stats(q) == (mean, std)
+    # a removed frame leaves the sample: the statistics are those of the other members
+    gone = members[3]
+    db.remove(gone)
+    rest = [i for i in members if i != gone]
+    assert np.allclose(db.similarity_stats(q), ((vecs[rest] @ q).mean(), (vecs[rest] @ q).std()),
+                       atol=1e-6)
+    db.save(tmp_path / "db")  # and stays out after a save and load
+    assert np.allclose(PlaceDatabase.load(tmp_path / "db", cfg).similarity_stats(q),
+                       db.similarity_stats(q), atol=0)
 
 
 def test_global_only_frames_get_local_features_later(tmp_path):

@@ -357,3 +357,35 @@ def test_evaluate_rejects_unassociable_files(tmp_path):
 def test_se3_inverse():
     T = wavy_path(5)[3] @ se3(Rotation.from_rotvec([0.1, 0.2, 0.3]).as_matrix(), [1, 2, 3])
     np.testing.assert_allclose(se3_inverse(T) @ T, np.eye(4), atol=1e-12)
+
+
+def test_evaluate_a_straight_path_unaligned_and_refuse_a_repeated_time(tmp_path):
+    """A straight ground truth determines no rotation alignment: --align none still gives
+    every metric (the alignments it cannot do are marked skipped), se3 says why it fails.
+    A repeated stamp in --est-times would pair two estimate poses with one GT pose."""
+    from slam.sweeps.eval_batch import flatten
+
+    gt = np.repeat(np.eye(4)[None], 120, axis=0)
+    gt[:, 2, 3] = np.arange(120) * 1.0  # 119 m along z
+    est = gt.copy()
+    est[:, 0, 3] += 0.2  # 0.2 m to the side
+    write_kitti_poses(tmp_path / "gt.txt", gt)
+    write_kitti_poses(tmp_path / "est.txt", est)
+    res = evaluate_trajectory(tmp_path / "est.txt", tmp_path / "gt.txt", align="none")
+    assert res["ate_rmse_m"] == pytest.approx(0.2, abs=1e-12)
+    assert "skipped" in res["ate"]["se3"] and "skipped" in res["ate"]["sim3"]
+    assert res["rpe"]["trans_1frame_m"]["rmse"] == pytest.approx(0.0, abs=1e-12)
+    assert res["kitti"]["t_rel_percent"] == pytest.approx(0.0, abs=1e-9)
+    assert "ATE se3 [m]" in format_table(res)
+    row = flatten(res)
+    assert row["ate_rmse_m"] == pytest.approx(0.2) and row["ate_se3_rmse_m"] is None
+    with pytest.raises(ValueError, match="ATE with se3 alignment: .*--align none"):
+        evaluate_trajectory(tmp_path / "est.txt", tmp_path / "gt.txt", align="se3")
+
+    write_tum_poses(tmp_path / "gt.tum", np.arange(120) * 0.1, gt)
+    times = np.arange(120) * 0.1
+    times[2] = times[1]
+    (tmp_path / "times.txt").write_text("".join(f"{t:.6f}\n" for t in times))
+    with pytest.raises(DatasetError, match=r"times.txt.*line 3: timestamp .* repeats"):
+        evaluate_trajectory(tmp_path / "est.txt", tmp_path / "gt.tum", est_times=tmp_path /
+                            "times.txt")

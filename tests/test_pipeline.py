@@ -186,30 +186,30 @@ def test_run_sequence_lidar_odometry(synthetic_kitti, tmp_path):
     assert summary["ate_odometry_m"] <= 0.01 * path
 
 
-@pytest.mark.slow
-def _small_world_run(world, overlap: bool):
-    """Stereo VO + detector (psi 10 s) + loop pose + graph over `synthetic_small`."""
+def _tiny_world_run(world, overlap: bool):
+    """Stereo VO + detector (psi 15 s: the world's loop truth uses a 15 s gap) + loop pose +
+    graph over `synthetic_tiny`."""
     from loopclosure.detector import LoopDetector
 
     cfg = SlamConfig()
-    cfg.detector.psi_s = 10.0
+    cfg.detector.psi_s = 15.0
     seq = load_sequence("kitti", world, sequence="00")
-    odo = make_odometry_source("stereo", seq, cfg.stereo_vo)
-    pipe = Pipeline(seq, odo, LoopDetector(cfg.detector, fps=seq.fps), PoseGraph(cfg.graph),
+    pipe = Pipeline(seq, make_odometry_source("stereo", seq, cfg.stereo_vo),
+                    LoopDetector(cfg.detector, fps=seq.fps), PoseGraph(cfg.graph),
                     loop_pose_config=cfg.loop_pose, overlap=overlap)
     return cfg, pipe.run()
 
 
 @pytest.fixture(scope="module")
-def small_sequential_run(synthetic_small):
-    return _small_world_run(synthetic_small, overlap=False)
+def tiny_sequential_run(synthetic_tiny):
+    return _tiny_world_run(synthetic_tiny, overlap=False)
 
 
-def test_overlapped_pipeline_gives_the_sequential_result(synthetic_small, small_sequential_run):
+def test_overlapped_pipeline_gives_the_sequential_result(synthetic_tiny, tiny_sequential_run):
     """Front half in a worker thread or inline: the same loops and, to 1e-9, the same poses
     (each half keeps its order, and every random step is seeded per call)."""
-    _cfg, seq_run = small_sequential_run
-    _cfg, par_run = _small_world_run(synthetic_small, overlap=True)
+    _cfg, seq_run = tiny_sequential_run
+    _cfg, par_run = _tiny_world_run(synthetic_tiny, overlap=True)
     assert len(seq_run.accepted_loops) >= 3
     assert [(lp.query_index, lp.match_index, lp.accepted, lp.reason) for lp in seq_run.loops] \
         == [(lp.query_index, lp.match_index, lp.accepted, lp.reason) for lp in par_run.loops]
@@ -217,7 +217,7 @@ def test_overlapped_pipeline_gives_the_sequential_result(synthetic_small, small_
     np.testing.assert_allclose(par_run.odometry_poses, seq_run.odometry_poses, atol=1e-12)
 
 
-def test_embedding_example_gives_the_pipeline_result(synthetic_tiny):
+def test_embedding_example_gives_the_pipeline_result(synthetic_tiny, tiny_sequential_run):
     """examples/embed.py (the README's detector -> loop pose -> graph loop, by hand) gives the
     Pipeline's trajectory on a stereo-only world: the library pieces compose as documented."""
     import sys
@@ -226,15 +226,7 @@ def test_embedding_example_gives_the_pipeline_result(synthetic_tiny):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
     import embed
 
-    from loopclosure.detector import LoopDetector
-
-    cfg = SlamConfig()
-    cfg.detector.psi_s = 15.0
-    seq = load_sequence("kitti", synthetic_tiny, sequence="00")
-    pipe = Pipeline(seq, make_odometry_source("stereo", seq, cfg.stereo_vo),
-                    LoopDetector(cfg.detector, fps=seq.fps), PoseGraph(cfg.graph),
-                    loop_pose_config=cfg.loop_pose, overlap=False)
-    result = pipe.run()
+    cfg, result = tiny_sequential_run
     odometry, corrected, n_loops = embed.correct(synthetic_tiny, detector_config=cfg.detector)
     assert n_loops == len(result.accepted_loops) >= 3
     np.testing.assert_allclose(odometry, result.odometry_poses, atol=1e-9)
@@ -257,8 +249,8 @@ class _BrokenOdometry:
         return OdometryStep(index=frame.index, T_prev_curr=T, covariance=np.eye(6) * 1e-4)
 
 
-def test_an_error_in_the_worker_thread_reaches_the_caller(synthetic_small):
-    seq = load_sequence("kitti", synthetic_small, sequence="00")
+def test_an_error_in_the_worker_thread_reaches_the_caller(synthetic_tiny):
+    seq = load_sequence("kitti", synthetic_tiny, sequence="00")
     pipe = Pipeline(seq, _BrokenOdometry(fail_at=5), None, PoseGraph(), overlap=True,
                     max_frames=20)
     with pytest.raises(ValueError, match="frame 5: corrupt image"):

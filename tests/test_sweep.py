@@ -219,6 +219,9 @@ def test_grid_errors_name_the_file_and_the_field(tmp_path):
          "sequences.0.odometry': not used in loops mode"),
         ({"mode": "run", "sequences": [{"kind": "kitti", "path": "x", "stride": 2}]},
          "sequences.0.stride': not used in run mode"),
+        ({"sequences": seq, "grid": {"detector.min_inliers": [20]},
+          "plot": {"x": "detector.min_inlier"}}, "plot.x': 'detector.min_inlier' is not a col"),
+        ({"sequences": seq, "plot": {"y": "recall@100"}}, "plot.y': 'recall@100' is not"),
     ]
     for i, (grid, expected) in enumerate(cases):
         path = _write_grid(tmp_path / f"g{i}.yaml", grid)
@@ -227,6 +230,30 @@ def test_grid_errors_name_the_file_and_the_field(tmp_path):
         assert str(path) in str(err.value) and expected in str(err.value), str(err.value)
     res = runner.invoke(app, ["sweep", str(tmp_path / "g0.yaml"), "--out", str(tmp_path / "o")])
     assert res.exit_code == 2 and "gird" in res.output
+
+
+def test_a_stopped_sweep_leaves_no_earlier_plot_beside_its_table(ray_local, tmp_path):
+    """The plot is drawn at the end of a sweep: one that stops early (here Ray has too few
+    CPUs for a cell) must not leave the previous run's sweep.png beside the new table."""
+    grid = _run_grid(tmp_path / "world", [0.01])
+    grid["cpus_per_cell"] = 64
+    grid_file = _write_grid(tmp_path / "grid.yaml", grid)
+    out = tmp_path / "sweep"
+    out.mkdir()
+    (out / "grid.yaml").write_text(grid_file.read_text())  # the same grid: a resume
+    (out / "sweep.png").write_bytes(b"the earlier run's plot")
+    with pytest.raises(GridError, match="64 CPUs per cell"):
+        run_sweep(grid_file, out, echo=lambda _: None)
+    assert not (out / "sweep.png").exists()
+
+
+def test_sweep_plot_categories_keep_numeric_order():
+    """A named config without the swept key makes the x axis categorical: its numbers stay
+    in numeric order (as text, 100 came before 5)."""
+    from slam.sweeps.table import category_order
+
+    assert category_order([100, 5, None, 10, 5]) == ["5", "10", "100", ""]
+    assert category_order(["b", 2.5, "a"]) == ["2.5", "a", "b"]
 
 
 def test_cells_are_the_product_of_configs_and_sequences(tmp_path):

@@ -32,13 +32,16 @@ def test_viewer_logs_images_features_trajectories_and_loops(tmp_path):
     config.run.detect_loops, config.run.progress, config.run.max_frames = False, False, 6
     pipeline = build_pipeline(seq, config)
     path = tmp_path / "view.rrd"
+    path.write_bytes(b"an earlier recording")
     viewer = RerunViewer(pipeline, save=path, every=2)
     pipeline.callbacks.append(viewer.on_frame)
     result = pipeline.run()
+    assert path.read_bytes() == b"an earlier recording"  # replaced only when the run is done
     loop = LoopEvent(query_index=5, match_index=0, n_inliers=50, similarity=0.9, pose_ok=True,
                      accepted=True, reason="test", T_match_query=np.eye(4))
     viewer.on_finish(dataclasses.replace(result, loops=[loop]))
     assert path.stat().st_size > 10_000
+    assert [p.name for p in tmp_path.iterdir()] == ["view.rrd"]  # no partial file left
     rows = _entities(path)
     assert rows["/world/camera/image"] >= 6  # the pinhole (static) + one image per frame
     assert rows["/world/camera/image/features"] == 6

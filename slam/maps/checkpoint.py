@@ -116,17 +116,28 @@ def _short(v) -> str:
 # ----- writing ------------------------------------------------------------------------------
 class Checkpointer:
     """`Pipeline.run(on_checkpoint=...)` callback: writes OUT/checkpoint at each call and
-    keeps the write time and size of each (for the run summary)."""
+    keeps the write time and size of each (for the run summary).
 
-    def __init__(self, out: str | Path, pipeline: Pipeline, identity: dict, every: int):
+    t_start: this process's time.perf_counter() at the start; resumed_from: the manifest of
+    the checkpoint this process resumed from. Each checkpoint records the run's wall time
+    up to it (`elapsed_s`, over every process) and the checkpoints written before it, so a
+    resumed run's summary can say how long the whole run took."""
+
+    def __init__(self, out: str | Path, pipeline: Pipeline, identity: dict, every: int,
+                 t_start: float | None = None, resumed_from: dict | None = None):
         self.out, self.pipeline, self.identity, self.every = Path(out), pipeline, identity, every
+        self.t_start = time.perf_counter() if t_start is None else t_start
+        self.before = before_resume(resumed_from)
         self.stats: list[dict] = []
         for p in self.out.glob(f".{FOLDER}.saving-*"):  # left by killed writers, never read
             shutil.rmtree(p, ignore_errors=True)
 
     def __call__(self, state: RunState) -> None:
         t0 = time.perf_counter()
-        folder = save_checkpoint(self.out, self.pipeline, state, self.identity)
+        before_s = self.before["elapsed_s"]
+        run = {"elapsed_s": None if before_s is None else before_s + t0 - self.t_start,
+               "checkpoints_written": self.before["checkpoints_written"] + len(self.stats) + 1}
+        folder = save_checkpoint(self.out, self.pipeline, state, self.identity, run)
         if (folder / "detector").is_dir():  # go on from exactly what a resume would load
             _load_detector(self.pipeline, folder / "detector")
         size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
@@ -136,17 +147,35 @@ class Checkpointer:
                            "bytes": size})
 
     def summary(self) -> dict:
+        """This process's checkpoints; `n_written_before_resume`: those of the processes
+        before it (0 without --resume)."""
         s = self.stats
         return {"every": self.every, "n_written": len(s),
+                "n_written_before_resume": self.before["checkpoints_written"],
                 "write_ms_mean": float(np.mean([x["write_ms"] for x in s])) if s else None,
                 "write_ms_max": max((x["write_ms"] for x in s), default=None),
                 "bytes_last": s[-1]["bytes"] if s else None,
                 "bytes_per_frame_last": s[-1]["bytes"] / s[-1]["frame"] if s else None}
 
 
+def before_resume(manifest: dict | None) -> dict:
+    """What the processes before a resume did, from the manifest resumed from: the run's
+    wall time up to that checkpoint and the checkpoints written (zeros without a resume, and
+    for a checkpoint written before these were recorded: `elapsed_s` None there)."""
+    if manifest is None:
+        return {"elapsed_s": 0.0, "checkpoints_written": 0}
+    run = manifest.get("run")
+    run = run if isinstance(run, dict) else {}
+    elapsed, written = run.get("elapsed_s"), run.get("checkpoints_written")
+    return {"elapsed_s": float(elapsed) if isinstance(elapsed, (int, float)) else None,
+            "checkpoints_written": written if isinstance(written, int) else 0}
+
+
 def save_checkpoint(out: str | Path, pipeline: Pipeline, state: RunState,
-                    identity: dict) -> Path:
-    """Write the run's state after `state.done` frames to OUT/checkpoint (atomically)."""
+                    identity: dict, run: dict | None = None) -> Path:
+    """Write the run's state after `state.done` frames to OUT/checkpoint (atomically); `run`:
+    the run's `elapsed_s` and `checkpoints_written` so far (Checkpointer), kept in the
+    manifest outside the identity check."""
     folder = Path(out) / FOLDER
     with atomic_folder(folder) as tmp:
         det = pipeline.detector
@@ -172,7 +201,7 @@ def save_checkpoint(out: str | Path, pipeline: Pipeline, state: RunState,
             time.sleep(delay)
         files = sorted(f for f in tmp.rglob("*") if f.is_file())
         manifest = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "frame": n,
-                    "identity": identity,
+                    "identity": identity, "run": run or {},
                     "files": {f.relative_to(tmp).as_posix(): {
                         "bytes": f.stat().st_size, "sha256": file_sha256(f)} for f in files}}
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))

@@ -66,6 +66,33 @@ class SessionPipeline(Pipeline):
         return frame, self.session.dataset(source).calibration
 
 
+def check_session_camera(session: SessionMap, sequence: Sequence) -> None:
+    """Refuse a new session whose camera is not every map source's: a cross-session loop
+    pose uses one camera (the match frame's) for both images, so another K, image size or
+    stereo baseline would bias every cross loop the same way, which the group check cannot
+    see (ValueError naming the map and the source)."""
+    if not sequence.has_camera:
+        raise ValueError(f"{sequence.name}: --map needs images (loop detection)")
+    cal = sequence.calibration
+    K_new, size_new, b_new = np.asarray(cal.K), cal.image_size, cal.baseline_m
+    for k, src in enumerate(session.sources):
+        diffs = []
+        if not np.allclose(src.K, K_new, rtol=0.01):
+            diffs.append(f"K {np.round(K_new, 3).tolist()} against "
+                         f"{np.round(src.K, 3).tolist()}")
+        if src.image_size is not None and size_new is not None \
+                and tuple(src.image_size) != tuple(size_new):
+            diffs.append(f"image size {tuple(size_new)} against {tuple(src.image_size)}")
+        if (src.baseline_m is None) != (b_new is None) or (
+                b_new is not None and abs(b_new - src.baseline_m) > 0.01 * abs(src.baseline_m)):
+            diffs.append(f"stereo baseline {b_new} against {src.baseline_m}")
+        if diffs:
+            raise ValueError(
+                f"--map {session.folder}: the new session's camera is not the one of the map's "
+                f"source {k} ({src.kind} {src.path}): {'; '.join(diffs)}. Cross-session loop "
+                "poses need the same camera (rectified images of the same rig)")
+
+
 def build_session_pipeline(sequence: Sequence, config, session: SessionMap
                            ) -> SessionPipeline:
     """The pipeline of a new session on `session` (the map's detector, a SessionGraph with
@@ -73,14 +100,8 @@ def build_session_pipeline(sequence: Sequence, config, session: SessionMap
     if not config.run.detect_loops:
         raise ValueError("--map needs loop detection on (run.detect_loops): the sessions are "
                          "linked by the loops between them")
-    if not sequence.has_camera:
-        raise ValueError(f"{sequence.name}: --map needs images (loop detection)")
+    check_session_camera(session, sequence)
     offset = len(session.poses)
-    K_map, K_new = session.K, np.asarray(sequence.calibration.K)
-    if not np.allclose(K_map, K_new, rtol=0.01):
-        log.warning("the new session's camera differs from the map's (K %s vs %s): "
-                    "cross-session loop poses use the map frame's camera", K_new.tolist(),
-                    K_map.tolist())
     detector = session.detector
     if detector.config != config.detector:
         log.warning("--map: the detector keeps the map's own settings (detector section of "

@@ -69,6 +69,10 @@ def relocalise(session: SessionMap, image: np.ndarray, name: str = "image",
     if not lp.ok:
         return Relocalisation(name, False, f"place {m} found but its pose was rejected: "
                               f"{lp.reason}", **common)
+    if lp.method.startswith("mono"):  # an essential matrix: the translation is unit length
+        return Relocalisation(name, False, f"place {m} found, but the map has no stereo "
+                              "baseline: its pose from one camera has no metric scale",
+                              **common)
     T = session.poses[m] @ lp.T_match_query
     sigma = float(np.sqrt(np.trace(np.asarray(lp.covariance)[3:, 3:])))
     return Relocalisation(name, True, "relocalised", T_map_query=T.tolist(),

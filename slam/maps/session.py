@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.files import atomic_folder, file_sha256, read_json_header
+from loopclosure.files import atomic_folder, file_sha256
 from loopclosure.map_io import MapError
 from slam.backend.graph_types import (
     EDGE_KINDS,
@@ -251,9 +251,9 @@ def save_session_map(folder: str | Path, detector, poses: np.ndarray, edges: lis
     folder = Path(folder)
     if sources is None:
         sources = [source_of(kind, path, sequence, 0, len(poses), calibration, options)]
-    if sum(s.n_frames for s in sources) != len(poses):
-        raise ValueError(f"{len(poses)} poses for sources of "
-                         f"{sum(s.n_frames for s in sources)} frames")
+    problem = _frames_problem(sources, len(poses), detector.database)
+    if problem:
+        raise ValueError(f"cannot save the session map {folder}: {problem}")
     bad = [(e.i, e.j) for e in edges if not (0 <= e.i < len(poses) and 0 <= e.j < len(poses))]
     if bad:
         raise ValueError(f"graph edges {bad[:3]} join frames outside 0..{len(poses) - 1}")
@@ -325,14 +325,28 @@ def _read_edges(folder: Path, meta: dict, n_frames: int) -> list[GraphEdge]:
 
 def _read_meta(path: Path) -> dict:
     """session.json of a version this fildslam reads (READS), else a MapError naming it."""
+    if not path.is_file():
+        raise MapError(f"{path}: missing - {path.parent} is not a fildslam session map")
     try:
-        return read_json_header(path, SESSION_FORMAT, SESSION_VERSION, "session map", MapError)
-    except MapError:
-        meta = json.loads(path.read_text()) if path.is_file() else None
-        if isinstance(meta, dict) and meta.get("format") == SESSION_FORMAT \
-                and meta.get("version") in READS:
-            return meta
-        raise
+        meta = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise MapError(f"{path}: not valid JSON ({exc})") from exc
+    if not isinstance(meta, dict) or meta.get("format") != SESSION_FORMAT:
+        raise MapError(f"{path}: not a {SESSION_FORMAT} file")
+    version = meta.get("version")
+    if isinstance(version, bool) or version not in READS:
+        raise MapError(f"{path}: session map version {version!r}, this fildslam reads versions "
+                       f"{', '.join(map(str, READS))}")
+    return meta
+
+
+def is_session_map(folder: str | Path) -> bool:
+    """Whether `folder` holds a session map's session.json (any version, damaged or not)."""
+    try:
+        meta = json.loads((Path(folder) / "session.json").read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+        return False
+    return isinstance(meta, dict) and meta.get("format") == SESSION_FORMAT
 
 
 def load_session_map(folder: str | Path, extractor=None) -> SessionMap:
@@ -350,12 +364,36 @@ def load_session_map(folder: str | Path, extractor=None) -> SessionMap:
     if not isinstance(meta.get("n_frames"), int):
         raise MapError(f"{folder / 'session.json'}: no frame count (n_frames)")
     poses = read_kitti_poses(folder / "poses_map.txt")
-    if len(poses) != meta["n_frames"] or sum(s.n_frames for s in sources) != len(poses):
+    if len(poses) != meta["n_frames"]:
         raise MapError(f"{folder / 'poses_map.txt'}: {len(poses)} poses, session.json says "
                        f"{meta['n_frames']}")
+    problem = _frames_problem(sources, len(poses))
+    if problem:
+        raise MapError(f"{folder / 'session.json'}: {problem}")
     edges = _read_edges(folder, meta, len(poses)) if meta["version"] >= 3 else None
     session = SessionMap(folder=folder, detector=None, poses=poses, sources=sources,
                          edges=edges)
     session.detector = LoopDetector.load(folder / "detector", extractor=extractor,
                                          image_provider=lambda i: session.frame(i)[0].left)
+    problem = _frames_problem(sources, len(poses), session.detector.database)
+    if problem:
+        raise MapError(f"{folder / 'detector'}: {problem}")
     return session
+
+
+def _frames_problem(sources: list[MapSource], n_poses: int, database=None) -> str:
+    """Why the sources, poses and detector places of a map do not describe the same frames
+    ('' when they do): the sources must cover 0..n_poses - 1 in order, and the detector may
+    answer only with those ids (an id past them failed later as an IndexError)."""
+    first = 0
+    for k, s in enumerate(sources):
+        if s.first != first or s.n_frames < 1:
+            return (f"source {k} covers map frames {s.first}..{s.first + s.n_frames - 1}, "
+                    f"expected to start at {first} with at least one frame")
+        first += s.n_frames
+    if first != n_poses:
+        return f"{n_poses} poses for sources of {first} frames"
+    top = None if database is None else database.max_id
+    if top is not None and top >= n_poses:
+        return f"the detector holds frame {top}, past the map's {n_poses} frames"
+    return ""

@@ -124,6 +124,7 @@ def run_sweep(grid_path: str | Path, out: str | Path, *, address: str | None = N
     cells_dir.mkdir(parents=True, exist_ok=True)
     with _locked(out):
         _clean_partial(cells_dir)
+        (out / "sweep.png").unlink(missing_ok=True)  # drawn again from this run's table
         atomic_write_text(out / "grid.yaml", grid.path.read_text())
         return _sweep(grid, out, address, num_cpus, verbose, echo)
 

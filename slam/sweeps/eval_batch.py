@@ -85,10 +85,11 @@ def flatten(result: dict) -> dict[str, Any]:
     return {
         "num_poses": result["num_poses"], "association": result["association"],
         "path_length_m": result["path_length_m"], "align": result["align"],
-        "ate_rmse_m": result["ate_rmse_m"], "ate_se3_rmse_m": ate["se3"]["rmse"],
-        "ate_se3_mean_m": ate["se3"]["mean"], "ate_se3_median_m": ate["se3"]["median"],
-        "ate_se3_max_m": ate["se3"]["max"], "ate_sim3_rmse_m": ate["sim3"]["rmse"],
-        "sim3_scale": ate["sim3"]["scale"],
+        "ate_rmse_m": result["ate_rmse_m"], "ate_se3_rmse_m": _stat(ate["se3"], "rmse"),
+        "ate_se3_mean_m": _stat(ate["se3"], "mean"),
+        "ate_se3_median_m": _stat(ate["se3"], "median"),
+        "ate_se3_max_m": _stat(ate["se3"], "max"), "ate_sim3_rmse_m": _stat(ate["sim3"], "rmse"),
+        "sim3_scale": _stat(ate["sim3"], "scale"),
         **{f"rpe_{k}_rmse": _stat(rpe[k], "rmse") for k in
            ("trans_1frame_m", "rot_1frame_deg", "trans_100m_m", "rot_100m_deg")},
         "kitti_t_rel_percent": kitti.get("t_rel_percent"),

@@ -269,7 +269,23 @@ def load_grid(path: str | Path) -> Grid:
                           mode=spec.mode, overrides=merged, config=config, config_error=error,
                           sequence=seq, cpus=spec.cpus_per_cell,
                           spec_hash=digest.hexdigest()[:16]))
-    return Grid(path=path, spec=spec, cells=cells)
+    grid = Grid(path=path, spec=spec, cells=cells)
+    _check_plot_keys(grid)
+    return grid
+
+
+def _check_plot_keys(grid: Grid) -> None:
+    """plot.x / plot.y must name a table column: an unknown one drew every point at one
+    place (x) or no plot at all (y)."""
+    from slam.sweeps.table import columns
+
+    known = columns(grid)
+    for field in ("x", "y"):
+        key = getattr(grid.spec.plot, field)
+        if key is not None and key not in known:
+            raise _fail(grid.path, f"plot.{field}",
+                        f"'{key}' is not a column of this sweep's table (known: "
+                        f"{', '.join(known)})")
 
 
 def _check_mode_fields(path: Path, i: int, s: SequenceSpec, mode: str) -> None:

@@ -71,6 +71,16 @@ def _number(v: Any) -> float | None:
     return None if math.isnan(v) else float(v)
 
 
+def category_order(values: list[Any]) -> list[str]:
+    """The distinct values as axis labels, numbers first in numeric order (5, 10, 100: as
+    text 100 sorted before 5), then the rest as text."""
+    def key(v: Any) -> tuple:
+        number = _number(v)
+        return (0, number, "") if number is not None else (1, 0.0, _text(v))
+
+    return [_text(v) for v in sorted({_text(v): v for v in values}.values(), key=key)]
+
+
 def plot_sweep(path: Path, grid: Grid, rows: list[dict]) -> Path | None:
     """The metric (plot.y, default by mode) against one swept value (plot.x, default the first
     swept key), one line per sequence and setting of the other keys; None when nothing to plot."""
@@ -88,7 +98,7 @@ def plot_sweep(path: Path, grid: Grid, rows: list[dict]) -> Path | None:
 
     xs = [r.get(x_key) for r in ok]
     numeric = all(_number(x) is not None for x in xs)
-    labels = sorted({_text(x) for x in xs}, key=str)
+    labels = category_order(xs)
     groups: dict[str, list[tuple[float, float]]] = {}
     for r in ok:
         others = [f"{k.split('.')[-1]}={_text(r.get(k))}" for k in keys if k != x_key]
