@@ -350,10 +350,11 @@ class Pipeline:
     def _loop_pose(self, query: Frame, loop: LoopResult,
                    right_offset_px: np.ndarray | None = None) -> LoopPose:
         match, calib = self.match_frame(int(loop.match_index))
-        use_scans = query.lidar is not None and match.lidar is not None
         # the VO's offset is this rig's: not for a match frame of another session's rig
         if calib is not self.sequence.calibration or not self.loop_pose_config.use_rig_offset:
             right_offset_px = None
+        query, loop = self.in_match_camera(query, loop, calib)
+        use_scans = query.lidar is not None and match.lidar is not None
         return estimate_loop_pose(
             loop.query_index, loop.match_index, loop.query_keypoints, loop.match_keypoints,
             calib.K, baseline_m=calib.baseline_m, match_left=match.left, match_right=match.right,
@@ -362,6 +363,12 @@ class Pipeline:
             match_scan=match.lidar if use_scans else None,
             T_cam_lidar=calib.T_cam_lidar, F=loop.F, config=self.loop_pose_config,
             right_offset_px=right_offset_px)
+
+    def in_match_camera(self, query: Frame, loop: LoopResult, calib) -> tuple[Frame, LoopResult]:
+        """The query frame and its loop in the pixels of the match frame's camera `calib`:
+        unchanged here (one camera); a session pipeline maps another rig's query into the
+        map camera (slam/maps/multisession.py)."""
+        return query, loop
 
     def _reconcile(self, loops: list[LoopEvent]) -> None:
         """Loops the graph later removed (outlier defence) are marked rejected with its reason."""

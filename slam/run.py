@@ -122,7 +122,7 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         restore,
         run_identity,
     )
-    from slam.run_folder import prepare_run_folder
+    from slam.run_folder import check_run_folder, prepare_run_folder
     from slam.summary import input_paths, run_info
     from slam.threads import apply_thread_budget, pipeline_cnn_threads, pipeline_threads
 
@@ -134,6 +134,10 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
         odometry = "poses"
     if checkpoint_every is not None and checkpoint_every < 1:
         raise ValueError(f"--checkpoint-every must be >= 1, got {checkpoint_every}")
+    if not resume:  # named before the dataset is opened; cleared after every other check
+        if not overwrite:  # a checkpoint first: the message names --resume
+            refuse_stale_checkpoint(out, overwrite=False)  # only refuses
+        check_run_folder(out, overwrite)
     session = None
     if map_dir is not None:
         if resume or checkpoint_every is not None:

@@ -65,6 +65,23 @@ def previous_run_files(out: Path) -> list[Path]:
     return found + sorted(out.glob(f".*{_TMP_TAG}"))
 
 
+def check_run_folder(out: str | Path, overwrite: bool = False) -> None:
+    """What `prepare_run_folder` refuses, checked without touching anything: the first
+    check of a run, so a reused --out is named before the dataset is opened."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"--out {out} is a file, not a folder")
+    if out.is_dir():
+        if not os.access(out, os.W_OK | os.X_OK):
+            raise RunFolderError(f"--out {out} is not writable")
+        old = previous_run_files(out)
+        if old and not overwrite:
+            names = ", ".join(p.name for p in old[:4]) + (" ..." if len(old) > 4 else "")
+            raise RunFolderError(
+                f"--out {out} holds another run ({names}); pass --overwrite to replace it, "
+                "or choose another folder")
+
+
 def prepare_run_folder(out: str | Path, overwrite: bool = False) -> Path:
     """Make `out` ready for a new run before any work is done; returns it.
 

@@ -5,6 +5,7 @@ session with another camera; and a refused run leaves the earlier run's outputs 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from types import SimpleNamespace
@@ -16,9 +17,8 @@ from conftest import shared_path
 
 from loopclosure.map_io import MapError
 from slam.loops import open_sequence
-from slam.maps.multisession import check_session_camera
 from slam.maps.relocalise import relocalise
-from slam.maps.session import MapSource, load_session_map, save_session_map
+from slam.maps.session import load_session_map, save_session_map
 from slam.run import check_save_map_target, run_sequence
 
 KITTI_K = {"fx": 718.856, "fy": 718.856, "cx": 607.1928, "cy": 185.2157}
@@ -135,21 +135,54 @@ def test_maps_whose_detector_or_sources_do_not_match_their_frames(mono_map, tmp_
         load_session_map(copy)
 
 
-def test_a_new_session_with_another_camera_is_refused():
-    K = np.array([[700.0, 0, 600], [0, 700, 180], [0, 0, 1]])
-    source = MapSource(kind="kitti", path=Path("/maps/a"), sequence="00", first=0,
-                       n_frames=10, K=K, baseline_m=0.54, image_size=(1241, 376))
-    session = SimpleNamespace(folder=Path("/maps/a"), sources=[source])
+def test_a_cross_session_loop_from_another_camera_is_solved_in_the_map_camera():
+    """EuRoC img_0 -> img_1 (0.41 m, 37.5 deg, Vicon truth) with the query taken by another
+    camera at the same pose (focal x 1.05, principal point moved, 780 x 500): the session
+    pipeline maps the query into the map camera's pixels, and the loop pose is as good as
+    with one camera (2.1 deg, 5.5 cm; the test_loop_pose bound: 3 deg, 15 cm). Solved in the
+    map camera's K without the mapping (the earlier behaviour) the same pairs give an
+    accepted pose 5.4 deg off."""
+    from loopclosure.types import LoopResult
+    from odometry.camera_change import camera_change, warp_image
+    from odometry.geometry import se3_inverse
+    from odometry.loop_matching import orb_fundamental_matches
+    from odometry.loop_pose import estimate_loop_pose
+    from slam.datasets.factory import load_sequence
+    from slam.maps.multisession import SessionPipeline
 
-    def seq(K_new=K, size=(1241, 376), baseline=0.54):
-        cal = SimpleNamespace(K=K_new, image_size=size, baseline_m=baseline)
-        return SimpleNamespace(name="new", has_camera=True, calibration=cal)
+    seq = load_sequence("euroc", shared_path("euroc_loop_pairs"))
+    cal = seq.calibration
+    fq, fm = seq[0], seq[1]
+    truth = se3_inverse(fm.gt_pose) @ fq.gt_pose
+    K_other = cal.K * [[1.05], [1.05], [1]] + [[0, 0, 10.0], [0, 0, -8.0], [0, 0, 0]]
+    size_other = (780, 500)
+    other_left = warp_image(fq.left, camera_change(cal.K, K_other), size_other)
+    orb = orb_fundamental_matches(other_left, fm.left)  # the other camera's pixels
+    loop = LoopResult(query_index=0, accepted=True, match_index=1, query_keypoints=orb.query,
+                      match_keypoints=orb.match, F=orb.F)
+    own = SimpleNamespace(K=K_other, image_size=size_other, T_cam_lidar=None)
+    pipeline = SimpleNamespace(sequence=SimpleNamespace(calibration=own))
+    query = dataclasses.replace(fq, left=other_left, right=None)
+    mapped_query, mapped_loop = SessionPipeline.in_match_camera(pipeline, query, loop, cal)
+    assert mapped_query.left.shape == fm.left.shape
 
-    check_session_camera(session, seq())  # the same rig
-    check_session_camera(session, seq(K_new=K * [[1.001], [1.001], [1]]))  # within 1 %
-    for kwargs, message in (({"K_new": K * [[1.1], [1.1], [1]]}, "K "),
-                            ({"size": (640, 192)}, "image size"),
-                            ({"baseline": 0.3}, "stereo baseline"),
-                            ({"baseline": None}, "stereo baseline")):
-        with pytest.raises(ValueError, match=f"--map /maps/a: .*source 0.*{message}"):
-            check_session_camera(session, seq(**kwargs))
+    def pose(q_frame, lp_in, K):
+        return estimate_loop_pose(0, 1, lp_in.query_keypoints, lp_in.match_keypoints, K,
+                                  baseline_m=cal.baseline_m, match_left=fm.left,
+                                  match_right=fm.right, query_left=q_frame.left, F=lp_in.F)
+
+    def error(lp):
+        dR = lp.T_match_query[:3, :3].T @ truth[:3, :3]
+        angle = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+        return angle, np.linalg.norm(lp.T_match_query[:3, 3] - truth[:3, 3])
+
+    mapped = pose(mapped_query, mapped_loop, cal.K)
+    assert mapped.ok, mapped.reason
+    angle, dist = error(mapped)
+    print(f"another camera, mapped: {angle:.2f} deg, {dist:.3f} m")
+    assert angle < 3.0 and dist < 0.15
+    unmapped = pose(query, loop, cal.K)
+    assert unmapped.ok and error(unmapped)[0] > 4.0, (unmapped.reason, error(unmapped))
+    # the same camera is left alone
+    same = SimpleNamespace(sequence=SimpleNamespace(calibration=cal))
+    assert SessionPipeline.in_match_camera(same, fq, loop, cal) == (fq, loop)

@@ -111,7 +111,7 @@ def test_cli_checks_out_before_any_work(tmp_path):
     res = runner.invoke(app, ["run", "kitti", str(tmp_path / "nowhere"), "--out", str(out),
                               "--overwrite"])
     assert res.exit_code == 2 and "nowhere" in res.output  # now the dataset error
-    assert not (out / "summary.json").exists()
+    assert (out / "summary.json").is_file()  # a refused run leaves the earlier outputs
     (tmp_path / "file").write_text("x")
     res = runner.invoke(app, ["demo", "--out", str(tmp_path / "file")])
     assert res.exit_code == 2 and "is a file" in res.output

@@ -29,8 +29,16 @@ from pathlib import Path
 import numpy as np
 
 from loopclosure.types import LoopResult
+from odometry.camera_change import (
+    camera_change,
+    lidar_to_rig,
+    map_fundamental,
+    map_pixels,
+    same_camera,
+    warp_image,
+)
 from slam.backend.sessions import SessionGraph
-from slam.datasets.base import Sequence
+from slam.datasets.base import Frame, Sequence
 from slam.loop_table import LoopRow, sigmas_of, write_loops_csv
 from slam.maps.session import SessionMap, load_session_map, save_session_map, source_of
 from slam.odometry_sources import make_odometry_source
@@ -65,32 +73,42 @@ class SessionPipeline(Pipeline):
         frame, source = self.session.frame(key)
         return frame, self.session.dataset(source).calibration
 
+    def in_match_camera(self, query: Frame, loop: LoopResult, calib) -> tuple[Frame, LoopResult]:
+        """A query of this session against a map frame of another camera: its left image,
+        keypoints and F as the map camera at the same pose sees them (odometry.camera_change;
+        the loop pose triangulates in the map frame's stereo pair and solves PnP in its
+        pixels); its scan in the map rig's LiDAR frame, or none when a rig has no LiDAR
+        extrinsics. Its right image is not used by the loop pose and is dropped."""
+        own = self.sequence.calibration
+        if calib is own or same_camera(own.K, calib.K, own.image_size, calib.image_size):
+            return query, loop
+        H = camera_change(own.K, calib.K)
+        size = calib.image_size or own.image_size or query.left.shape[::-1]
+        lidar = None
+        if query.lidar is not None and own.T_cam_lidar is not None \
+                and calib.T_cam_lidar is not None:
+            lidar = lidar_to_rig(query.lidar, own.T_cam_lidar, calib.T_cam_lidar)
+        query = dataclasses.replace(query, left=warp_image(query.left, H, size), right=None,
+                                    lidar=lidar)
+        loop = dataclasses.replace(
+            loop, query_keypoints=map_pixels(H, loop.query_keypoints).astype(np.float32),
+            F=map_fundamental(loop.F, H))
+        return query, loop
+
 
 def check_session_camera(session: SessionMap, sequence: Sequence) -> None:
-    """Refuse a new session whose camera is not every map source's: a cross-session loop
-    pose uses one camera (the match frame's) for both images, so another K, image size or
-    stereo baseline would bias every cross loop the same way, which the group check cannot
-    see (ValueError naming the map and the source)."""
+    """A new session needs images (its loops to the map are found by the detector). Another
+    camera than the map's is fine: cross-session loop poses map the query into the map
+    camera's pixels (SessionPipeline.in_match_camera)."""
     if not sequence.has_camera:
         raise ValueError(f"{sequence.name}: --map needs images (loop detection)")
     cal = sequence.calibration
-    K_new, size_new, b_new = np.asarray(cal.K), cal.image_size, cal.baseline_m
     for k, src in enumerate(session.sources):
-        diffs = []
-        if not np.allclose(src.K, K_new, rtol=0.01):
-            diffs.append(f"K {np.round(K_new, 3).tolist()} against "
-                         f"{np.round(src.K, 3).tolist()}")
-        if src.image_size is not None and size_new is not None \
-                and tuple(src.image_size) != tuple(size_new):
-            diffs.append(f"image size {tuple(size_new)} against {tuple(src.image_size)}")
-        if (src.baseline_m is None) != (b_new is None) or (
-                b_new is not None and abs(b_new - src.baseline_m) > 0.01 * abs(src.baseline_m)):
-            diffs.append(f"stereo baseline {b_new} against {src.baseline_m}")
-        if diffs:
-            raise ValueError(
-                f"--map {session.folder}: the new session's camera is not the one of the map's "
-                f"source {k} ({src.kind} {src.path}): {'; '.join(diffs)}. Cross-session loop "
-                "poses need the same camera (rectified images of the same rig)")
+        if not same_camera(src.K, cal.K, src.image_size, cal.image_size):
+            log.info("the new session's camera (K %s, size %s) is not the one of the map's "
+                     "source %d (K %s, size %s): cross-session loop poses map its images into "
+                     "the map camera's pixels", np.round(cal.K, 3).tolist(), cal.image_size, k,
+                     np.round(src.K, 3).tolist(), src.image_size)
 
 
 def build_session_pipeline(sequence: Sequence, config, session: SessionMap
