@@ -415,3 +415,25 @@ def test_int8_local_pass_is_cached_deterministic_and_keeps_the_loop_decisions(tm
     files = [(e.runner.entries["local-int8"] / "model.bin").read_bytes() for e in (int8, fresh)]
     assert files[0] == files[1]
     assert_euroc_loop_decisions(int8)
+    # another local scale is calibrated on other inputs: its own cache entry, not this one
+    nncf = pytest.importorskip("nncf")
+    other = build_extractor(FeatureConfig(precision="int8", cache_dir=tmp_path / "a",
+                                          local_scale=2.0))
+    assert other.runner.int8_key("local", nncf) != int8.runner.int8_key("local", nncf)
+    assert again.runner.int8_key("local", nncf) == int8.runner.int8_key("local", nncf)
+
+
+def test_an_edit_of_the_network_code_is_not_served_an_old_export(tmp_path, images,
+                                                                 monkeypatch):
+    """The cache key holds a digest of the modules that define the exported graphs: code
+    that changed since an export gets a new one (a stale graph would disagree with torch)."""
+    cfg = FeatureConfig(runtime="openvino", cache_dir=tmp_path)
+    first = build_extractor(cfg)
+    first.extract_global(images["kitti06_1226x370"])
+    count = export_cache.EXPORT_COUNT["openvino"]
+    assert export_cache.code_digest() in json.dumps(first.runner.key("global"))
+    monkeypatch.setattr(export_cache, "code_digest", lambda: "0" * 64)  # as after an edit
+    edited = build_extractor(cfg)
+    edited.extract_global(images["kitti06_1226x370"])
+    assert export_cache.EXPORT_COUNT["openvino"] == count + 1
+    assert edited.runner.entries["global"] != first.runner.entries["global"]

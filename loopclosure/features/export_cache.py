@@ -15,6 +15,7 @@ The cache folder: `FeatureConfig.cache_dir`, else `$FILDSLAM_CACHE_DIR`, else
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -47,6 +48,21 @@ def default_cache_dir() -> Path:
         return Path(os.environ[CACHE_ENV]).expanduser()
     base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
     return Path(base).expanduser() / "fildslam"
+
+
+#: the modules whose code defines an exported graph (the nets, their padding and taps, the
+#: export itself): an edit to any of them must not be served an old graph from the cache
+GRAPH_SOURCES = ("efficientnet.py", "resnet.py", "backbones.py", "runtime.py",
+                 "export_cache.py", "calibration.py")
+
+
+@functools.cache
+def code_digest() -> str:
+    """SHA-256 over the source of GRAPH_SOURCES (part of every cache key)."""
+    h = hashlib.sha256()
+    for name in GRAPH_SOURCES:
+        h.update(name.encode() + b"|" + (Path(__file__).parent / name).read_bytes())
+    return h.hexdigest()
 
 
 def weights_digest(module: nn.Module) -> str:

@@ -21,6 +21,7 @@ with torch, OpenCV and BLAS); `FeatureConfig.num_threads` overrides it for one e
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import importlib
 import importlib.util
 import io
@@ -198,7 +199,8 @@ class _ExportedRunner:
         graph = net.graph()
         return {"format": export_cache.FORMAT, "backbone": self.backbone.name,
                 "tap": f"{graph['pass']}-{graph['tap']}", "graph": graph,
-                "weights_sha256": export_cache.weights_digest(net), "runtime": self.name,
+                "weights_sha256": export_cache.weights_digest(net),
+                "code_sha256": export_cache.code_digest(), "runtime": self.name,
                 "runtime_version": self.version, "torch_version": torch.__version__,
                 "shape_policy": export_cache.SHAPE_POLICY, "input": "nchw-float32-normalised"}
 
@@ -305,14 +307,21 @@ class OpenVINORunner(_ExportedRunner):
         if "local-int8" not in self._models:
             base = super().model(name)
             nncf = _import_nncf()
-            key = dict(self.key(name), precision="int8", calibration=CALIBRATION_VERSION,
-                       nncf_version=nncf.__version__,
-                       input=[list(self.backbone.mean), list(self.backbone.std)])
-            folder = export_cache.cached_export(self.cache_dir, key, self.files,
+            folder = export_cache.cached_export(self.cache_dir, self.int8_key(name, nncf),
+                                                self.files,
                                                 lambda out: self._quantise(nncf, base, out))
             self.entries["local-int8"] = folder
             self._models["local-int8"] = self._load(folder)
         return self._models["local-int8"]
+
+    def int8_key(self, name: str, nncf) -> dict:
+        """The f32 key plus what the quantisation depends on: NNCF, the normalisation and the
+        calibration inputs themselves (they follow local_scale / min / max pixels, and a
+        quantised model is only valid for its own)."""
+        return dict(self.key(name), precision="int8", calibration=CALIBRATION_VERSION,
+                    calibration_sha256=_arrays_digest(self.calibration()),
+                    nncf_version=nncf.__version__,
+                    input=[list(self.backbone.mean), list(self.backbone.std)])
 
     def _quantise(self, nncf, base, out: Path) -> None:
         inputs = self.calibration()
@@ -327,6 +336,14 @@ class OpenVINORunner(_ExportedRunner):
         res = self.compiled(name, x.shape)(x)
         # The output buffers are reused by the next call: copy.
         return [np.array(res[i], np.float32, copy=True) for i in range(len(res))]
+
+
+def _arrays_digest(arrays: list[np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype}|{a.shape}|".encode() + a.tobytes())
+    return h.hexdigest()
 
 
 def _import_nncf():
