@@ -234,11 +234,12 @@ class Pipeline:
                 last = time.perf_counter()  # the checkpoint is not a frame's time
         if bar is not None:
             bar.close()
+        corrected = self.graph.poses()  # its final flush may still decide held loops
         self._reconcile(state.loops)
         return PipelineResult(
             sequence_name=self.sequence.name,
             odometry_poses=state.odometry_poses[:n],
-            corrected_poses=self.graph.poses(),
+            corrected_poses=corrected,
             gt_poses=None if self.sequence.gt_poses is None else self.sequence.gt_poses[:n],
             timestamps=state.timestamps[:n],
             loops=state.loops,
@@ -271,7 +272,12 @@ class Pipeline:
 
         def drain(q: queue.Queue):
             while True:
-                kind, item = q.get()
+                try:  # polled: after a stop the producer may never send "done" (the clean-up
+                    kind, item = q.get(timeout=0.05)  # below empties the queues)
+                except queue.Empty:
+                    if stop.is_set():
+                        return
+                    continue
                 if kind == "done":
                     return
                 if kind == "error":
@@ -334,17 +340,20 @@ class Pipeline:
         record = FrameRecord(index=frame.index, odometry=step, frame=frame, loop=loop)
         wanted = loop is not None and loop.accepted and self.graph.wants_loop(
             loop.query_index, int(loop.match_index))
+        pose_s = 0.0
         if wanted:
+            t_pose = time.perf_counter()
             record.loop_pose = self._loop_pose(frame, loop, step.rig_offset_px)
+            pose_s = time.perf_counter() - t_pose
             if record.loop_pose.ok:
                 lp = record.loop_pose
-                record.decision = self.graph.add_loop(
+                record.decision = self.graph.add_loop(  # the defence's tests: graph time
                     lp.query_index, lp.match_index, lp.T_match_query, lp.covariance,
                     source=lp.method)
-        t3 = time.perf_counter()
         self.graph.update()
         t4 = time.perf_counter()
-        record.timings_ms = dict(timings, loop_pose=1e3 * (t3 - t2), graph=1e3 * (t4 - t3))
+        record.timings_ms = dict(timings, loop_pose=1e3 * pose_s,
+                                 graph=1e3 * (t4 - t2 - pose_s))
         return record
 
     def _loop_pose(self, query: Frame, loop: LoopResult,

@@ -260,6 +260,71 @@ def test_an_error_in_the_worker_thread_reaches_the_caller(synthetic_tiny):
     np.testing.assert_allclose(ok.odometry_poses[-1][2, 3], 19.0)
 
 
+def test_an_error_in_the_back_stage_ends_the_overlapped_run():
+    """The back stage (graph, callbacks) raising while the front workers run used to leave
+    the detect worker waiting on a queue the clean-up had emptied: run() hung for ever."""
+    import threading
+    import time
+    from types import SimpleNamespace as NS
+
+    class Seq:
+        name, calibration, gt_poses = "stub", None, None
+
+        def __len__(self):
+            return 50
+
+        def __getitem__(self, i):
+            return NS(index=i, timestamp=float(i), left=np.zeros((4, 4), np.uint8), right=None,
+                      lidar=None)
+
+    class Odo:
+        def step(self, frame):
+            return NS(ok=True, T_prev_curr=np.eye(4), covariance=np.eye(6) * 1e-4, reason="",
+                      rig_offset_px=None)
+
+    class Det:
+        extractor = NS(extract_global=lambda img: None)
+
+        def process_global(self, g, img, key, global_ms=0.0):
+            time.sleep(0.2)  # a slow local pass: the workers are busy when the back fails
+
+    class Graph:
+        def add_odometry(self, i, T, cov):
+            if i == 3:
+                raise RuntimeError("graph failed at frame 3")
+
+        def update(self):
+            pass
+
+    outcome = []
+
+    def go():
+        try:
+            Pipeline(Seq(), Odo(), Det(), Graph(), overlap=True).run()
+        except RuntimeError as exc:
+            outcome.append(str(exc))
+
+    t = threading.Thread(target=go, daemon=True)
+    t.start()
+    t.join(30)
+    assert not t.is_alive(), "run() hung after the back stage raised"
+    assert outcome == ["graph failed at frame 3"]
+
+    class SlowGraph(Graph):  # the graph's own work is timed as `graph`, not `loop_pose`
+        def add_odometry(self, i, T, cov):
+            time.sleep(0.02)
+
+        def poses(self):
+            return np.repeat(np.eye(4)[None], 5, axis=0)
+
+        def loops(self):
+            return []
+
+    res = Pipeline(Seq(), Odo(), None, SlowGraph(), overlap=False, max_frames=5).run()
+    assert np.all(res.timings_ms["graph"] >= 19.0), res.timings_ms["graph"]
+    assert np.all(res.timings_ms["loop_pose"] == 0.0)
+
+
 @pytest.mark.parametrize("use_rig_offset", [True, False])
 def test_pipeline_loop_poses_use_the_vo_rig_offset_on_kitti_01(use_rig_offset):
     """The KITTI 01 snippet with a 0.3 s non-search window, so frames 3 apart close loops:
