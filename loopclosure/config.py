@@ -19,9 +19,10 @@ from pathlib import Path
 from typing import Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from loopclosure.features import FeatureConfig
+from loopclosure.files import read_yaml_mapping
 
 NFA_MIN_INLIERS = 12
 MIN_INLIER_CELLS = 11
@@ -218,6 +219,14 @@ class AcceptanceConfig(_Strict):
         "frames back in the non-search window (no reference there, or without its local "
         "features: tau)")
 
+    @model_validator(mode="after")
+    def _reachable(self) -> AcceptanceConfig:
+        if self.rule == "coverage" and self.min_cells > self.coverage_grid ** 2:
+            raise ValueError(f"min_cells {self.min_cells} can never be met on a "
+                             f"{self.coverage_grid} x {self.coverage_grid} grid "
+                             f"({self.coverage_grid ** 2} cells): no loop would be accepted")
+        return self
+
 
 class DetectorConfig(_Strict):
     """All FILD++ detector parameters; YAML round trip via from_yaml / to_yaml."""
@@ -266,16 +275,7 @@ class DetectorConfig(_Strict):
     @staticmethod
     def read_yaml_mapping(path: str | Path) -> dict:
         """The top-level mapping of a YAML config file; ValueError naming the file."""
-        path = Path(path)
-        if not path.is_file():
-            raise ValueError(f"{path}: detector config file not found")
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as exc:
-            raise ValueError(f"{path}: not valid YAML ({exc})") from exc
-        if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a mapping at the top level")  # noqa: TRY004
-        return data
+        return read_yaml_mapping(path, ValueError, "detector config")
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> DetectorConfig:

@@ -1,15 +1,19 @@
 """Small file helpers shared by the map and the export cache: content hashes, a folder
-written beside its target and renamed into place, and a versioned JSON header check."""
+written beside its target and renamed into place, a versioned JSON header check, and the
+one YAML reader of config files."""
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
 import json
+import logging
 import os
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
+
+import yaml
 
 
 def file_sha256(path: Path) -> str:
@@ -53,4 +57,51 @@ def read_json_header(path: Path, fmt: str, version: int, what: str, error=ValueE
     if isinstance(data.get("version"), bool) or data.get("version") != version:  # True == 1
         raise error(f"{path}: {what} version {data.get('version')}, this fildslam reads "
                     f"version {version}")
+    return data
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """yaml's safe loader, refusing a key given twice in one mapping (the last one silently
+    won: e.g. a pasted `detector:` section over an existing one)."""
+
+
+def _unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False):
+    loader.flatten_mapping(node)  # merge keys (<<) first: they may be overridden
+    seen: set = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"key {key!r} appears twice in one mapping", key_node.start_mark)
+        seen.add(key)
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
+
+
+def read_yaml_mapping(path: str | Path, error: type[Exception] = ValueError,
+                      what: str = "config") -> dict:
+    """The top-level mapping of a YAML file (safe loading, no key twice); `error` naming
+    the file for a missing, unreadable, non-UTF-8, invalid or non-mapping file. An empty
+    (or comment-only) file is {} with a warning: every setting then stays at its default."""
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{path}: {what} file not found")
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise error(f"{path}: cannot read the {what} file ({exc})") from exc
+    except UnicodeDecodeError as exc:
+        raise error(f"{path}: not a UTF-8 text file ({exc})") from exc
+    try:
+        data = yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader subclass: safe
+    except yaml.YAMLError as exc:
+        raise error(f"{path}: not valid YAML ({exc})") from exc
+    if data is None:
+        logging.getLogger(__name__).warning("%s: the %s file is empty: every setting stays "
+                                            "at its default", path, what)
+        return {}
+    if not isinstance(data, dict):
+        raise error(f"{path}: a {what} file must be a YAML mapping at the top level")
     return data

@@ -35,7 +35,7 @@
   (chosen on timing alone; benchmarks/scale.py --ef-sweep, docs/RESULTS.md "Scale" gives the
   recall it buys). Pair it with `store.folder` to keep the local features on disk.
 - "sift": SIFT local features (128-d) instead of attention features; int8 local store with a
-  128 KiB per-frame budget so all 1000 SIFT features are kept.
+  134,000 B per-frame budget (1000 x (4 + 128 + 2)) so all 1000 SIFT features are kept.
 - "xfeat": XFeat local features (64-d; Potje et al. 2024, trained on real photographs), int8
   store, tau 16: its loosest tau with precision 1.0 on every select set (the paper's 30 for
   the attention features). Not the default: the product's detector is FILD++'s one CNN with

@@ -170,12 +170,12 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "log10 NFA <= 0 keeps look-alikes on seed 4 (benchmarks/detector_splits.py, "
     "*_covisible)":
         ALL_SELECT,
-    "detector.acceptance.relative_alpha = 0.55: the loosest of 0.05-1.5 with precision 1.0 on "
+    "detector.acceptance.relative_alpha = 0.55 (preset `relative`): the loosest of 0.05-1.5 with precision 1.0 on "
     "every select set (0.3, the value of the 5-item select, keeps a look-alike on seed 4 at "
     "320x96 and one on seed 6 at 1241x376); the reference gap (0.5 s) and the floor (12, the "
     "nfa rule's) were set before the study, not tuned":
         ALL_SELECT,
-    "detector.acceptance.min_cells = 11: the loosest of 1-40 with precision 1.0 on every "
+    "detector.acceptance.min_cells = 11 (preset `coverage`): the loosest of 1-40 with precision 1.0 on every "
     "select set (10 keeps a look-alike on seed 6 at 1241x376); the 8 x 8 grid and the floor "
     "(12) were set before the study":
         ALL_SELECT,
@@ -255,6 +255,35 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
         ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6"),
     "stereo_vo.local_ba.rig_offset_gain_min = 0.1 (benchmarks/rig_offset_probe.py --gain-sweep)":
         ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6"),
+    "stereo_vo.local_ba.rig_offset_probe_windows = 3 (benchmarks/rig_offset_probe.py: probe1 "
+    "/ 2 / 3 all decide right with a 2x margin on the clean and offset towns; chosen "
+    "probe3_fast0.3, rig_offset_probe.json)":
+        ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6"),
+    "stereo_vo.local_ba.estimate_rig_roll = True (benchmarks/rig_roll_select.py: mean t_rel "
+    "of the offset rigs 0.390 % with the roll term against 0.649 % without, the clean towns "
+    "identical; rig_roll_select.json)":
+        ("synthetic/seed3", "synthetic/seed4", "synthetic/seed5", "synthetic/seed6"),
+    "preset `realtime` = features.local_max_pixels 250,000: set by speed alone (>= 10 Hz end "
+    "to end at KITTI size). First timed on the KITTI snippets (seq1 fit, seq2 test: a "
+    "timing, no detection figure), confirmed on select town seed 3 rendered at 1241x376 "
+    "(150 frames, stereo): 14.2 Hz against the default's 6.1 Hz on the AVX2 VM "
+    "(benchmarks/results/realtime_select_realtime_preset.json, realtime_select_default.json)":
+        ("synthetic/seed3@1241x376",),
+}
+
+#: choices fixed by a speed or memory budget alone, on generated data whose timing does
+#: not depend on which real images seeded it (no detection figure, label or threshold of a
+#: test item enters them): they name what was timed.
+TIMING_CHOICES: dict[str, str] = {
+    "preset `large-map` = hnsw.ef_search 80": "the largest ef of {40, 56, 80, 112, 160} whose "
+    "mean search stays within the 2 ms budget at 1 M places: places drawn from a descriptor "
+    "model fitted to the KITTI snippets, the corridor's references planted among them "
+    "(benchmarks/scale.py --ef-sweep; the recall it buys is reported, not used)",
+    "preset `fast` = the paper's low-cost scales 0.25, 500 local features, ef 20": "taken "
+    "from the paper's text (its 8 ms extraction), not measured here",
+    "preset `sift` = SIFT features with a 134,000 B store budget per frame": "the budget "
+    "that keeps all 1000 128-d SIFT features in the int8 store (a memory figure); SIFT itself "
+    "is OpenCV's, no threshold tuned",
 }
 
 

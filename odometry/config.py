@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat
 
 
 class TrackingConfig(BaseModel):
@@ -270,7 +270,7 @@ class MonoVOConfig(BaseModel):
     min_parallax_px: float = Field(
         1.0, ge=0, description="median flow below this: no reliable translation direction"
     )
-    scale_sigma_rel: dict[str, float] = Field(
+    scale_sigma_rel: dict[Literal["gt_speed", "external", "unit", "free"], PositiveFloat] = Field(
         default_factory=lambda: dict(SCALE_SIGMA_REL),
         description="1-sigma of the step length along t, relative to |t|, per scale source "
         "(a source left out takes its SCALE_SIGMA_REL default)",

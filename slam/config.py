@@ -14,6 +14,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from loopclosure.config import DetectorConfig
+from loopclosure.files import read_yaml_mapping
 from odometry.config import MonoVOConfig, StereoVOConfig
 from odometry.lidar import LidarOdometryConfig
 from odometry.loop_config import LoopPoseConfig
@@ -116,14 +117,10 @@ class SlamConfig(BaseModel):
     @classmethod
     def from_yaml(cls, path: str | Path) -> SlamConfig:
         path = Path(path)
-        if not path.is_file():
-            raise DatasetError(path, "config file not found")
         try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as exc:
-            raise DatasetError(path, f"not valid YAML: {exc}") from exc
-        if not isinstance(data, dict):
-            raise DatasetError(path, "a config must be a YAML mapping of sections")
+            data = read_yaml_mapping(path)
+        except ValueError as exc:  # named the file; DatasetError as every bad input file
+            raise DatasetError(path, str(exc).removeprefix(f"{path}: ")) from exc
         try:
             return cls.model_validate(data)
         except ValidationError as exc:

@@ -272,7 +272,10 @@ def run_sequence(kind: str, path: str | Path, out: str | Path, *,
                                 if config.run.odometry == "poses" else None),
                     seq.fps, len(result.odometry_poses), t_start)
     info["inputs"]["sequence"] = sequence
-    return write_run_outputs(result, out, pipeline.graph, config.model_dump(mode="json"),
+    used = config.model_dump(mode="json")
+    if session is not None:  # --map: the map's detector ran, whatever the config said
+        used["detector"] = pipeline.detector.config.model_dump(mode="json")
+    return write_run_outputs(result, out, pipeline.graph, used,
                              gt_loops=gt_loops, extra=extra, info=info, t_start=t_start)
 
 

@@ -84,7 +84,9 @@ def two_sessions(synthetic_small, tmp_path_factory, cnn_memo):
     (part / "loops").mkdir()  # the session's own loop truth: scored beside the session block
     gt = np.load(Path(synthetic_small) / "loops" / "00.npy")
     np.save(part / "loops" / "00.npy", gt[split:360, split:360])
-    second = run_sequence("kitti", part, out / "second", config=_config(), odometry="gt-noisy",
+    other = _config()
+    other.detector.min_inliers += 7  # not used: a session on a map runs the map's detector
+    second = run_sequence("kitti", part, out / "second", config=other, odometry="gt-noisy",
                           map_dir=out / "map", save_map=out / "merged")
     return out, single, second, split
 
@@ -93,6 +95,8 @@ def two_sessions(synthetic_small, tmp_path_factory, cnn_memo):
 def test_second_session_is_placed_on_the_map(two_sessions, synthetic_small):
     out, single, second, split = two_sessions
     ms = second["multisession"]  # kept beside the loop scores (once overwritten by them)
+    # the summary records the detector that ran: the map's, not the config's ignored one
+    assert second["config"]["detector"] == _config().detector.model_dump(mode="json")
     assert second["n_gt_queries"] >= 0 and "recall_at_100_precision" in second
     print(json.dumps({k: v for k, v in ms.items() if k != "T_map_session"}))
     assert ms["linked"] and ms["poses_frame"] == "map"

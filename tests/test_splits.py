@@ -93,6 +93,17 @@ def test_every_choice_was_made_on_select_items():
             assert splits.split_of(name) == "select", f"{choice}: chosen on {name}"
 
 
+def test_every_preset_names_where_it_was_chosen():
+    """A preset is a choice too: each (but the default and the paper's) is named in
+    SELECTIONS (chosen on select items) or in TIMING_CHOICES (a speed budget alone)."""
+    from loopclosure.presets import PRESETS
+
+    declared = " ".join([*splits.SELECTIONS, *splits.TIMING_CHOICES])
+    undeclared = [name for name in PRESETS if name not in ("default", "paper")
+                  and f"`{name}`" not in declared]
+    assert not undeclared, undeclared
+
+
 def _at(block: dict, threshold: float) -> dict:
     return next(o for o in block["curve"] if o["threshold"] == threshold)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Literal
 
@@ -81,8 +82,12 @@ class FeatureConfig(BaseModel):
 
     @model_validator(mode="after")
     def _check(self) -> FeatureConfig:
-        if self.device not in ("auto", "cpu") and not self.device.startswith("cuda"):
+        if self.device not in ("auto", "cpu") and not re.fullmatch(r"cuda(:\d+)?", self.device):
             raise ValueError(f"device must be 'auto', 'cpu' or 'cuda[:N]', got {self.device!r}")
+        if self.local_min_pixels is not None and self.local_max_pixels is not None \
+                and self.local_min_pixels > self.local_max_pixels:
+            raise ValueError(f"local_min_pixels {self.local_min_pixels} is above "
+                             f"local_max_pixels {self.local_max_pixels}: no local scale meets both")
         if self.precision != "f32" and self.runtime not in ("auto", "openvino"):
             raise ValueError(f"precision {self.precision} runs through OpenVINO only; runtime "
                              f"is {self.runtime!r} (set runtime: openvino, or precision: f32)")

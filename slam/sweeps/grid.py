@@ -30,9 +30,9 @@ import re
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from loopclosure.files import read_yaml_mapping
 from slam.config import OdometryKind, SlamConfig
 
 
@@ -139,14 +139,7 @@ def _fail(path: Path, field: str, msg: str) -> GridError:
 def read_grid_file(path: str | Path) -> GridFile:
     """Parse and type-check a grid YAML; GridError names the file and the bad field."""
     path = Path(path)
-    if not path.is_file():
-        raise GridError(f"{path}: grid file not found")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise GridError(f"{path}: not valid YAML ({exc})") from exc
-    if not isinstance(data, dict):
-        raise GridError(f"{path}: a grid file must be a YAML mapping")
+    data = read_yaml_mapping(path, GridError, "grid")
     try:
         return GridFile.model_validate(data)
     except ValidationError as exc:
