@@ -66,9 +66,10 @@ class _UniqueKeyLoader(yaml.SafeLoader):
 
 
 def _unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False):
-    loader.flatten_mapping(node)  # merge keys (<<) first: they may be overridden
     seen: set = set()
-    for key_node, _ in node.value:
+    for key_node, _ in node.value:  # the mapping's own keys (a merge key's may be overridden)
+        if key_node.tag == "tag:yaml.org,2002:merge":
+            continue
         key = loader.construct_object(key_node, deep=deep)
         if key in seen:
             raise yaml.constructor.ConstructorError(

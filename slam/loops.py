@@ -37,9 +37,10 @@ log = logging.getLogger(__name__)
 
 def _resolve_config(config: str | Path | DetectorConfig | None
                     ) -> tuple[DetectorConfig, dict, dict]:
-    """The detector config; from a whole-run file (`fildslam dump-config`, one with a
-    `dataset:` or `run:` section) also its loader options and run.max_frames / threads, so
-    `loops -c run.yaml` reads the frames as `run -c run.yaml` does."""
+    """The detector config; from a whole-run file (`fildslam dump-config`: any SlamConfig
+    section at the top level, every section then checked as `run` checks it) also its
+    loader options and run.max_frames / threads, so `loops -c run.yaml` reads the frames as
+    `run -c run.yaml` does."""
     if config is None:
         return DetectorConfig(), {}, {}
     if isinstance(config, DetectorConfig):
@@ -48,10 +49,10 @@ def _resolve_config(config: str | Path | DetectorConfig | None
 
     if isinstance(config, str) and config in PRESETS and not Path(config).is_file():
         return get_preset(config), {}, {}
-    data = DetectorConfig.read_yaml_mapping(config)
-    if "dataset" in data or "run" in data:
-        from slam.config import SlamConfig
+    from slam.config import SlamConfig
 
+    data = DetectorConfig.read_yaml_mapping(config)
+    if set(data) & set(SlamConfig.model_fields):  # a whole-run file: every section checked
         whole = SlamConfig.from_yaml(config)
         run = {"max_frames": whole.run.max_frames, "threads": whole.run.threads}
         return whole.detector, whole.dataset.loader_options(), run

@@ -455,3 +455,51 @@ def test_damaged_loops_csv_rows_are_refused(tmp_path):
         path.write_text(header + "\n" + ",".join(cells) + "\n")
         with pytest.raises(ValueError, match=re.escape(words)):
             read_loops_csv(path)
+
+
+def test_config_files_that_would_be_read_wrongly_are_named(tmp_path, caplog):
+    """One reader for every config file (loopclosure/files.py): a key given twice (the last
+    one won: a pasted `detector:` section dropped the first), a file that is not UTF-8, and
+    an empty one (all defaults: said, not silent); `loops` checks every section of a
+    whole-run file as `run` does."""
+    import logging
+
+    from loopclosure.config import DetectorConfig
+    from slam.config import SlamConfig
+    from slam.loops import _resolve_config
+
+    twice = tmp_path / "twice.yaml"
+    twice.write_text("detector:\n  min_inliers: 40\n  min_inliers: 50\n")
+    raises_for_call = [(SlamConfig.from_yaml, "'min_inliers' appears twice"),
+                       (DetectorConfig.from_yaml, "'min_inliers' appears twice")]
+    for read, words in raises_for_call:
+        with pytest.raises(ValueError, match=words) as err:
+            read(twice)
+        assert str(twice) in str(err.value) and "line 3" in str(err.value)
+    binary = tmp_path / "bin.yaml"
+    binary.write_bytes(b"\xff\xfe\x00bad")
+    for read in (SlamConfig.from_yaml, DetectorConfig.from_yaml):
+        with pytest.raises(ValueError, match="not a UTF-8 text file") as err:
+            read(binary)
+        assert str(binary) in str(err.value)
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("# nothing set yet\n")
+    with caplog.at_level(logging.WARNING):
+        assert SlamConfig.from_yaml(empty) == SlamConfig()
+    assert "is empty: every setting stays at its default" in caplog.text
+    merged = tmp_path / "merge.yaml"  # merge keys still work, and may be overridden
+    merged.write_text("base: &b {min_inliers: 40, psi_s: 20.0}\ndetector:\n  <<: *b\n"
+                      "  min_inliers: 45\n")
+    with pytest.raises(ValueError, match="base"):  # not a section: refused by the model
+        SlamConfig.from_yaml(merged)
+    assert DetectorConfig.model_validate(
+        DetectorConfig.read_yaml_mapping(merged)["detector"]).min_inliers == 45
+    merged.write_text("detector: &b {min_inliers: 40, psi_s: 20.0}\nrun: {max_frames: 9}\n")
+    assert SlamConfig.from_yaml(merged).detector.min_inliers == 40
+    typo = tmp_path / "typo.yaml"  # a detector section beside a misspelt one
+    typo.write_text("detector:\n  min_inliers: 40\ngrahp: {}\n")
+    with pytest.raises(ValueError, match="grahp"):
+        _resolve_config(str(typo))
+    graph_only = tmp_path / "graph.yaml"  # a whole-run file without detector/dataset/run
+    graph_only.write_text("graph:\n  optimize_every: 2\n")
+    assert _resolve_config(str(graph_only))[0] == DetectorConfig()
