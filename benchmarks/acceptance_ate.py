@@ -44,6 +44,9 @@ from slam.demo import ensure_world
 from slam.run import run_sequence
 from slam.run_folder import atomic_write_text
 
+sys.path.insert(0, str(REPO / "benchmarks"))
+from machine import provenance
+
 RESULTS = REPO / "benchmarks" / "results" / "acceptance_ate.json"
 SIZES = ("640x192", "320x96", "1241x376")
 
@@ -136,7 +139,8 @@ def main(argv: list[str] | None = None) -> dict:
                              config=cfg, sequence="00", progress=False, overwrite=True)
             rows[f"{town}/{name}"] = {
                 "ate_odometry_m": s["ate_odometry_m"], "ate_corrected_m": s["ate_corrected_m"],
-                "n_loops_accepted": s["n_loops_accepted"]}
+                "n_loops_accepted": s["n_loops_accepted"],
+                **provenance()}  # rows of other runs keep their own (none before 2026-12-24)
             print(f"{town} {name:21s} odometry {s['ate_odometry_m']:.4f} m  corrected "
                   f"{s['ate_corrected_m']:.4f} m  loops {s['n_loops_accepted']}", flush=True)
     by_size, towns_by_size = {}, {}

@@ -50,7 +50,31 @@ def describe() -> dict:
     return {"cpu_model": model, "cpu_count": os.cpu_count(), "isa": isa, "isa_limits": limits,
             "openblas_kernels": kernels,
             "arch": platform.machine(), "platform": platform.platform(),
-            "python": sys.version.split()[0], "load_avg_start": os.getloadavg()}
+            "python": sys.version.split()[0], "load_avg_start": os.getloadavg(),
+            **provenance()}
+
+
+def provenance() -> dict:
+    """When and from which code a result came: UTC time, the checkout's commit and whether it
+    had uncommitted changes (None outside a git checkout), so rows of one file measured on
+    different code can be told apart."""
+    import subprocess
+    import time
+
+    repo = Path(__file__).resolve().parents[1]
+
+    def git(*args: str) -> str | None:
+        try:
+            out = subprocess.run(["git", "-C", str(repo), *args], capture_output=True,
+                                 text=True, timeout=10, check=True)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return out.stdout.strip()
+
+    status = git("status", "--porcelain", "--untracked-files=no")
+    return {"measured_at_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "git_commit": git("rev-parse", "HEAD"),
+            "git_dirty": None if status is None else bool(status)}
 
 
 def label(machine: dict) -> str:
