@@ -87,6 +87,25 @@ def test_fitting_refuses_a_non_fit_item():
         check_fit_items(["synthetic/seed1", "synthetic/seed0"])
 
 
+def test_a_drive_named_as_a_fit_town_must_be_that_town(tmp_path):
+    """`fit.py --drive synthetic/seed1=FOLDER`: the name goes into the heads' metadata, so
+    the folder's world must be seed 1 (its synthetic.json), not any folder."""
+    import json
+
+    from loopclosure.features.fit import check_drive_source
+
+    images = tmp_path / "sequences" / "00" / "image_0"
+    images.mkdir(parents=True)
+    with pytest.raises(ValueError, match="no synthetic.json"):
+        check_drive_source("synthetic/seed1", images)
+    meta = images.parent / "synthetic.json"
+    meta.write_text(json.dumps({"config": {"seed": 2}}))  # a test town's frames
+    with pytest.raises(ValueError, match="holds the town of seed 2, not seed 1"):
+        check_drive_source("synthetic/seed1", images)
+    meta.write_text(json.dumps({"config": {"seed": 1}}))
+    check_drive_source("synthetic/seed1", images)
+
+
 def test_every_choice_was_made_on_select_items():
     for choice, names in splits.SELECTIONS.items():
         for name in names:

@@ -24,7 +24,9 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import json
 import logging
+import re
 import tempfile
 from pathlib import Path
 
@@ -72,6 +74,25 @@ def check_fit_items(names: list[str]) -> None:
     if bad:
         raise ValueError(f"heads may be fitted on fit-split items only; {bad} are not "
                          "(loopclosure/splits.py)")
+
+
+def check_drive_source(name: str, folder: Path) -> None:
+    """A `synthetic/seedN` drive must be that town: the folder's world (its sequence's
+    synthetic.json, written by `fildslam synth`) must have seed N, so the heads' metadata
+    cannot name a fit item while their images came from another (ValueError naming both)."""
+    m = re.fullmatch(r"synthetic/seed(\d+)", name)
+    if m is None:
+        return
+    meta_file = Path(folder).parent / "synthetic.json"
+    try:
+        seed = json.loads(meta_file.read_text())["config"]["seed"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"--drive {name}={folder}: no synthetic.json with the world's seed "
+                         f"beside it ({meta_file}: {exc}); render it with `fildslam synth "
+                         f"--seed {m.group(1)}`") from exc
+    if int(seed) != int(m.group(1)):
+        raise ValueError(f"--drive {name}={folder}: that folder holds the town of seed {seed}, "
+                         f"not seed {m.group(1)} ({meta_file})")
 
 
 def _drive_frames(drive: Path, stride: int, max_frames: int | None = None) -> list[Path]:
@@ -128,6 +149,8 @@ def fit_heads(data: Path, drives: dict[str, Path], cfg: FeatureConfig, epochs: i
     `drives`: fit-split item name -> folder of its frames."""
     fit_items = [KITTI_PREFIX + s for s in kitti_fit_snippets()] + list(drives)
     check_fit_items(fit_items)
+    for name, folder in drives.items():
+        check_drive_source(name, folder)
     drives_named = drives
     drives = list(drives.values())
     # torch eager: the attention head changes below, nothing is worth exporting; no heads
