@@ -44,8 +44,11 @@ def atomic_folder(folder: str | Path) -> Iterator[Path]:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def read_json_header(path: Path, fmt: str, version: int, what: str, error=ValueError) -> dict:
-    """A JSON file whose "format" is `fmt` and "version" is `version`, else `error` naming it."""
+def read_json_header(path: Path, fmt: str, version: int | tuple[int, ...], what: str,
+                     error=ValueError) -> dict:
+    """A JSON file whose "format" is `fmt` and "version" is `version` (or one of them),
+    else `error` naming it."""
+    versions = (version,) if isinstance(version, int) else tuple(version)
     if not path.is_file():
         raise error(f"{path}: missing - {path.parent} is not a fildslam {what}")
     try:
@@ -54,9 +57,10 @@ def read_json_header(path: Path, fmt: str, version: int, what: str, error=ValueE
         raise error(f"{path}: not valid JSON ({exc})") from exc
     if not isinstance(data, dict) or data.get("format") != fmt:
         raise error(f"{path}: not a {fmt} file")
-    if isinstance(data.get("version"), bool) or data.get("version") != version:  # True == 1
-        raise error(f"{path}: {what} version {data.get('version')}, this fildslam reads "
-                    f"version {version}")
+    found = data.get("version")
+    if isinstance(found, bool) or found not in versions:  # True == 1
+        raise error(f"{path}: {what} version {found!r}, this fildslam reads version"
+                    f"{'s' if len(versions) > 1 else ''} {', '.join(map(str, versions))}")
     return data
 
 

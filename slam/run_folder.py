@@ -86,24 +86,18 @@ def prepare_run_folder(out: str | Path, overwrite: bool = False) -> Path:
     """Make `out` ready for a new run before any work is done; returns it.
 
     Raises RunFolderError when `out` is a file, cannot be created or written, or holds
-    another run's outputs and `overwrite` is False. With `overwrite` those outputs (only
-    the names in RUN_OUTPUTS) are deleted; any other content (e.g. a rendered world) stays.
+    another run's outputs and `overwrite` is False (check_run_folder). With `overwrite` those
+    outputs (only the names in RUN_OUTPUTS) are deleted; any other content (e.g. a rendered
+    world) stays.
     """
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise RunFolderError(f"--out {out} is a file, not a folder")
+    check_run_folder(out, overwrite)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise RunFolderError(f"--out {out} cannot be created: {exc}") from exc
     if not os.access(out, os.W_OK | os.X_OK):
         raise RunFolderError(f"--out {out} is not writable")
-    old = previous_run_files(out)
-    if old and not overwrite:
-        names = ", ".join(p.name for p in old[:4]) + (" ..." if len(old) > 4 else "")
-        raise RunFolderError(
-            f"--out {out} holds another run ({names}); pass --overwrite to replace it, or "
-            "choose another folder")
-    for p in old:
+    for p in previous_run_files(out):
         p.unlink()
     return out

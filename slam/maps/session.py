@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.files import atomic_folder, file_sha256
+from loopclosure.files import atomic_folder, file_sha256, read_json_header
 from loopclosure.map_io import MapError
 from slam.backend.graph_types import (
     EDGE_KINDS,
@@ -325,19 +325,7 @@ def _read_edges(folder: Path, meta: dict, n_frames: int) -> list[GraphEdge]:
 
 def _read_meta(path: Path) -> dict:
     """session.json of a version this fildslam reads (READS), else a MapError naming it."""
-    if not path.is_file():
-        raise MapError(f"{path}: missing - {path.parent} is not a fildslam session map")
-    try:
-        meta = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise MapError(f"{path}: not valid JSON ({exc})") from exc
-    if not isinstance(meta, dict) or meta.get("format") != SESSION_FORMAT:
-        raise MapError(f"{path}: not a {SESSION_FORMAT} file")
-    version = meta.get("version")
-    if isinstance(version, bool) or version not in READS:
-        raise MapError(f"{path}: session map version {version!r}, this fildslam reads versions "
-                       f"{', '.join(map(str, READS))}")
-    return meta
+    return read_json_header(path, SESSION_FORMAT, READS, "session map", MapError)
 
 
 def is_session_map(folder: str | Path) -> bool:
