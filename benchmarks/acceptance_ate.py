@@ -38,14 +38,13 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from machine import provenance  # benchmarks/ is on the path: the script's own folder
+
 from loopclosure.splits import ALL_SELECT, BACKEND_SELECT, SHIFT_M, SHIFT_SEEDS, split_of
 from slam.config import SlamConfig
 from slam.demo import ensure_world
 from slam.run import run_sequence
 from slam.run_folder import atomic_write_text
-
-sys.path.insert(0, str(REPO / "benchmarks"))
-from machine import provenance
 
 RESULTS = REPO / "benchmarks" / "results" / "acceptance_ate.json"
 SIZES = ("640x192", "320x96", "1241x376")

@@ -3,15 +3,17 @@ was measured (results of different runs in one JSON file can be told apart)."""
 
 from __future__ import annotations
 
+import importlib.util
 import re
 import shutil
-import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "benchmarks"))
-
-import machine
+# by its file: benchmarks/ on sys.path would shadow the odometry package (benchmarks/odometry.py)
+_spec = importlib.util.spec_from_file_location("fildslam_bench_machine",
+                                               REPO / "benchmarks" / "machine.py")
+machine = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(machine)
 
 
 def test_provenance_names_the_time_and_the_commit():
