@@ -120,6 +120,7 @@ def main(argv: list[str] | None = None) -> dict:
     rows = {k: v for k, v in saved["runs"].items() if k.rsplit("/", 1)[1] in ALL_VARIANTS}
     suffix = (f"@shift{SHIFT_M:g}" if args.shift
               else "" if size_name == "640x192" else f"@{size_name}")
+    stamp = provenance()  # this invocation's code and start time, on each row it writes
     for seed in args.seeds or (SHIFT_SEEDS if args.shift else select_seeds(size_name)):
         town = f"synthetic/seed{seed}{suffix}"
         assert split_of(town) == "select", town
@@ -139,7 +140,7 @@ def main(argv: list[str] | None = None) -> dict:
             rows[f"{town}/{name}"] = {
                 "ate_odometry_m": s["ate_odometry_m"], "ate_corrected_m": s["ate_corrected_m"],
                 "n_loops_accepted": s["n_loops_accepted"],
-                **provenance()}  # rows of other runs keep their own (none before 2026-12-24)
+                **stamp}  # rows of other runs keep their own (none before 2026-12-24)
             print(f"{town} {name:21s} odometry {s['ate_odometry_m']:.4f} m  corrected "
                   f"{s['ate_corrected_m']:.4f} m  loops {s['n_loops_accepted']}", flush=True)
     by_size, towns_by_size = {}, {}

@@ -170,13 +170,13 @@ SELECTIONS: dict[str, tuple[str, ...]] = {
     "log10 NFA <= 0 keeps look-alikes on seed 4 (benchmarks/detector_splits.py, "
     "*_covisible)":
         ALL_SELECT,
-    "detector.acceptance.relative_alpha = 0.55 (preset `relative`): the loosest of 0.05-1.5 with precision 1.0 on "
-    "every select set (0.3, the value of the 5-item select, keeps a look-alike on seed 4 at "
+    "detector.acceptance.relative_alpha = 0.55 (preset `relative`): the loosest of "
+    "0.05-1.5 with precision 1.0 on every select set (0.3, the value of the 5-item select, keeps a look-alike on seed 4 at "
     "320x96 and one on seed 6 at 1241x376); the reference gap (0.5 s) and the floor (12, the "
     "nfa rule's) were set before the study, not tuned":
         ALL_SELECT,
-    "detector.acceptance.min_cells = 11 (preset `coverage`): the loosest of 1-40 with precision 1.0 on every "
-    "select set (10 keeps a look-alike on seed 6 at 1241x376); the 8 x 8 grid and the floor "
+    "detector.acceptance.min_cells = 11 (preset `coverage`): the loosest of 1-40 with "
+    "precision 1.0 on every select set (10 keeps a look-alike on seed 6 at 1241x376); the 8 x 8 grid and the floor "
     "(12) were set before the study":
         ALL_SELECT,
     "detector.min_inliers = 30 (tau; also the relative rule's cap): the loosest tau with "

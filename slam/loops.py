@@ -252,7 +252,8 @@ def run_loops(
     dataset: loader options (folder: fps, times, ...; as `fildslam run`'s).
 
     stride > 1 processes every stride-th frame (the detector then runs at fps / stride, so
-    psi stays in seconds, and the temporal tolerance counts processed frames); a detection (i, j) is true when gt[i, j +- gt_tolerance_frames].
+    psi stays in seconds, and the temporal tolerance counts processed frames); a detection
+    (i, j) is true when gt[i, j +- gt_tolerance_frames].
     threads: the process thread budget (slam/threads.py; None = all available cores).
     """
     if stride < 1:

@@ -204,8 +204,6 @@ def _write(out: Path, grid: Grid, rows: list[dict | None], report: dict,
         except ImportError as exc:
             log.warning("no sweep plot: %s", exc)
             plot = None
-        report["plot"] = None if plot is None else str(plot)
-        if plot is None:
-            (out / "sweep.png").unlink(missing_ok=True)  # an earlier run's plot
+        report["plot"] = None if plot is None else str(plot)  # run_sweep removed the old one
         write_table(out, grid, done, report)
     return report
